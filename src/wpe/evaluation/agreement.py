@@ -66,6 +66,26 @@ class Agreement:
     confidence: float
     seed: int
 
+    def to_dict(self) -> dict:
+        """JSON-ready: cells as a list of rows, estimates as {value, low, high} (NaN -> None)."""
+
+        def num(x: float) -> float | None:
+            return None if np.isnan(x) else float(x)
+
+        def est(e: Estimate) -> dict[str, float | None]:
+            return {"value": num(e.value), "low": num(e.low), "high": num(e.high)}
+
+        cells = [{"policy": p, "task": t, "wpe": self.wpe[p, t], "wpe_se": num(self.wpe_se[p, t]),
+                  "true": self.true[p, t], "true_se": num(self.true_se[p, t])}
+                 for p in self.policies for t in self.tasks]  # fmt: skip
+        return {
+            "policies": self.policies, "tasks": self.tasks, "cells": cells,
+            "per_task": {t: {m: est(e) for m, e in ms.items()} for t, ms in self.per_task.items()},
+            "pooled": {m: est(e) for m, e in self.pooled.items()},
+            "bias_per_policy": {p: est(e) for p, e in self.bias_per_policy.items()},
+            "n_boot": self.n_boot, "confidence": self.confidence, "seed": self.seed,
+        }  # fmt: skip
+
 
 # --- metrics on batches: w, t of shape (B, P) -------------------------------------------
 

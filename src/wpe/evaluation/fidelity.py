@@ -5,11 +5,18 @@ which a static scene makes hard to beat on whole-frame error. The moving region 
 where the true frame differs from the last context frame, plus the robot arm) is where a
 model that ignores its actions cannot hide; swapping in another episode's actions measures
 whether the model listens to them at all.
+
+`FidelityReport.to_json`, `codec_floor`, `plot_error_vs_time` and `format_table` are the
+outputs `wpe fidelity` and `benchmarks/world_model_targets.py` share.
 """
 
 from __future__ import annotations
 
+import warnings
+from collections.abc import Callable
 from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -17,6 +24,8 @@ from pytorch_msssim import ssim
 
 from wpe.data.episode import MASK_OBJECT, MASK_ROBOT, Episode
 from wpe.data.video import write_video
+from wpe.errors import WpeError
+from wpe.io import atomic_path
 from wpe.rollout.sampler import SamplerConfig, WindowSampler
 from wpe.training.checkpoint import WorldModel
 from wpe.training.clips import frame_actions
@@ -32,6 +41,17 @@ class FidelityConfig:
     moving_threshold: float = 0.1  # max-channel |true - last context| in [0, 1] that counts as moving
     batch: int = 16
     seed: int = 0
+    start: int = 0  # world-model frames skipped before the context (aligns targets across contexts)
+    lpips: bool = False  # also LPIPS, from local weights (wpe.evaluation.lpips)
+
+
+class FidelityError(WpeError, ValueError):
+    """Episodes or settings a fidelity run cannot use."""
+
+
+def frames_needed(cfg: FidelityConfig, frame_skip: int) -> int:
+    """Raw frames an episode needs for ``cfg``'s start, context and generated frames."""
+    return (cfg.start + cfg.context + cfg.frames - 1) * frame_skip + 1
 
 
 @dataclass
@@ -46,9 +66,9 @@ class EpisodeView:
 
 def episode_view(wm: WorldModel, ep: Episode, cfg: FidelityConfig) -> EpisodeView | None:
     k = wm.frame_skip
-    idx = np.arange(cfg.context + cfg.frames) * k
-    if idx[-1] >= len(ep):
+    if len(ep) < frames_needed(cfg, k):
         return None
+    idx = (cfg.start + np.arange(cfg.context + cfg.frames)) * k
     acts = frame_actions(wm.normalizer(ep.actions), k)[idx]
     return EpisodeView(ep, ep.frames[idx], None if ep.masks is None else ep.masks[idx], acts)
 
@@ -57,8 +77,7 @@ def episode_view(wm: WorldModel, ep: Episode, cfg: FidelityConfig) -> EpisodeVie
 def generate(wm: WorldModel, context: np.ndarray, actions: np.ndarray, cfg: FidelityConfig) -> np.ndarray:
     """uint8 context (B, c, H, W, 3) and actions (B, c + n, k*A) -> uint8 generated (B, n, H, W, 3)."""
     sampler = WindowSampler(wm.model, wm.diffusion, SamplerConfig(
-        context=min(cfg.context, wm.model.config.max_frames - cfg.horizon), horizon=cfg.horizon,
-        ddim_steps=cfg.ddim_steps))
+        context=cfg.context, horizon=cfg.horizon, ddim_steps=cfg.ddim_steps))
     device = next(wm.model.parameters()).device
     g = torch.Generator(device=device).manual_seed(cfg.seed)
     out = []
@@ -79,8 +98,9 @@ def _masked_mse(err: np.ndarray, mask: np.ndarray) -> np.ndarray:
 
 
 def frame_metrics(pred: np.ndarray, true: np.ndarray, last: np.ndarray, masks: np.ndarray | None,
-                  moving_threshold: float) -> dict[str, np.ndarray]:
-    """Per-episode, per-frame metrics (B, T) of uint8 predictions against the truth."""
+                  moving_threshold: float, lpips: Callable | None = None) -> dict[str, np.ndarray]:
+    """Per-episode, per-frame metrics (B, T) of uint8 predictions against the truth; ``lpips``
+    maps two (N, 3, H, W) batches in [0, 1] to (N,) distances."""
     p, t = pred.astype(np.float32) / 255, true.astype(np.float32) / 255
     err = ((p - t) ** 2).mean(-1)
     mse = err.mean(axis=(-1, -2))
@@ -93,6 +113,9 @@ def frame_metrics(pred: np.ndarray, true: np.ndarray, last: np.ndarray, masks: n
     ys = torch.from_numpy(t.reshape(b * n, *t.shape[2:])).permute(0, 3, 1, 2)
     win = min(11, p.shape[2] - (p.shape[2] + 1) % 2)  # odd, no larger than the frame
     out["ssim"] = ssim(xs, ys, data_range=1.0, size_average=False, win_size=win).numpy().reshape(b, n)
+    if lpips is not None:
+        with torch.no_grad():
+            out["lpips"] = lpips(xs, ys).numpy().reshape(b, n)
     if masks is not None:
         out["arm_mse"] = _masked_mse(err, masks == MASK_ROBOT)
         out["object_mse"] = _masked_mse(err, masks == MASK_OBJECT)
@@ -108,24 +131,29 @@ class FidelityReport:
     swapped: dict[str, np.ndarray] = field(default_factory=dict)  # under another episode's actions
     generated: np.ndarray | None = None  # uint8 (B, T, H, W, 3)
     true: np.ndarray | None = None
+    paired: list[int] = field(default_factory=list)  # episodes with a same-task partner; rows of `swapped`
 
     def per_frame(self, which: str, metric: str) -> np.ndarray:
-        return np.nanmean(getattr(self, which)[metric], axis=0)
-
-    paired: list[int] = field(default_factory=list)  # episodes with a same-task partner; rows of `swapped`
+        return _nanmean(getattr(self, which)[metric], axis=0)
 
     def summary(self) -> dict:
         s: dict = {"episodes": len(self.episodes), "context": self.config.context, "frames": self.config.frames}
         for which in ("model", "baseline", "swapped"):
             for metric, v in getattr(self, which).items():
-                s[f"{which}/{metric}"] = float(np.nanmean(v))
+                s[f"{which}/{metric}"] = float(_nanmean(v))
         if self.swapped:
             s["swap_pairs"] = len(self.paired)
-            own = float(np.nanmean(self.model["moving_mse"][self.paired]))  # the same episodes, true actions
+            own = float(_nanmean(self.model["moving_mse"][self.paired]))  # the same episodes, true actions
             s["action_sensitivity"] = _ratio(s["swapped/moving_mse"], own)
         s["moving_mse_ratio"] = _ratio(s["model/moving_mse"], s["baseline/moving_mse"])
         s["mse_ratio"] = _ratio(s["model/mse"], s["baseline/mse"])
         return s
+
+    def to_json(self) -> dict:
+        """Episodes, summary and per-frame means ("model/mse": [frame 1, ...]); NaN -> None."""
+        per_frame = {f"{which}/{m}": self.per_frame(which, m).tolist()
+                     for which in ("model", "baseline", "swapped") for m in getattr(self, which)}
+        return jsonable({"episodes": self.episodes, "summary": self.summary(), "per_frame": per_frame})
 
     def write_video(self, path, index: int = 0, fps: float = 10.0) -> None:
         """true | generated | |difference| side by side."""
@@ -133,9 +161,34 @@ class FidelityReport:
         diff = np.abs(gen.astype(np.int16) - true).astype(np.uint8)
         write_video(path, np.concatenate([true, gen, diff], axis=2), fps=fps)
 
+    def write_videos(self, directory: str | Path, n: int, fps: float) -> list[Path]:
+        """The first ``n`` episodes' videos as ``directory/<episode id>.mp4``."""
+        paths = [Path(directory) / f"{eid}.mp4" for eid in self.episodes[:n]]
+        for i, path in enumerate(paths):
+            self.write_video(path, i, fps)
+        return paths
+
+
+def _nanmean(v: np.ndarray, axis: int | None = None) -> np.ndarray:
+    """Mean over the defined values; NaN, without a warning, where none is (no arm in view)."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        return np.nanmean(v, axis=axis)
+
 
 def _ratio(a: float, b: float) -> float:
     return a / b if b > 0 else float("nan")
+
+
+def jsonable(obj: Any) -> Any:
+    """``obj`` with NaN/inf floats replaced by None (strict JSON has no NaN)."""
+    if isinstance(obj, dict):
+        return {k: jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [jsonable(v) for v in obj]
+    if isinstance(obj, (float, np.floating)):
+        return float(obj) if np.isfinite(obj) else None
+    return obj
 
 
 def _swap_partners(episodes: list[Episode]) -> list[int | None]:
@@ -148,11 +201,25 @@ def _swap_partners(episodes: list[Episode]) -> list[int | None]:
 
 
 def fidelity(wm: WorldModel, episodes: list[Episode], cfg: FidelityConfig, swap: bool = True) -> FidelityReport:
+    window = wm.model.config.max_frames
+    if min(cfg.context, cfg.horizon, cfg.frames, cfg.ddim_steps) < 1 or cfg.start < 0:
+        raise FidelityError(f"need context, horizon, frames and ddim_steps >= 1 and start >= 0, got context="
+                            f"{cfg.context}, horizon={cfg.horizon}, frames={cfg.frames}, ddim_steps={cfg.ddim_steps}, "
+                            f"start={cfg.start}")
+    if cfg.context + cfg.horizon > window:
+        raise FidelityError(f"context {cfg.context} + horizon {cfg.horizon} exceeds the model's trained window of "
+                            f"{window} frames (config.json: model.max_frames)")
+    perceptual = None
+    if cfg.lpips:  # before generating, so missing weights fail at once
+        from wpe.evaluation.lpips import LPIPS
+
+        perceptual = LPIPS.load()
     views = [v for v in (episode_view(wm, ep, cfg) for ep in episodes) if v is not None]
     if not views:
-        need = (cfg.context + cfg.frames - 1) * wm.frame_skip + 1
-        raise ValueError(f"no episode has the {need} frames that {cfg.context}+{cfg.frames} frames at frame skip "
-                         f"{wm.frame_skip} need")
+        longest = max((len(ep) for ep in episodes), default=0)
+        raise FidelityError(f"no episode has the {frames_needed(cfg, wm.frame_skip)} frames that {cfg.start}+"
+                            f"{cfg.context}+{cfg.frames} world-model frames at frame skip {wm.frame_skip} need "
+                            f"({len(episodes)} episodes, longest {longest} frames)")
     c = cfg.context
     frames = np.stack([v.frames for v in views])
     masks = None if any(v.masks is None for v in views) else np.stack([v.masks for v in views])
@@ -162,8 +229,9 @@ def fidelity(wm: WorldModel, episodes: list[Episode], cfg: FidelityConfig, swap:
     gen = generate(wm, frames[:, :c], actions, cfg)
     report = FidelityReport(
         cfg, [v.episode.episode_id for v in views],
-        model=frame_metrics(gen, true, last, tm, cfg.moving_threshold),
-        baseline=frame_metrics(np.repeat(last[:, None], cfg.frames, axis=1), true, last, tm, cfg.moving_threshold),
+        model=frame_metrics(gen, true, last, tm, cfg.moving_threshold, perceptual),
+        baseline=frame_metrics(np.repeat(last[:, None], cfg.frames, axis=1), true, last, tm, cfg.moving_threshold,
+                               perceptual),
         generated=gen, true=true,
     )
     partners = _swap_partners([v.episode for v in views]) if swap else []
@@ -173,6 +241,61 @@ def fidelity(wm: WorldModel, episodes: list[Episode], cfg: FidelityConfig, swap:
         swapped[:, c:] = actions[[partners[i] for i in paired], c:]
         sub = None if tm is None else tm[paired]
         report.swapped = frame_metrics(generate(wm, frames[paired, :c], swapped, cfg), true[paired], last[paired], sub,
-                                       cfg.moving_threshold)
+                                       cfg.moving_threshold, perceptual)
         report.paired = paired
     return report
+
+
+# --- outputs shared by `wpe fidelity` and the benchmark ------------------------------------
+
+
+@torch.no_grad()
+def codec_floor(wm: WorldModel, frames: np.ndarray, batch: int = 16) -> dict[str, float]:
+    """MSE and PSNR of uint8 frames (B, T, H, W, 3) through encode -> decode: the best any rollout can do."""
+    device = next(wm.model.parameters()).device
+    sq = []
+    for i in range(0, len(frames), batch):
+        x = torch.from_numpy(frames[i : i + batch]).to(device)
+        rec = wm.codec.decode(wm.codec.encode(x)).cpu().numpy()
+        sq.append((((rec.astype(np.float32) - frames[i : i + batch]) / 255) ** 2).reshape(-1))
+    mse = float(np.concatenate(sq).mean())
+    return {"mse": mse, "psnr": float(10 * np.log10(1.0 / max(mse, 1e-10)))}
+
+
+ERROR_PLOTS = ("mse", "moving_mse", "arm_mse", "ssim")
+TABLE_METRICS = ("mse", "psnr", "ssim", "moving_mse", "arm_mse", "object_mse", "lpips")
+
+
+def plot_error_vs_time(per_frame: dict[str, list], path: str | Path) -> None:
+    """PNG of each metric against the generated frame: model, repeat-last baseline, swapped actions."""
+    from matplotlib.figure import Figure  # no pyplot: no global state, no display needed
+
+    metrics = [m for m in ERROR_PLOTS if f"model/{m}" in per_frame]
+    fig = Figure(figsize=(4.5 * len(metrics), 3.6), dpi=100)
+    for i, metric in enumerate(metrics):
+        ax = fig.add_subplot(1, len(metrics), i + 1)
+        for which, style, label in (("model", "-", "model"), ("baseline", "--", "repeat last frame"),
+                                    ("swapped", ":", "model, swapped actions")):
+            ys = per_frame.get(f"{which}/{metric}")
+            if ys is not None:
+                ax.plot(np.arange(1, len(ys) + 1), [np.nan if y is None else y for y in ys], style, label=label)
+        ax.set(title=metric, xlabel="generated frame")
+        ax.legend(fontsize="small")
+    fig.tight_layout()
+    with atomic_path(path, suffix=".png") as tmp:
+        fig.savefig(tmp, format="png")
+
+
+def format_table(summary: dict) -> str:
+    """Markdown: each metric's mean for the model, the repeat-last baseline and swapped actions."""
+
+    def cell(key: str) -> str:
+        v = summary.get(key)
+        return "-" if v is None else f"{v:.4g}"
+
+    lines = ["| metric | model | repeat last | swapped actions |", "|---|---|---|---|"]
+    lines += [f"| {m} | {cell(f'model/{m}')} | {cell(f'baseline/{m}')} | {cell(f'swapped/{m}')} |"
+              for m in TABLE_METRICS if f"model/{m}" in summary]
+    ratios = ("mse_ratio", "moving_mse_ratio", "action_sensitivity")
+    lines.append("  ".join(f"{r} {cell(r)}" for r in ratios if r in summary))
+    return "\n".join(lines)

@@ -14,6 +14,7 @@ Spec grammar (``make_policy``)::
               | "replay:" [opt ("," opt)*]           recorded actions from ctx["actions"]
               | "sweep:" opt ("," opt)*              one action dimension at a time
               | "random:" [opt ("," opt)*]           uniform actions
+              | "bc:" PATH ["?" query]               image behaviour-cloning checkpoint (wpe train-policy)
               | ["py:"] MODULE.PATH ":" FACTORY ["?" query]   factory(**query)
     opt      := KEY "=" VALUE
     query    := KEY "=" VALUE ("&" KEY "=" VALUE)*
@@ -21,15 +22,16 @@ Spec grammar (``make_policy``)::
 The options of each are the fields of its config dataclass: ``NoiseConfig`` and
 ``ChunkConfig`` (``wpe.policies.wrappers``), ``OpenPIConfig`` and ``HttpConfig``
 (``wpe.policies.remote``), ``ReplayConfig``, ``SweepConfig`` and ``RandomConfig``
-(``wpe.policies.openloop``); an unknown option is refused with the valid list. Values are
-parsed as int, float, ``true``/``false``/``none``, else kept as strings. The
-scheme names above are reserved; ``py:`` forces an import path whose module has one of
-those names. Options in a URL's ``?query`` configure the client and are not sent to the
-server. Examples::
+(``wpe.policies.openloop``) and ``BCPolicyConfig`` (``wpe.policies.bc``); an unknown option
+is refused with the valid list. Values are parsed as int, float, ``true``/``false``/``none``,
+else kept as strings. The scheme names above are reserved; ``py:`` forces an import path
+whose module has one of those names. Options in a URL's ``?query`` configure the client and
+are not sent to the server. Examples::
 
     noise(0.3,seed=1):chunk(4):openpi:ws://localhost:8000?resize=224x224&timeout=5
     http:http://gpu-box:8000/act?unnorm_key=bridge_orig
     sweep:dim=2,amp=0.5,period=20
+    bc:runs/bc/step-000300.safetensors?device=cpu
     mypkg.policies:make_policy?checkpoint=runs/a&temperature=0.0
 """
 
@@ -121,7 +123,7 @@ def validate_actions(actions: Any, action_dim: int | None, policy: str = "policy
 
 _WRAPPER = re.compile(r"^(noise|chunk)\(([^()]*)\):(.+)$", re.S)
 _IMPORT = re.compile(r"^([A-Za-z_][\w.]*):([A-Za-z_]\w*)(?:\?(.*))?$", re.S)
-_SCHEMES = ("openpi", "http", "replay", "sweep", "random", "py")
+_SCHEMES = ("openpi", "http", "replay", "sweep", "random", "bc", "py")
 
 
 def parse_value(text: str) -> Any:
@@ -205,6 +207,11 @@ def make_policy(spec: str, **ctx: Any) -> Policy:
         if args:
             raise PolicyError(spec, BAD_SPEC, f"{scheme} options must be key=value, got {args}")
         return openloop.build(scheme, spec, opts, ctx)
+    if scheme == "bc":
+        from wpe.policies import bc
+
+        path, opts = split_url(rest, spec)
+        return bc.build(spec, path, opts, ctx)
     target = rest if scheme == "py" else spec
     if m := _IMPORT.match(target):
         from wpe.policies import adapters

@@ -159,6 +159,11 @@ class RolloutVectorEnv(VectorEnv):
         """(B,) bool: rollouts whose episode has ended (or that were never reset)."""
         return self._done | ~self._started
 
+    def stop(self, indices: Sequence[int]) -> None:
+        """End rollouts early (their policy failed, say): they count as done until reset and
+        cost no more compute."""
+        self._done[list(indices)] = True
+
     def reset(self, *, seed: int | Sequence[int] | None = None, options: dict[str, Any] | None = None):
         if isinstance(seed, (int, np.integer)):
             super().reset(seed=int(seed))

@@ -1,0 +1,155 @@
+"""`wpe evaluate`, `wpe compare`, `wpe rescore`, `wpe merge-results`: policy evaluation in the
+world model or the simulator, and how well the two agree."""
+
+from __future__ import annotations
+
+import argparse
+import os
+from pathlib import Path
+from typing import Any
+
+from wpe.evaluation.evaluate import SIM_REWARD, EvalConfig
+
+
+def _csv(text: str) -> tuple[str, ...]:
+    return tuple(s.strip() for s in text.split(",") if s.strip())
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    d = EvalConfig(policies=("x",), tasks=("x",))
+    e = sub.add_parser("evaluate", help="success rates of policies by Monte Carlo rollouts (resumable)")
+    e.add_argument("--policy", required=True, action="append", dest="policies",
+                   help="policy spec (repeat for several), e.g. bc:runs/bc/final.safetensors, noise(0.3):bc:...")
+    e.add_argument("--env", required=True, help="'metaworld' (the true simulator) or 'worldmodel:RUN'")
+    e.add_argument("--tasks", required=True, type=_csv, help="comma-separated Meta-World tasks, e.g. reach-v3,push-v3")
+    e.add_argument("--episodes", type=int, default=d.episodes, help="rollouts per (policy, task)")
+    e.add_argument("--reward", default=SIM_REWARD,
+                   help="'sim' (simulator success; metaworld only), classifier:PATH or vlm[:MODEL[@URL]]")
+    e.add_argument("--store", required=True, help="results store (SQLite); videos go beside it")
+    e.add_argument("--run-id", default=d.run_id, help="name of this evaluation inside the store")
+    e.add_argument("--seed", type=int, default=d.seed, help="episode i starts from scene seed + i")
+    e.add_argument("--max-steps", type=int, default=d.max_steps, help="raw simulator steps per episode")
+    e.add_argument("--batch-size", type=int, default=d.batch_size, help="rollouts advanced together")
+    e.add_argument("--shard", help="i/n: run this share of the plan (default under torchrun: RANK/WORLD_SIZE)")
+    e.add_argument("--retry-errors", action="store_true", help="run errored episodes again")
+    e.add_argument("--no-videos", action="store_true", help="do not store rollout videos (no re-scoring later)")
+    s = e.add_argument_group("simulator (a world model's data settings take precedence)")
+    s.add_argument("--resolution", type=int, default=d.resolution)
+    s.add_argument("--camera", default=d.camera)
+    s.add_argument("--fovy", type=float, default=d.fovy)
+    s.add_argument("--frame-skip", type=int, default=d.frame_skip, help="raw steps per observation")
+    w = e.add_argument_group("world model")
+    w.add_argument("--context", type=int, help="context frames per block (default min(4, window - 1))")
+    w.add_argument("--horizon", type=int, help="at most this many frames per block (default: the chunk's)")
+    w.add_argument("--ddim-steps", type=int, default=d.ddim_steps)
+    w.add_argument("--precision", choices=["bf16", "fp32"], default=d.precision)
+    w.add_argument("--weights", choices=["ema", "model"], default=d.weights)
+    w.add_argument("--device", help="torch device (default cpu; cuda:LOCAL_RANK under torchrun)")
+    e.set_defaults(func=run_evaluate)
+
+    c = sub.add_parser("compare", help="agreement of world-model values with true values over policies")
+    c.add_argument("--store", required=True, action="append", dest="stores", help="results store(s) to read")
+    c.add_argument("--wpe-env", required=True, help="env of the estimates, e.g. worldmodel:RUN")
+    c.add_argument("--wpe-reward", required=True, help="reward source of the estimates, e.g. classifier:PATH")
+    c.add_argument("--true-env", default="metaworld")
+    c.add_argument("--true-reward", default=SIM_REWARD)
+    c.add_argument("--run-id", help="only this evaluation run (default: all in the store)")
+    c.add_argument("--n-boot", type=int, default=1000)
+    c.add_argument("--out", help="directory for agreement.json, agreement.md and scatter.png")
+    c.set_defaults(func=run_compare)
+
+    r = sub.add_parser("rescore", help="judge stored rollout videos with another reward model (no re-rolling)")
+    r.add_argument("--store", required=True)
+    r.add_argument("--reward", required=True, help="the new reward spec")
+    r.add_argument("--from-reward", required=True, help="the reward source whose stored videos to judge")
+    r.add_argument("--env", help="only episodes of this env")
+    r.add_argument("--run-id", help="only this evaluation run")
+    r.set_defaults(func=run_rescore)
+
+    m = sub.add_parser("merge-results", help="merge shard stores into one (idempotent)")
+    m.add_argument("--into", required=True, help="the store to merge into")
+    m.add_argument("sources", nargs="+", help="shard stores")
+    m.set_defaults(func=run_merge)
+
+
+def _torchrun_shard() -> str | None:
+    if "RANK" in os.environ and "WORLD_SIZE" in os.environ and int(os.environ["WORLD_SIZE"]) > 1:
+        return f"{os.environ['RANK']}/{os.environ['WORLD_SIZE']}"
+    return None
+
+
+def _device(arg: str | None) -> str | None:
+    if arg or "LOCAL_RANK" not in os.environ:
+        return arg
+    import torch
+
+    return f"cuda:{os.environ['LOCAL_RANK']}" if torch.cuda.is_available() else None
+
+
+def run_evaluate(args: argparse.Namespace) -> int:
+    from wpe.evaluation.evaluate import evaluate
+
+    cfg = EvalConfig(
+        policies=tuple(args.policies), tasks=args.tasks, env=args.env, reward=args.reward, episodes=args.episodes,
+        seed=args.seed, max_steps=args.max_steps, batch_size=args.batch_size, run_id=args.run_id,
+        shard=args.shard or _torchrun_shard(), retry_errors=args.retry_errors, save_videos=not args.no_videos,
+        resolution=args.resolution, camera=args.camera, fovy=args.fovy, frame_skip=args.frame_skip,
+        context=args.context, horizon=args.horizon, ddim_steps=args.ddim_steps, precision=args.precision,
+        weights=args.weights, device=_device(args.device),
+    )
+    summary = evaluate(cfg, args.store)
+    print(summary.table())
+    print(f"ran {summary.ran} episodes in {summary.seconds:.1f} s; errors {summary.errors}"
+          + (f" ({summary.error_reasons})" if summary.error_reasons else ""))
+    return 0
+
+
+def _outcomes(stores: list[str], env: str, reward: str, run_id: str | None) -> dict[tuple[str, str], list[Any]]:
+    from wpe.evaluation.store import ResultStore, StoreError
+
+    out: dict[tuple[str, str], list[Any]] = {}
+    for path in stores:
+        if not Path(path).is_file():
+            raise StoreError(f"{path}: no such results store")
+        with ResultStore(path) as store:
+            for cell, x in store.outcomes(env, reward, run_id).items():
+                out.setdefault(cell, []).extend(x)
+    if not out:
+        raise StoreError(f"{', '.join(stores)}: no episodes of env {env!r} with reward {reward!r}"
+                         + (f" in run {run_id!r}" if run_id else ""))
+    return out
+
+
+def run_compare(args: argparse.Namespace) -> int:
+    from wpe.evaluation.agreement import agreement, format_table, scatter_plot, write_table
+    from wpe.io import write_json
+
+    wpe = _outcomes(args.stores, args.wpe_env, args.wpe_reward, args.run_id)
+    true = _outcomes(args.stores, args.true_env, args.true_reward, args.run_id)
+    result = agreement(wpe, true, n_boot=args.n_boot)
+    print(format_table(result))
+    if args.out:
+        out = Path(args.out)
+        write_table(result, out / "agreement.md")
+        scatter_plot(result, out / "scatter.png", title=f"{args.wpe_env} vs {args.true_env}")
+        write_json(out / "agreement.json", result.to_dict())
+        print(f"wrote {out / 'agreement.md'}, {out / 'agreement.json'}, {out / 'scatter.png'}")
+    return 0
+
+
+def run_rescore(args: argparse.Namespace) -> int:
+    from wpe.evaluation.evaluate import rescore
+
+    added = rescore(args.store, args.reward, args.from_reward, env=args.env, run_id=args.run_id)
+    print(f"{args.store}: {added} episodes judged with {args.reward}")
+    return 0
+
+
+def run_merge(args: argparse.Namespace) -> int:
+    from wpe.evaluation.store import ResultStore
+
+    with ResultStore(args.into) as store:
+        added = store.merge(args.sources)
+    print(f"{args.into}: {added} episode rows added from {len(args.sources)} store(s)")
+    return 0
+

@@ -1,0 +1,136 @@
+"""`wpe fidelity` and `wpe study context-horizon|sweep`: how faithfully a world-model run follows actions."""
+
+from __future__ import annotations
+
+import argparse
+import time
+from dataclasses import asdict
+from pathlib import Path
+
+
+def _ints(s: str) -> tuple[int, ...]:
+    try:
+        return tuple(int(x) for x in s.split(",") if x)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated integers, got '{s}'") from None
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    run = argparse.ArgumentParser(add_help=False)
+    run.add_argument("--run", required=True, help="world-model run directory")
+    run.add_argument("--weights", choices=["ema", "model"], default="ema")
+    run.add_argument("--precision", choices=["bf16", "fp32"], default="bf16")
+    run.add_argument("--ddim-steps", type=int, default=10)
+    run.add_argument("--device", default=None, help="torch device (default: cuda if available, else cpu)")
+    data = argparse.ArgumentParser(add_help=False)
+    data.add_argument("--data", required=True, help="dataset the episodes come from (same resolution and actions)")
+    data.add_argument("--split", default="test")
+    data.add_argument("--episodes-per-task", type=int, default=4)
+    data.add_argument("--masks-dir", help="segmentation masks for real data: one <episode id>.npz per episode "
+                                          "holding 'masks', ints (T, H, W): 0 background, 1 robot, 2 object")
+
+    p = sub.add_parser("fidelity", parents=[run, data], help="open-loop rollouts of held-out episodes vs the truth")
+    p.add_argument("--context", type=int, default=4, help="true world-model frames before the generated ones")
+    p.add_argument("--frames", type=int, default=32, help="frames generated open-loop")
+    p.add_argument("--horizon", type=int, default=1, help="frames generated per block")
+    p.add_argument("--videos", type=int, default=4, help="write true | generated | difference videos of N episodes")
+    p.add_argument("--lpips", action="store_true",
+                   help="also LPIPS (AlexNet), from local weights in $TORCH_HOME/hub/checkpoints "
+                        "(see wpe.evaluation.lpips)")
+    p.add_argument("--out", help="output directory (default RUN/fidelity)")
+    p.set_defaults(func=run_fidelity)
+
+    s = sub.add_parser("study", help="world-model studies: context-horizon grid, action sweeps")
+    ssub = s.add_subparsers(dest="study", required=True, metavar="STUDY")
+    ch = ssub.add_parser("context-horizon", parents=[run, data], help="open-loop error per context c and horizon h")
+    ch.add_argument("--contexts", type=_ints, default=(1, 2, 4))
+    ch.add_argument("--horizons", type=_ints, default=(1, 2, 4))
+    ch.add_argument("--frames", type=int, default=16, help="frames generated open-loop per cell")
+    ch.add_argument("--out", required=True, help="output directory")
+    ch.set_defaults(func=run_context_horizon)
+    sw = ssub.add_parser("sweep", parents=[run], help="drive each action dim both ways: world model vs Meta-World")
+    sw.add_argument("--task", default="reach-v3")
+    sw.add_argument("--seeds", type=_ints, default=(0, 1), help="simulator seeds of the start frames")
+    sw.add_argument("--amplitude", type=float, default=1.0, help="action value of each sweep (raw units)")
+    sw.add_argument("--frames", type=int, default=8, help="world-model frames per sweep")
+    sw.add_argument("--out", required=True, help="output directory")
+    sw.set_defaults(func=run_sweep)
+
+
+def _load(args: argparse.Namespace):
+    import torch
+
+    from wpe.training.checkpoint import load_world_model
+
+    device = args.device or ("cuda" if torch.cuda.is_available() else "cpu")
+    return load_world_model(args.run, device=device, weights=args.weights)
+
+
+def _run_info(args: argparse.Namespace, wm) -> dict:
+    return {"run": str(args.run), "step": wm.step, "weights": args.weights}
+
+
+def run_fidelity(args: argparse.Namespace) -> int:
+    from wpe.evaluation.fidelity import (FidelityConfig, codec_floor, fidelity, format_table, frames_needed,
+                                         plot_error_vs_time)
+    from wpe.evaluation.heldout import heldout_episodes
+    from wpe.io import write_json
+
+    cfg = FidelityConfig(context=args.context, frames=args.frames, horizon=args.horizon, ddim_steps=args.ddim_steps,
+                         precision=args.precision, lpips=args.lpips)
+    wm = _load(args)
+    out = Path(args.out) if args.out else Path(args.run) / "fidelity"
+    episodes = heldout_episodes(wm, args.data, args.split, args.episodes_per_task, frames_needed(cfg, wm.frame_skip),
+                                args.masks_dir)
+    start = time.perf_counter()
+    report = fidelity(wm, episodes, cfg)
+    result = {**_run_info(args, wm), "data": str(args.data), "split": args.split, "masks_dir": args.masks_dir,
+              "config": asdict(cfg), **report.to_json(), "codec_floor": codec_floor(wm, report.true),
+              "seconds": time.perf_counter() - start}
+    write_json(out / "fidelity.json", result)
+    plot_error_vs_time(result["per_frame"], out / "error_vs_time.png")
+    videos = report.write_videos(out / "videos", args.videos, fps=float(wm.config["data"]["fps"]) / wm.frame_skip)
+    print(format_table(result["summary"]))
+    print(f"wrote {out / 'fidelity.json'}, {out / 'error_vs_time.png'} and {len(videos)} videos in {out / 'videos'}")
+    return 0
+
+
+def run_context_horizon(args: argparse.Namespace) -> int:
+    from wpe.evaluation.context_horizon import ContextHorizonConfig, context_horizon, format_table, heatmap
+    from wpe.evaluation.fidelity import FidelityConfig, frames_needed
+    from wpe.evaluation.heldout import heldout_episodes
+    from wpe.io import write_bytes, write_json
+
+    cfg = ContextHorizonConfig(contexts=args.contexts, horizons=args.horizons, base=FidelityConfig(
+        frames=args.frames, ddim_steps=args.ddim_steps, precision=args.precision))
+    wm = _load(args)
+    window = wm.model.config.max_frames
+    need = frames_needed(cfg.cell_config(cfg.max_context(window), 1, window), wm.frame_skip)
+    episodes = heldout_episodes(wm, args.data, args.split, args.episodes_per_task, need, args.masks_dir)
+    result = {**_run_info(args, wm), "data": str(args.data), "split": args.split,
+              **context_horizon(wm, episodes, cfg)}
+    out = Path(args.out)
+    write_json(out / "context_horizon.json", result)
+    table = format_table(result)
+    write_bytes(out / "context_horizon.md", table.encode())
+    heatmap(result, out / "context_horizon.png")
+    print(table)
+    print(f"wrote {out / 'context_horizon.json'}, context_horizon.md and context_horizon.png")
+    return 0
+
+
+def run_sweep(args: argparse.Namespace) -> int:
+    from wpe.evaluation.sweep import SweepConfig, contact_sheet, format_table, sweep
+    from wpe.io import write_json
+
+    cfg = SweepConfig(task=args.task, seeds=args.seeds, amplitude=args.amplitude, frames=args.frames,
+                      ddim_steps=args.ddim_steps, precision=args.precision)
+    wm = _load(args)
+    result, true, gen = sweep(wm, cfg)
+    result = {**_run_info(args, wm), **result}
+    out = Path(args.out)
+    write_json(out / "sweep.json", result)
+    contact_sheet(result, true, gen, out / "sweep.png")
+    print(format_table(result))
+    print(f"wrote {out / 'sweep.json'} and {out / 'sweep.png'}")
+    return 0

@@ -1,0 +1,350 @@
+"""Monte Carlo policy evaluation (Eq. 2 of the paper): N rollouts per (policy, task), in the
+world model or in the true simulator, with one loop for both.
+
+The loop only sees the shared vector-env interface (`wpe.rollout.base`), so a policy meets the
+same frames, frame rate and chunk rules in both. World-model rollouts start from the
+simulator's first frame of the same scene seed the true run uses, and every policy instance
+is reset with that seed, so a noisy policy draws the same noise in both runs.
+
+Episodes are planned in the results store first and each is stored the moment it ends: a
+killed run started again runs only what is missing. A policy that fails (wrong shape, NaN,
+time-out, disconnect, an exception) ends only its own episode, which is stored as an error
+with the reason; errors are never counted as success or failure.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import re
+import time
+from collections.abc import Iterable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from tqdm import tqdm
+
+from wpe.data.video import write_video
+from wpe.errors import WpeError
+from wpe.evaluation.stats import SuccessEstimate, success_rate
+from wpe.evaluation.store import EpisodeKey, EpisodeResult, ResultStore, plan_grid, select_shard
+from wpe.policies.base import RAISED, WRONG_SHAPE, Policy, PolicyError, make_policy, scrub_spec, validate_actions
+
+SIM_REWARD = "sim"  # the simulator's own success flag (success at any step)
+WORLD_MODEL = "worldmodel:"
+
+
+class EvaluationError(WpeError, ValueError):
+    """An evaluation that cannot run as configured."""
+
+
+@dataclass
+class EvalConfig:
+    policies: tuple[str, ...]
+    tasks: tuple[str, ...]
+    env: str = "metaworld"  # "metaworld", or "worldmodel:RUN" for a trained world-model run
+    reward: str = SIM_REWARD  # "sim" (Meta-World only), or a reward spec: classifier:PATH, vlm:..., ...
+    episodes: int = 8  # per (policy, task)
+    # Episode i starts from scene seed + i. `wpe collect` uses seeds 0, 1, ...: the default
+    # keeps evaluation scenes out of any collected training data.
+    seed: int = 1000
+    max_steps: int = 150  # raw simulator steps per episode
+    batch_size: int = 8  # rollouts advanced together
+    run_id: str = "eval"
+    shard: str | None = None  # "i/n": this process runs its share of the plan
+    retry_errors: bool = False
+    save_videos: bool = True
+    # The simulator: Meta-World runs and the first frames of world-model rollouts. A
+    # world model's own data settings (resolution, camera, frame skip) override these.
+    resolution: int = 64
+    camera: str = "corner2"
+    fovy: float = 40.0
+    frame_skip: int = 4
+    # World-model sampling.
+    context: int | None = None
+    horizon: int | None = None
+    ddim_steps: int = 10
+    precision: str = "bf16"
+    weights: str = "ema"
+    device: str | None = None
+    history: int = 8  # most recent frames handed to the policy
+    max_calls: int = 64  # policy calls allowed to fill one env step with whole world-model frames
+
+    def __post_init__(self) -> None:
+        if not self.policies or not self.tasks:
+            raise EvaluationError("evaluation needs at least one policy and one task")
+        if self.episodes < 1 or self.batch_size < 1 or self.history < 1:
+            raise EvaluationError(f"episodes, batch_size and history must be >= 1, got {self.episodes}, "
+                                  f"{self.batch_size}, {self.history}")
+        if self.env != "metaworld" and not (self.env.startswith(WORLD_MODEL) and len(self.env) > len(WORLD_MODEL)):
+            raise EvaluationError(f"env must be 'metaworld' or 'worldmodel:RUN', got {self.env!r}")
+        if self.env != "metaworld" and self.reward == SIM_REWARD:
+            raise EvaluationError("reward 'sim' reads the simulator's success flag, which a world model does not "
+                                  "have: pass a reward model (classifier:PATH, vlm[:MODEL[@URL]])")
+
+    @property
+    def world_model_run(self) -> str | None:
+        return self.env[len(WORLD_MODEL):] if self.env.startswith(WORLD_MODEL) else None
+
+    @property
+    def seeds(self) -> list[int]:
+        return [self.seed + i for i in range(self.episodes)]
+
+
+@dataclass
+class Summary:
+    """Per (policy, task): the success estimate of this run's stored episodes."""
+
+    env: str
+    reward: str
+    estimates: dict[tuple[str, str], SuccessEstimate]
+    ran: int  # episodes run by this call
+    errors: int  # of those, stored as errors
+    seconds: float
+    error_reasons: dict[str, int] = field(default_factory=dict)
+
+    def table(self) -> str:
+        lines = [f"{self.env}, reward {self.reward}: success rate ± SE (groups of 8) [95% bootstrap]",
+                 "", "| policy | task | n | success | errors |", "|---|---|---|---|---|"]
+        for (p, t), e in sorted(self.estimates.items()):
+            lines.append(f"| {p} | {t} | {e.n} | {e.mean:.3f} ± {e.se:.3f} [{e.low:.3f}, {e.high:.3f}] | "
+                         f"{e.n_errors} |")
+        return "\n".join(lines) + "\n"
+
+
+def _slug(text: str) -> str:
+    """A readable, collision-free file name for a spec string."""
+    digest = hashlib.sha256(text.encode()).hexdigest()[:8]
+    return f"{re.sub(r'[^A-Za-z0-9.-]+', '_', text)[-48:].strip('_')}-{digest}"
+
+
+def _reason(exc: BaseException) -> str:
+    reason = exc.reason if isinstance(exc, PolicyError) else RAISED
+    return f"{reason}: {type(exc).__name__}: {exc}"
+
+
+class Evaluator:
+    """Runs the pending episodes of an `EvalConfig` into a results store."""
+
+    def __init__(self, cfg: EvalConfig, store: ResultStore, progress: bool = True):
+        self.cfg, self.store, self.progress = cfg, store, progress
+        self.video_root = store.path.parent / "videos"
+        self._wm = None
+        self._sims: dict[tuple[str, int], Any] = {}
+        self._reward = None
+        if run := cfg.world_model_run:
+            from wpe.training.checkpoint import load_world_model
+
+            device = cfg.device or "cpu"
+            self._wm = load_world_model(run, device, weights=cfg.weights)
+        if cfg.reward != SIM_REWARD:
+            from wpe.reward.base import make_reward
+
+            self._reward = make_reward(cfg.reward)
+        for spec in cfg.policies:  # a bad spec fails now, not after hours of other policies
+            make_policy(spec, action_dim=self.action_dim, seed=cfg.seed).close()
+
+    @property
+    def action_dim(self) -> int:
+        from wpe.sim.metaworld import MetaWorldSim
+
+        return int(self._wm.config["data"]["action_dim"]) if self._wm else MetaWorldSim.action_dim
+
+    def plan(self) -> list[tuple[EpisodeKey, int]]:
+        c = self.cfg
+        entries = plan_grid(c.run_id, c.policies, c.tasks, c.seeds, c.env, c.reward)
+        return list(select_shard(entries, c.shard)) if c.shard else entries
+
+    # --- environments ----------------------------------------------------------------------
+
+    def _sim(self, task: str, n: int):
+        """A Meta-World vector env of n rollouts of ``task`` (kept for the next batch of n)."""
+        from wpe.sim.vector import MetaWorldVectorEnv
+
+        key = (task, n)
+        if key not in self._sims:
+            c = self.cfg
+            if self._wm is not None:
+                env = MetaWorldVectorEnv.from_world_model(self._wm, n, task, max_steps=c.max_steps, fovy=c.fovy)
+            else:
+                env = MetaWorldVectorEnv(n, task, frame_skip=c.frame_skip, max_steps=c.max_steps,
+                                         camera=c.camera, resolution=c.resolution, fovy=c.fovy)
+            self._sims[key] = env
+        return self._sims[key]
+
+    def _start(self, task: str, seeds: list[int]):
+        """Reset the env a batch runs in; returns (env, first observations, info)."""
+        sim = self._sim(task, len(seeds))
+        obs, info = sim.reset(seed=seeds)
+        if self._wm is None:
+            return sim, obs, info
+        from wpe.rollout.env import WorldModelEnv
+
+        c = self.cfg
+        env = WorldModelEnv(self._wm, len(seeds), max_steps=c.max_steps, context=c.context, horizon=c.horizon,
+                            ddim_steps=c.ddim_steps, precision=c.precision)
+        obs, info = env.reset(seed=seeds, options={"frames": obs, "instruction": info["instruction"]})
+        return env, obs, info
+
+    # --- episodes --------------------------------------------------------------------------
+
+    def _chunk(self, policy: Policy, frames: np.ndarray, instruction: str, k: int) -> np.ndarray:
+        """Ask until the actions fill whole world-model frames (a multiple of the frame skip)."""
+        parts, n = [], 0
+        for _ in range(self.cfg.max_calls):
+            a = validate_actions(policy.act(frames, instruction), self.action_dim, policy.name)
+            parts.append(a)
+            n += len(a)
+            if n % k == 0:
+                return np.concatenate(parts)
+        raise PolicyError(policy.name, WRONG_SHAPE, f"{self.cfg.max_calls} calls gave {n} actions, not a multiple "
+                                                    f"of the frame skip {k}")
+
+    def run_batch(self, task: str, entries: list[tuple[EpisodeKey, int]]) -> list[EpisodeResult]:
+        """Roll out one batch of episodes of ``task`` together and judge them."""
+        seeds = [k.seed for k, _ in entries]
+        t0 = time.perf_counter()
+        env, obs, info = self._start(task, seeds)
+        n, k = len(entries), env.frame_skip
+        instructions = [str(s) for s in info["instruction"]]
+        policy_s, errors = [0.0] * n, [None] * n
+        policies: list[Policy | None] = []
+        for i, (key, _) in enumerate(entries):
+            try:
+                p = make_policy(key.policy, action_dim=self.action_dim, seed=key.seed)
+                p.reset(instructions[i], key.seed)
+                policies.append(p)
+            except Exception as exc:  # e.g. a policy server that is down: this episode errs
+                policies.append(None)
+                errors[i] = _reason(exc)
+                env.stop([i])
+        history = [[o] for o in obs]
+        env_s = time.perf_counter() - t0
+        while not env.done.all():
+            chunks: list[np.ndarray] = [np.zeros((k, self.action_dim), np.float32)] * n
+            for i in np.flatnonzero(~env.done):
+                start = time.perf_counter()
+                try:
+                    frames = np.stack(history[i][-self.cfg.history:])
+                    chunks[i] = self._chunk(policies[i], frames, instructions[i], k)
+                except Exception as exc:
+                    errors[i] = _reason(exc)
+                    env.stop([i])
+                policy_s[i] += time.perf_counter() - start
+            if env.done.all():
+                break
+            start = time.perf_counter()
+            obs, _, _, _, info = env.step(chunks)
+            env_s += time.perf_counter() - start
+            for i in np.flatnonzero(info["active"]):
+                history[i].append(obs[i])
+        for p in policies:
+            if p is not None:
+                p.close()
+        return [self._finish(env, info, i, key, index, errors[i], {"policy_s": policy_s[i], "env_s": env_s / n})
+                for i, (key, index) in enumerate(entries)]
+
+    def _finish(self, env, info: dict, i: int, key: EpisodeKey, index: int, error: str | None,
+                timings: dict[str, float]) -> EpisodeResult:
+        if error is not None:
+            return EpisodeResult(key, index, "error", error=error, timings=timings)
+        video = env.video(i)
+        path = None
+        if self.cfg.save_videos:
+            rel = Path(_slug(key.run_id), _slug(key.env), _slug(key.policy), key.task, f"seed{key.seed}.mp4")
+            write_video(self.video_root / rel, video, fps=env.metadata["render_fps"])
+            path = str(Path("videos") / rel)
+        if self._reward is None:
+            ok = bool(info["success_any"][i])
+            return EpisodeResult(key, index, "ok", ok, float(ok), path, timings)
+        start = time.perf_counter()
+        try:
+            verdict = self._reward.judge(video, str(info["instruction"][i]), key.task)
+        except Exception as exc:  # the reward model failed on this video: no verdict, not a failure
+            timings["reward_s"] = time.perf_counter() - start
+            return EpisodeResult(key, index, "error", video=path, timings=timings,
+                                 error=f"reward_error: {type(exc).__name__}: {exc}")
+        timings["reward_s"] = time.perf_counter() - start
+        return EpisodeResult(key, index, "ok", verdict.success, verdict.score, path, timings)
+
+    def run(self) -> Summary:
+        start = time.perf_counter()
+        plan = self.plan()
+        self.store.plan(plan)
+        mine = {key for key, _ in plan}
+        pending = [(k, i) for k, i in self.store.pending(self.cfg.run_id, self.cfg.retry_errors) if k in mine]
+        ran = errors = 0
+        reasons: dict[str, int] = {}
+        with tqdm(total=len(pending), desc=f"evaluate {self.cfg.env}", unit="ep", disable=not self.progress) as bar:
+            for task, batch in self._batches(pending):
+                for result in self.run_batch(task, batch):
+                    self.store.record(result)
+                    ran += 1
+                    if result.status == "error":
+                        errors += 1
+                        reason = (result.error or "").split(":", 1)[0]
+                        reasons[reason] = reasons.get(reason, 0) + 1
+                    bar.update()
+        return Summary(self.cfg.env, self.cfg.reward, self.estimates(), ran, errors,
+                       time.perf_counter() - start, reasons)
+
+    def _batches(self, pending: list[tuple[EpisodeKey, int]]) -> Iterable[tuple[str, list[tuple[EpisodeKey, int]]]]:
+        """Batches of one task each (a Meta-World env holds one scene per rollout), near-equal in size."""
+        by_task: dict[str, list[tuple[EpisodeKey, int]]] = {}
+        for entry in pending:
+            by_task.setdefault(entry[0].task, []).append(entry)
+        for task, entries in by_task.items():
+            count = -(-len(entries) // self.cfg.batch_size)
+            for part in np.array_split(np.arange(len(entries)), count):
+                yield task, [entries[j] for j in part]
+
+    def estimates(self) -> dict[tuple[str, str], SuccessEstimate]:
+        c = self.cfg
+        outcomes = self.store.outcomes(c.env, c.reward, c.run_id)
+        wanted = {(scrub_spec(p), t) for p in c.policies for t in c.tasks}
+        return {cell: success_rate(x) for cell, x in outcomes.items() if cell in wanted and x}
+
+    def close(self) -> None:
+        for env in self._sims.values():
+            env.close()
+        self._sims.clear()
+        if self._reward is not None:
+            self._reward.close()
+
+
+def evaluate(cfg: EvalConfig, store_path: str | Path, progress: bool = True) -> Summary:
+    """Run (or finish) an evaluation into the store at ``store_path``; returns its summary."""
+    with ResultStore(store_path) as store:
+        evaluator = Evaluator(cfg, store, progress)
+        try:
+            return evaluator.run()
+        finally:
+            evaluator.close()
+
+
+def rescore(store_path: str | Path, reward: str, from_reward: str, env: str | None = None,
+            run_id: str | None = None) -> int:
+    """Judge the stored videos of ``from_reward`` episodes with the reward model ``reward`` and
+    store the verdicts under it (resumable: judged episodes are skipped). Returns rows added."""
+    from wpe.data.video import read_video
+    from wpe.reward.base import make_reward
+
+    path = Path(store_path)
+    if not path.is_file():
+        raise EvaluationError(f"{path}: no such results store")
+    where = {k: v for k, v in (("env", env), ("run_id", run_id)) if v}
+    with ResultStore(path) as store, make_reward(reward) as model:
+
+        def score(src: EpisodeResult) -> tuple[bool | None, float | None]:
+            instruction = _instruction(src.key.task)
+            verdict = model.judge(read_video(path.parent / src.video), instruction, src.key.task)
+            return verdict.success, verdict.score
+
+        return store.rescore(score, reward, from_reward, **where)
+
+
+def _instruction(task: str) -> str:
+    from wpe.sim.metaworld import INSTRUCTIONS
+
+    return INSTRUCTIONS.get(task, task)

@@ -1,0 +1,166 @@
+"""`wpe evaluate` / `compare` / `rescore` / `merge-results` on the real simulator and a tiny
+trained world model."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import sqlite3
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from wpe.cli.main import main
+from wpe.collect import CollectConfig, collect
+from wpe.data.video import read_video
+from wpe.evaluation.evaluate import EvalConfig, EvaluationError, evaluate, rescore
+from wpe.evaluation.store import ResultStore
+from wpe.model.codecs import IdentityCodec
+from wpe.reward.classifier import ClassifierConfig, train_classifier
+from wpe.training.world_model import TrainConfig, train
+
+HERE = Path(__file__).parent
+NOISY = "noise(0.5):random:"
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+@pytest.fixture(scope="session")
+def mw_run(tmp_path_factory) -> dict[str, Path]:
+    """A Meta-World dataset (reach succeeds, push does not in 56 steps), a 2-step world model on it
+    (identity codec, frame skip 4) and a 3-step success classifier."""
+    root = tmp_path_factory.mktemp("evaluate")
+    data, codec, run, clf = root / "mw", root / "codec", root / "run", root / "clf.safetensors"
+    collect(CollectConfig(env="metaworld", tasks=("reach-v3", "push-v3"), episodes=3, max_steps=56, workers=1,
+                          test_fraction=0.34, masks=False), data, progress=False)
+    IdentityCodec().save(codec)
+    train(data, codec, run, TrainConfig(steps=2, batch_size=2, clip_length=6, frame_skip=4, precision="fp32",
+                                        model_overrides={"dim": 32, "depth": 1, "num_heads": 2, "patch_size": 8},
+                                        val_every=1000, ckpt_every=2, log_every=1, val_episodes=0),
+          cache_dir=None, progress=False)
+    train_classifier(data, clf, ClassifierConfig(steps=3, batch_size=4, frames=4, width=8, eval_every=1))
+    return {"data": data, "run": run, "classifier": clf}
+
+
+def _rows(path: Path) -> list[tuple]:
+    with ResultStore(path) as store:
+        return sorted((r.key.policy, r.key.task, r.key.seed, r.status, r.success, (r.error or "").split(":")[0])
+                      for r in store.results())
+
+
+def test_failing_policies_are_errors_and_the_run_goes_on(tmp_path):
+    policies = ("random:", "eval_policies:faulty?mode=nonfinite", "eval_policies:faulty?mode=shape",
+                "eval_policies:faulty?mode=raise")
+    cfg = EvalConfig(policies=policies, tasks=("reach-v3",), episodes=2, max_steps=16, batch_size=4,
+                     save_videos=False)
+    summary = evaluate(cfg, tmp_path / "s.db", progress=False)
+    rows = _rows(tmp_path / "s.db")
+    assert len(rows) == 8 and summary.ran == 8 and summary.errors == 6
+    reasons = {p: {r[5] for r in rows if r[0] == p} for p in policies}
+    assert reasons == {"random:": {""}, policies[1]: {"non_finite"}, policies[2]: {"wrong_shape"},
+                       policies[3]: {"raised"}}
+    assert all(r[4] is None for r in rows if r[3] == "error")  # neither success nor failure
+    est = summary.estimates
+    assert est["random:", "reach-v3"].n == 2 and est["random:", "reach-v3"].mean == 0.0
+    assert est[policies[1], "reach-v3"].n == 0 and est[policies[1], "reach-v3"].n_errors == 2
+    assert summary.error_reasons == {"non_finite": 2, "wrong_shape": 2, "raised": 2}
+
+
+def test_killed_run_resumes_to_the_same_results(tmp_path):
+    args = ["evaluate", "--env", "metaworld", "--tasks", "reach-v3,button-press-v3", "--policy", NOISY,
+            "--policy", "random:", "--episodes", "3", "--max-steps", "24", "--batch-size", "2", "--no-videos"]
+    assert main([*args, "--store", str(tmp_path / "whole.db")]) == 0
+    env = {**os.environ, "PYTHONPATH": str(HERE), "OMP_NUM_THREADS": "1"}
+    killed = tmp_path / "killed.db"
+    cmd = [sys.executable, "-m", "wpe.cli.main", *args, "--store", str(killed)]
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 120
+    while time.time() < deadline and proc.poll() is None:
+        if killed.exists():
+            try:
+                with sqlite3.connect(killed) as db:
+                    if db.execute("SELECT count(*) FROM episodes").fetchone()[0] >= 2:
+                        break
+            except sqlite3.OperationalError:  # tables not created yet
+                pass
+        time.sleep(0.05)
+    assert proc.poll() is None, "the run finished before it could be killed"
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    partial = len(_rows(killed))
+    assert 2 <= partial < 12
+    assert main([*args, "--store", str(killed)]) == 0
+    assert _rows(killed) == _rows(tmp_path / "whole.db")
+    assert len(_rows(killed)) == 12
+
+
+def test_world_model_rollouts_start_from_the_simulator_frames(mw_run, tmp_path):
+    store = tmp_path / "s.db"
+    policies = ["eval_policies:brightness", NOISY]
+    common = dict(policies=tuple(policies), tasks=("reach-v3", "push-v3"), episodes=2, max_steps=24,
+                  batch_size=3, precision="fp32")
+    true = evaluate(EvalConfig(**common), store, progress=False)
+    wm_env = f"worldmodel:{mw_run['run']}"
+    reward = f"classifier:{mw_run['classifier']}"
+    wpe = evaluate(EvalConfig(**common, env=wm_env, reward=reward), store, progress=False)
+    assert true.ran == wpe.ran == 8 and true.errors == wpe.errors == 0
+    with ResultStore(store) as s:
+        sim_rows = {(r.key.policy, r.key.task, r.key.seed): r for r in s.results(env="metaworld")}
+        wm_rows = {(r.key.policy, r.key.task, r.key.seed): r for r in s.results(env=wm_env)}
+    assert sim_rows.keys() == wm_rows.keys()
+    for key, r in wm_rows.items():
+        assert r.success is not None and 0.0 <= r.score <= 1.0 and "reward_s" in r.timings
+        sim_video, wm_video = read_video(store.parent / sim_rows[key].video), read_video(store.parent / r.video)
+        # 24 raw steps at frame skip 4: the first frame and 6 more, in both.
+        assert sim_video.shape == wm_video.shape == (7, 64, 64, 3)
+        assert np.abs(sim_video[0].astype(int) - wm_video[0]).max() <= 2
+    # Re-running a finished evaluation runs nothing.
+    assert evaluate(EvalConfig(**common, env=wm_env, reward=reward), store, progress=False).ran == 0
+
+    out = tmp_path / "agreement"
+    assert main(["compare", "--store", str(store), "--wpe-env", wm_env, "--wpe-reward", reward,
+                 "--out", str(out), "--n-boot", "50"]) == 0
+    result = json.loads((out / "agreement.json").read_text())
+    assert len(result["cells"]) == 4 and set(result["pooled"]) >= {"spearman", "mmrv", "mae", "bias"}
+    assert (out / "scatter.png").stat().st_size > 1000 and "| pooled |" in (out / "agreement.md").read_text()
+
+    # The true videos judged by the classifier, without re-rolling; a second pass adds nothing.
+    assert rescore(store, reward, "sim", env="metaworld") == 8
+    assert rescore(store, reward, "sim", env="metaworld") == 0
+
+
+def test_shards_partition_the_plan_and_merge(tmp_path):
+    common = dict(policies=("random:", NOISY), tasks=("reach-v3",), episodes=4, max_steps=8, batch_size=4,
+                  save_videos=False)
+    for i in range(2):
+        evaluate(EvalConfig(**common, shard=f"{i}/2"), tmp_path / f"shard{i}.db", progress=False)
+    shards = [_rows(tmp_path / f"shard{i}.db") for i in range(2)]
+    assert shards[0] and shards[1] and not set(shards[0]) & set(shards[1])
+    assert main(["merge-results", "--into", str(tmp_path / "all.db"), *map(str, tmp_path.glob("shard*.db"))]) == 0
+    assert _rows(tmp_path / "all.db") == sorted(shards[0] + shards[1]) and len(shards[0] + shards[1]) == 8
+    evaluate(EvalConfig(**common), tmp_path / "whole.db", progress=False)
+    assert _rows(tmp_path / "whole.db") == _rows(tmp_path / "all.db")
+
+
+def test_bad_configuration_is_refused(tmp_path, capsys):
+    with pytest.raises(EvaluationError, match="reward 'sim'"):
+        EvalConfig(policies=("random:",), tasks=("reach-v3",), env="worldmodel:runs/x")
+    with pytest.raises(EvaluationError, match="env must be"):
+        EvalConfig(policies=("random:",), tasks=("reach-v3",), env="mujoco")
+    assert main(["evaluate", "--env", "metaworld", "--tasks", "reach-v3", "--policy", "nonsense",
+                 "--store", str(tmp_path / "s.db")]) == 2
+    assert "nonsense" in capsys.readouterr().err
+    assert main(["compare", "--store", str(tmp_path / "missing.db"), "--wpe-env", "worldmodel:x",
+                 "--wpe-reward", "oracle"]) == 2
