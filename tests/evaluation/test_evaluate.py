@@ -18,6 +18,7 @@ import torch
 
 from wpe.cli.main import main
 from wpe.collect import CollectConfig, collect
+from wpe.data import open_dataset
 from wpe.data.video import read_video
 from wpe.evaluation.evaluate import EvalConfig, EvaluationError, evaluate, rescore
 from wpe.evaluation.store import ResultStore
@@ -64,7 +65,7 @@ def test_failing_policies_are_errors_and_the_run_goes_on(tmp_path):
     policies = ("random:", "eval_policies:faulty?mode=nonfinite", "eval_policies:faulty?mode=shape",
                 "eval_policies:faulty?mode=raise")
     cfg = EvalConfig(policies=policies, tasks=("reach-v3",), episodes=2, max_steps=16, batch_size=4,
-                     save_videos=False)
+                     save_videos=False, record=str(tmp_path / "data"))
     summary = evaluate(cfg, tmp_path / "s.db", progress=False)
     rows = _rows(tmp_path / "s.db")
     assert len(rows) == 8 and summary.ran == 8 and summary.errors == 6
@@ -76,6 +77,11 @@ def test_failing_policies_are_errors_and_the_run_goes_on(tmp_path):
     assert est["random:", "reach-v3"].n == 2 and est["random:", "reach-v3"].mean == 0.0
     assert est[policies[1], "reach-v3"].n == 0 and est[policies[1], "reach-v3"].n_errors == 2
     assert summary.error_reasons == {"non_finite": 2, "wrong_shape": 2, "raised": 2}
+    # Only the finished episodes are recorded as data: every raw frame, one action per frame.
+    ds = open_dataset(tmp_path / "data")
+    assert [(r.task, r.success, r.length) for r in ds.records()] == [("reach-v3", False, 17)] * 2
+    ep = ds.load(ds.records()[0].episode_id)
+    assert ep.frames.shape == (17, 64, 64, 3) and ep.actions.shape == (17, 4) and np.abs(ep.actions).max() <= 1
 
 
 def test_killed_run_resumes_to_the_same_results(tmp_path):

@@ -33,6 +33,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     e.add_argument("--shard", help="i/n: run this share of the plan (default under torchrun: RANK/WORLD_SIZE)")
     e.add_argument("--retry-errors", action="store_true", help="run errored episodes again")
     e.add_argument("--no-videos", action="store_true", help="do not store rollout videos (no re-scoring later)")
+    e.add_argument("--record", help="metaworld only: also write the episodes (raw frames, actions, success) "
+                                    "into this native dataset, e.g. to train a reward classifier")
     s = e.add_argument_group("simulator (a world model's data settings take precedence)")
     s.add_argument("--resolution", type=int, default=d.resolution)
     s.add_argument("--camera", default=d.camera)
@@ -92,7 +94,7 @@ def run_evaluate(args: argparse.Namespace) -> int:
     cfg = EvalConfig(
         policies=tuple(args.policies), tasks=args.tasks, env=args.env, reward=args.reward, episodes=args.episodes,
         seed=args.seed, max_steps=args.max_steps, batch_size=args.batch_size, run_id=args.run_id,
-        shard=args.shard or _torchrun_shard(), retry_errors=args.retry_errors, save_videos=not args.no_videos,
+        shard=args.shard or _torchrun_shard(), retry_errors=args.retry_errors, save_videos=not args.no_videos, record=args.record,
         resolution=args.resolution, camera=args.camera, fovy=args.fovy, frame_skip=args.frame_skip,
         context=args.context, horizon=args.horizon, ddim_steps=args.ddim_steps, precision=args.precision,
         weights=args.weights, device=_device(args.device),

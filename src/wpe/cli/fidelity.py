@@ -96,10 +96,11 @@ def run_fidelity(args: argparse.Namespace) -> int:
 
 
 def run_context_horizon(args: argparse.Namespace) -> int:
-    from wpe.evaluation.context_horizon import ContextHorizonConfig, context_horizon, format_table, heatmap
+    from wpe.evaluation.context_horizon import (ContextHorizonConfig, context_horizon, format_table, heatmap,
+                                                write_table)
     from wpe.evaluation.fidelity import FidelityConfig, frames_needed
     from wpe.evaluation.heldout import heldout_episodes
-    from wpe.io import write_bytes, write_json
+    from wpe.io import write_json
 
     cfg = ContextHorizonConfig(contexts=args.contexts, horizons=args.horizons, base=FidelityConfig(
         frames=args.frames, ddim_steps=args.ddim_steps, precision=args.precision))
@@ -111,10 +112,9 @@ def run_context_horizon(args: argparse.Namespace) -> int:
               **context_horizon(wm, episodes, cfg)}
     out = Path(args.out)
     write_json(out / "context_horizon.json", result)
-    table = format_table(result)
-    write_bytes(out / "context_horizon.md", table.encode())
+    write_table(result, out / "context_horizon.md")
     heatmap(result, out / "context_horizon.png")
-    print(table)
+    print(format_table(result))
     print(f"wrote {out / 'context_horizon.json'}, context_horizon.md and context_horizon.png")
     return 0
 

@@ -119,8 +119,9 @@ def heatmap(result: dict, path: str | Path) -> None:
     image = ax.imshow(np.ma.masked_invalid(grid), cmap="viridis")
     for i, row in enumerate(cells):
         for j, x in enumerate(row):
+            light = not x["run"] or image.norm(grid[i, j]) > 0.5  # viridis is bright at the top
             text = _num(x["model"].get(m)) if x["run"] else "not run"
-            ax.text(j, i, text, ha="center", va="center", fontsize=8, color="white" if x["run"] else "black")
+            ax.text(j, i, text, ha="center", va="center", fontsize=8, color="black" if light else "white")
     ax.set(xticks=range(len(hs)), xticklabels=hs, yticks=range(len(cs)), yticklabels=cs, xlabel="horizon h",
            ylabel="context c", title=f"{m} over the generated frames")
     fig.colorbar(image, ax=ax)

@@ -55,6 +55,10 @@ class EvalConfig:
     shard: str | None = None  # "i/n": this process runs its share of the plan
     retry_errors: bool = False
     save_videos: bool = True
+    # Also write every finished true-simulator episode (every raw frame, the executed actions, the
+    # simulator's success label) into this native dataset: labelled policy rollouts to train a
+    # reward classifier or a world model on.
+    record: str | None = None
     # The simulator: Meta-World runs and the first frames of world-model rollouts. A
     # world model's own data settings (resolution, camera, frame skip) override these.
     resolution: int = 64
@@ -82,6 +86,8 @@ class EvalConfig:
         if self.env != "metaworld" and self.reward == SIM_REWARD:
             raise EvaluationError("reward 'sim' reads the simulator's success flag, which a world model does not "
                                   "have: pass a reward model (classifier:PATH, vlm[:MODEL[@URL]])")
+        if self.record and self.env != "metaworld":
+            raise EvaluationError(f"record: only true-simulator episodes are recorded as data, not {self.env!r}")
 
     @property
     def world_model_run(self) -> str | None:
@@ -133,6 +139,7 @@ class Evaluator:
         self._wm = None
         self._sims: dict[tuple[str, int], Any] = {}
         self._reward = None
+        self._writer = None
         if run := cfg.world_model_run:
             from wpe.training.checkpoint import load_world_model
 
@@ -220,6 +227,7 @@ class Evaluator:
                 errors[i] = _reason(exc)
                 env.stop([i])
         history = [[o] for o in obs]
+        executed: list[list[np.ndarray]] = [[] for _ in range(n)]
         env_s = time.perf_counter() - t0
         while not env.done.all():
             chunks: list[np.ndarray] = [np.zeros((k, self.action_dim), np.float32)] * n
@@ -239,16 +247,45 @@ class Evaluator:
             env_s += time.perf_counter() - start
             for i in np.flatnonzero(info["active"]):
                 history[i].append(obs[i])
+                executed[i].append(np.clip(chunks[i], env.action_low, env.action_high))
         for p in policies:
             if p is not None:
                 p.close()
-        return [self._finish(env, info, i, key, index, errors[i], {"policy_s": policy_s[i], "env_s": env_s / n})
+        return [self._finish(env, info, i, key, index, errors[i], {"policy_s": policy_s[i], "env_s": env_s / n},
+                             executed[i])
                 for i, (key, index) in enumerate(entries)]
 
+    def _record(self, env, i: int, key: EpisodeKey, success: bool, executed: list[np.ndarray]) -> None:
+        """Write a finished simulator episode to the ``record`` dataset, one action per frame."""
+        from wpe.data.dataset import DatasetInfo
+        from wpe.data.episode import Episode
+        from wpe.data.native import NativeWriter
+
+        sim = env.sims[i]
+        if self._writer is None:
+            c = self.cfg
+            info = DatasetInfo(fps=sim.fps, height=env.height, width=env.width, action_dim=env.action_dim,
+                               action_names=list(sim.action_names), camera=c.camera, source="metaworld")
+            provenance = {"writer": "wpe evaluate", "env": "metaworld", "resolution": env.height,
+                          "camera": c.camera, "fovy": c.fovy}
+            self._writer = NativeWriter(c.record, info, provenance)
+        episode_id = f"train/{key.task}__{_slug(key.policy)}__{key.seed:06d}"
+        if self._writer.has(episode_id):
+            return
+        frames = env.video(i, raw=True)
+        actions = np.concatenate(executed)[: len(frames) - 1]
+        # The last frame's action was never executed; repeat the one before, as a placeholder.
+        actions = np.concatenate([actions, actions[-1:]]).astype(np.float32)
+        self._writer.add(episode_id, Episode(frames=frames, actions=actions, instruction=sim.instruction,
+                                             success=success, task=key.task, source=f"wpe evaluate: {key.policy}",
+                                             seed=key.seed))
+
     def _finish(self, env, info: dict, i: int, key: EpisodeKey, index: int, error: str | None,
-                timings: dict[str, float]) -> EpisodeResult:
+                timings: dict[str, float], executed: list[np.ndarray]) -> EpisodeResult:
         if error is not None:
             return EpisodeResult(key, index, "error", error=error, timings=timings)
+        if self.cfg.record:
+            self._record(env, i, key, bool(info["success_any"][i]), executed)
         video = env.video(i)
         path = None
         if self.cfg.save_videos:
@@ -306,6 +343,8 @@ class Evaluator:
         return {cell: success_rate(x) for cell, x in outcomes.items() if cell in wanted and x}
 
     def close(self) -> None:
+        if self._writer is not None:
+            self._writer.finalize()
         for env in self._sims.values():
             env.close()
         self._sims.clear()

@@ -5,9 +5,10 @@ Meta-World collector's ids run task__policy-noise__index, so the picks span the 
 and only episodes long enough for the rollout are picked.
 
 Segmentation masks come from the episodes (the Meta-World collector stores them) or, for real
-data, from ``masks_dir``: one ``<episode id>.npz`` per episode holding ``masks``, integers
-(T, H, W) with the episode's frame count and resolution, 0 background, 1 robot arm/gripper,
-2 task objects. Mask files replace any masks the episodes carry.
+data, from ``masks_dir``: one ``<episode id>.npz`` per episode (an id's ``/`` is a subdirectory, as
+in native ids ``test/<name>``) holding ``masks``, integers (T, H, W) with the episode's frame
+count and resolution, 0 background, 1 robot arm/gripper, 2 task objects. Mask files replace
+any masks the episodes carry.
 """
 
 from __future__ import annotations

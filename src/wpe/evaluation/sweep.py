@@ -88,6 +88,7 @@ def true_sweeps(wm: WorldModel, cfg: SweepConfig) -> tuple[np.ndarray, np.ndarra
                 masks.append(np.stack([sim.masks(i) for i in range(n)]))
     finally:
         sim.close()
+
     def per_seed(xs: list[np.ndarray]) -> np.ndarray:  # (D * 2, S, ...) in (dim, sign) order -> (S, D, 2, ...)
         x = np.stack(xs)
         return np.moveaxis(x.reshape(MetaWorldSim.action_dim, len(SIGNS), *x.shape[1:]), 2, 0)

@@ -1,0 +1,183 @@
+"""`wpe fidelity`, `wpe study context-horizon` and `wpe study sweep` on tiny trained runs."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from PIL import Image
+
+from wpe.cli.main import main
+from wpe.collect import CollectConfig, collect
+from wpe.data import open_dataset
+from wpe.data.episode import MASK_ROBOT
+from wpe.data.video import read_video
+from wpe.evaluation.lpips import BACKBONE, CHANNELS, HEADS, LPIPS
+from wpe.model.codecs import IdentityCodec
+from wpe.training.world_model import TrainConfig, train
+
+FAST = ["--ddim-steps", "2", "--precision", "fp32"]
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+@pytest.fixture(scope="session")
+def mw_run(tmp_path_factory) -> Path:
+    """Meta-World reach at 64 px with masks (2 episodes of 24 steps), identity codec, frame skip 2, 2 steps."""
+    root = tmp_path_factory.mktemp("fidelity_mw")
+    data, codec, run = root / "mw", root / "codec", root / "run"
+    collect(CollectConfig(env="metaworld", tasks=("reach-v3",), episodes=2, max_steps=24, workers=1,
+                          test_fraction=0.5), data, progress=False)
+    IdentityCodec().save(codec)
+    train(data, codec, run, TrainConfig(steps=2, batch_size=2, clip_length=4, frame_skip=2, precision="fp32",
+                                        model_overrides={"dim": 32, "depth": 1, "num_heads": 2, "patch_size": 8},
+                                        val_every=1000, ckpt_every=2, log_every=1, val_episodes=0),
+          cache_dir=None, progress=False)
+    return run
+
+
+def _data(run: Path) -> str:
+    return json.loads((run / "config.json").read_text())["data"]["path"]
+
+
+@pytest.fixture
+def lpips_home(tmp_path, monkeypatch) -> Path:
+    """Random LPIPS weights in the files and formats the real ones come in, under a private TORCH_HOME."""
+    home = tmp_path / "torch"
+    ckpt = home / "hub" / "checkpoints"
+    ckpt.mkdir(parents=True)
+    net = LPIPS()
+    torch.save({f"features.{k}": v for k, v in net.features.state_dict().items()}, ckpt / BACKBONE)
+    torch.save({f"lin{i}.model.1.weight": torch.rand(1, c, 1, 1) for i, c in enumerate(CHANNELS)}, ckpt / HEADS)
+    monkeypatch.setenv("TORCH_HOME", str(home))
+    return ckpt
+
+
+def test_fidelity_writes_report_plot_and_videos(grid_run, lpips_home, tmp_path, capsys):
+    out, c, n, k = tmp_path / "out", 2, 3, 2
+    assert main(["fidelity", "--run", str(grid_run), "--data", _data(grid_run), "--context", str(c), "--frames",
+                 str(n), "--videos", "1", "--lpips", "--out", str(out), *FAST]) == 0
+    result = json.loads((out / "fidelity.json").read_text())
+    s, per_frame = result["summary"], result["per_frame"]
+    metrics = ("mse", "psnr", "ssim", "moving_mse", "arm_mse", "object_mse", "lpips")
+    assert {f"{w}/{m}" for w in ("model", "baseline", "swapped") for m in metrics} <= set(per_frame) & set(s)
+    assert all(len(v) == n for v in per_frame.values())
+    assert s["episodes"] == 2 and s["swap_pairs"] == 2 and "action_sensitivity" in s and "codec_floor" in result
+
+    # The repeat-last-frame baseline, computed here from the data: whole-frame and arm-masked (Eq. 3) MSE.
+    ds = open_dataset(_data(grid_run))
+    idx = np.arange(c + n) * k
+    eps = [ds.load(e) for e in result["episodes"]]
+    frames = np.stack([e.frames[idx] for e in eps]).astype(np.float64) / 255
+    masks = np.stack([e.masks[idx] for e in eps])[:, c:] == MASK_ROBOT
+    err = ((frames[:, c:] - frames[:, c - 1 : c]) ** 2).mean(-1)
+    np.testing.assert_allclose(per_frame["baseline/mse"], err.mean((-1, -2)).mean(0), rtol=1e-5)
+    arm = (err * masks).sum((-1, -2)) / masks.sum((-1, -2))
+    np.testing.assert_allclose(per_frame["baseline/arm_mse"], arm.mean(0), rtol=1e-5)
+    np.testing.assert_allclose(result["summary"]["baseline/mse"], err.mean(), rtol=1e-5)
+
+    video = read_video(out / "videos" / f"{result['episodes'][0]}.mp4")
+    assert video.shape == (n, 32, 3 * 32, 3)
+    assert len(list((out / "videos").iterdir())) == 1
+    assert Image.open(out / "error_vs_time.png").format == "PNG"
+    table = capsys.readouterr().out
+    assert "| mse |" in table and "| lpips |" in table and "repeat last" in table
+
+
+def test_lpips_is_zero_for_equal_images_and_needs_local_weights(grid_run, lpips_home, tmp_path, monkeypatch,
+                                                                 capsys):
+    net = LPIPS.load()
+    x, y = torch.rand(2, 3, 32, 32), torch.rand(2, 3, 32, 32)
+    assert torch.allclose(net(x, x), torch.zeros(2), atol=1e-6) and (net(x, y) > 0).all()
+    monkeypatch.setenv("TORCH_HOME", str(tmp_path / "empty"))
+    assert main(["fidelity", "--run", str(grid_run), "--data", _data(grid_run), "--frames", "2", "--lpips",
+                 "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err
+    assert "LPIPS needs local weights" in err and f"empty/hub/checkpoints/{BACKBONE}" in err and HEADS in err
+
+
+def test_mask_files_replace_episode_masks_and_must_fit(grid_run, tmp_path, capsys):
+    ds = open_dataset(_data(grid_run))
+    ids = ds.episode_ids("test")
+    good, bad = tmp_path / "good", tmp_path / "bad"
+    for eid in ids:  # native ids are split/name: the files sit in a subdirectory
+        ep = ds.load(eid)
+        (good / eid).parent.mkdir(parents=True, exist_ok=True)
+        (bad / eid).parent.mkdir(parents=True, exist_ok=True)
+        np.savez(good / f"{eid}.npz", masks=np.full((len(ep), *ep.resolution), MASK_ROBOT, np.uint8))
+        np.savez(bad / f"{eid}.npz", masks=np.ones((len(ep), 16, 16), np.uint8))
+    common = ["fidelity", "--run", str(grid_run), "--data", _data(grid_run), "--context", "2", "--frames", "2",
+              "--videos", "0", *FAST]
+    assert main([*common, "--masks-dir", str(good), "--out", str(tmp_path / "o")]) == 0
+    s = json.loads((tmp_path / "o" / "fidelity.json").read_text())["summary"]
+    assert s["baseline/arm_mse"] == pytest.approx(s["baseline/mse"], rel=1e-5)  # every pixel is arm
+    assert s["baseline/object_mse"] is None  # no object pixels: NaN written as null
+    capsys.readouterr()
+    assert main([*common, "--masks-dir", str(bad), "--out", str(tmp_path / "o2")]) == 2
+    err = capsys.readouterr().err
+    assert f"{ids[0]}.npz [masks]: masks of shape (17, 16, 16), but episode" in err and "(17, 32, 32)" in err
+    assert not (tmp_path / "o2").exists()
+
+
+def test_bad_input_exits_2_with_a_clear_message(grid_run, mw_run, tmp_path, capsys):
+    def error(*argv: str) -> str:
+        assert main(list(argv)) == 2
+        return capsys.readouterr().err
+
+    out = str(tmp_path / "o")
+    assert "nope/config.json: not a world-model run" in error("fidelity", "--run", str(tmp_path / "nope"),
+                                                              "--data", _data(grid_run), "--out", out)
+    assert "dataset height is 64, but the run was trained with 32" in error(
+        "fidelity", "--run", str(grid_run), "--data", _data(mw_run), "--out", out)
+    assert "has the 67 frames the rollout needs (longest: 17)" in error(
+        "fidelity", "--run", str(grid_run), "--data", _data(grid_run), "--frames", "30", "--out", out)
+    assert "exceeds the model's trained window of 6 frames" in error(
+        "fidelity", "--run", str(grid_run), "--data", _data(grid_run), "--context", "4", "--horizon", "3",
+        "--frames", "3", "--out", out)
+    assert "drives Meta-World's 4 action dims; this run was trained on 2-dim" in error(
+        "study", "sweep", "--run", str(grid_run), "--out", out)
+
+
+def test_context_horizon_grid_marks_cells_outside_the_window(grid_run, tmp_path, capsys):
+    out = tmp_path / "ch"
+    assert main(["study", "context-horizon", "--run", str(grid_run), "--data", _data(grid_run), "--contexts", "1,2,4",
+                 "--horizons", "1,2,4", "--frames", "2", "--out", str(out), *FAST]) == 0
+    result = json.loads((out / "context_horizon.json").read_text())
+    assert result["window"] == 6 and result["metric"] == "arm_mse" and len(result["cells"]) == 9
+    cells = {(x["context"], x["horizon"]): x for x in result["cells"]}
+    assert not cells[4, 4]["run"] and "c + h = 8 exceeds the trained window of 6" in cells[4, 4]["reason"]
+    assert all(x["run"] for key, x in cells.items() if key != (4, 4))
+    assert all(set(x["model"]) == {"arm_mse", "mse", "moving_mse"} and len(x["per_frame"]["arm_mse"]) == 2
+               for x in cells.values() if x["run"])
+    baselines = {json.dumps(x["baseline"]) for x in cells.values() if x["run"]}
+    assert len(baselines) == 1  # every cell scores the same frames
+    table = (out / "context_horizon.md").read_text()
+    assert "not run" in table and table in capsys.readouterr().out
+    assert Image.open(out / "context_horizon.png").format == "PNG"
+
+
+def test_sweep_compares_each_direction_with_the_simulator(mw_run, tmp_path, capsys):
+    out = tmp_path / "sw"
+    assert main(["study", "sweep", "--run", str(mw_run), "--seeds", "0", "--frames", "2", "--out", str(out),
+                 *FAST]) == 0
+    result = json.loads((out / "sweep.json").read_text())
+    sweeps = result["sweeps"]
+    assert [x["label"] for x in sweeps] == ["dx+", "dx-", "dy+", "dy-", "dz+", "dz-", "gripper close",
+                                            "gripper open"]
+    for x in sweeps:
+        assert x["follows"] == (x["same"] < x["opposite"]) and isinstance(x["follows"], bool)
+        assert len(x["per_seed"]) == 1 and x["per_seed"][0]["arm_pixels"] > 0
+    assert all(x["separation"] > 0 for x in sweeps[:6])  # the arm moves differently either way
+    assert result["followed"] == sum(x["follows"] for x in sweeps) and "arm-masked MSE" in result["distance"]
+    sheet = Image.open(out / "sweep.png")
+    assert sheet.format == "PNG" and sheet.height > sheet.width  # 16 rows of 3 frames
+    assert "| dx+ |" in capsys.readouterr().out
