@@ -13,7 +13,7 @@ import torch
 from safetensors.torch import load_file
 
 from wpe.errors import WpeError
-from wpe.training.checkpoint import CheckpointError, latest_checkpoint, load_world_model
+from wpe.training.checkpoint import CheckpointError, export_run, latest_checkpoint, load_world_model
 from wpe.training.world_model import TrainConfig, TrainingError, train
 
 TINY = {"dim": 32, "depth": 1, "num_heads": 2, "patch_size": 4}
@@ -41,6 +41,16 @@ def test_train_writes_a_loadable_run(grid_data, identity_codec, tmp_path):
     assert wm.step == 4 and wm.frame_skip == 2 and wm.action_dim == 2
     # latents were cached: a second run with the same codec and data reads them back
     assert len(list((tmp_path / "cache").glob("*.safetensors"))) == 1
+
+    # An export keeps only the EMA weights, in bf16, and loads like the run (weights cast back).
+    shipped = export_run(run, tmp_path / "shipped", "bf16")
+    assert sorted(p.name for p in (shipped / "checkpoints").rglob("*.safetensors")) == ["ema.safetensors"]
+    exported = load_world_model(shipped)
+    assert exported.step == 4 and exported.config == wm.config
+    for (name, a), b in zip(wm.model.state_dict().items(), exported.model.state_dict().values()):
+        assert b.dtype == a.dtype and torch.equal(b, a.to(torch.bfloat16).to(a.dtype)), name
+    with pytest.raises(CheckpointError, match="no 'model' weights"):
+        load_world_model(shipped, weights="model")
 
 
 def test_resume_continues_exactly(grid_data, identity_codec, tmp_path):

@@ -46,6 +46,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--no-cache", action="store_true", help="re-encode latents instead of using the cache")
     p.set_defaults(func=run_train)
 
+    p = sub.add_parser("export-run", help="a world-model run reduced to its sampling weights, to ship or share")
+    p.add_argument("--run", required=True, help="run directory")
+    p.add_argument("--out", required=True, help="directory to write")
+    p.add_argument("--dtype", choices=["bf16", "fp32"], default="bf16", help="storage type of the weights")
+    p.set_defaults(func=run_export)
+
     p = sub.add_parser("model-info", help="parameter count and per-frame FLOPs of a preset (no memory used)")
     p.add_argument("--preset", choices=sorted(PRESETS), default="cpu")
     p.add_argument("--frames", type=int, default=None, help="temporal window (default: the preset's)")
@@ -77,6 +83,15 @@ def run_train(args: argparse.Namespace) -> int:
     metrics = train(args.data, args.codec, args.out, cfg, resume=args.resume,
                     cache_dir=None if args.no_cache else DEFAULT_CACHE)
     print(json.dumps(metrics, indent=2))
+    return 0
+
+
+def run_export(args: argparse.Namespace) -> int:
+    from wpe.training.checkpoint import export_run
+
+    out = export_run(args.run, args.out, args.dtype)
+    size = sum(f.stat().st_size for f in out.rglob("*") if f.is_file())
+    print(f"exported {args.run} to {out} ({size / 1e6:.1f} MB, weights {args.dtype})")
     return 0
 
 

@@ -104,6 +104,10 @@ def load_world_model(run: str | Path, device: str | torch.device = "cpu", weight
     if ckpt is None:
         raise CheckpointError(f"{run}: no checkpoint yet (latest.json missing)")
     model = DiT(DiTConfig(**cfg["model"]))
+    if not (ckpt / f"{weights}.safetensors").is_file():
+        have = sorted(p.stem for p in ckpt.glob("*.safetensors"))
+        raise CheckpointError(f"{ckpt}: no {weights!r} weights (this checkpoint holds {have}; an exported run "
+                              "keeps only 'ema')")
     load_weights(model, ckpt / f"{weights}.safetensors")
     data = cfg["data"]
     return WorldModel(
@@ -115,3 +119,27 @@ def load_world_model(run: str | Path, device: str | torch.device = "cpu", weight
         config=cfg,
         step=int(json.loads((run / LATEST).read_text())["step"]),
     )
+
+
+def export_run(run: str | Path, out: str | Path, dtype: str = "bf16") -> Path:
+    """A run reduced to what sampling needs, to ship or share: config, codec and the newest EMA
+    weights (stored in ``dtype``; loading casts them back to the model's fp32). ``load_world_model``
+    reads it like any run."""
+    if dtype not in ("bf16", "fp32"):
+        raise CheckpointError(f"export dtype must be 'bf16' or 'fp32', got {dtype!r}")
+    run, out = Path(run), Path(out)
+    cfg = read_config(run)
+    ckpt = latest_checkpoint(run)
+    if ckpt is None:
+        raise CheckpointError(f"{run}: no checkpoint yet (latest.json missing)")
+    step = int(json.loads((run / LATEST).read_text())["step"])
+    cast = torch.bfloat16 if dtype == "bf16" else torch.float32
+    tensors = {k: v.to(cast) if v.is_floating_point() else v for k, v in load_file(str(ckpt / "ema.safetensors")).items()}
+    shutil.copytree(run / "codec", out / "codec", dirs_exist_ok=True)
+    dst = out / "checkpoints" / f"step-{step:08d}"
+    dst.mkdir(parents=True, exist_ok=True)
+    with atomic_path(dst / "ema.safetensors") as tmp:
+        save_file(tensors, str(tmp), metadata={"source_run": str(run), "dtype": dtype})
+    write_json(out / CONFIG, cfg)
+    write_json(out / LATEST, {"step": step, "path": str(dst.relative_to(out))})
+    return out

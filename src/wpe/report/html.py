@@ -1,0 +1,280 @@
+"""The evaluation report: one self-contained folder (``report.html`` + ``assets/``) with
+relative links only, so it can be zipped and opened anywhere, offline.
+
+Every number comes from ``wpe.evaluation.agreement`` over the stores' outcomes; this module
+only lays them out, plus per-policy values pooled over tasks (their mean) and the ranks
+those give.
+"""
+
+from __future__ import annotations
+
+import html
+from collections.abc import Sequence
+from datetime import UTC, datetime
+from pathlib import Path
+
+import numpy as np
+import scipy.stats
+
+from wpe import __version__
+from wpe.evaluation.agreement import METRICS, Agreement, Estimate, agreement, scatter_plot
+from wpe.evaluation.evaluate import SIM_REWARD
+from wpe.evaluation.stats import GROUP_SIZE
+from wpe.io import write_bytes
+from wpe.report.media import transcode
+from wpe.report.sources import ReportError, Row, Source, Start, load_rows, load_source
+
+LABELS = {"pearson": "Pearson r", "spearman": "Spearman ρ", "kendall": "Kendall τ", "mmrv": "MMRV",
+          "regret@1": "regret@1", "mae": "MAE", "nmae": "normalised MAE", "bias": "bias (WPE − true)"}
+_CSS = """
+body { font: 14px/1.45 system-ui, sans-serif; margin: 2em auto; max-width: 72em; padding: 0 1em; color: #222; }
+h1 { font-size: 1.6em; } h2 { margin-top: 2em; border-bottom: 1px solid #ccc; }
+table { border-collapse: collapse; margin: .4em 0 .8em; } .note { color: #555; max-width: 60em; }
+th, td { border: 1px solid #ccc; padding: .25em .6em; text-align: left; vertical-align: top; }
+thead th { background: #f2f2f2; }
+code { font-size: .92em; background: #f5f5f5; padding: 0 .2em; overflow-wrap: break-word; }
+.ci { color: #666; font-size: .85em; display: block; } .bad { color: #b00; } .good { color: #070; }
+.clips { display: flex; flex-wrap: wrap; gap: 1.5em; }
+figure { margin: 0; border: 1px solid #ddd; padding: .6em; } figcaption { margin-bottom: .4em; }
+.pair { display: flex; gap: .6em; } .pair > div { width: 16em; font-size: .9em; overflow-wrap: anywhere; }
+video, .pair img { width: 16em; height: auto; image-rendering: pixelated; background: #000; }
+"""
+# Marks every image and video "ok" or "error" once it settled, and the body once all have,
+# so a headless browser can tell whether it decodes the media (tests/test_report.py).
+_SCRIPT = """
+(() => {
+  const media = [...document.querySelectorAll("img, video")];
+  const done = () => media.every((m) => m.dataset.media);
+  const settle = (el, ok) => {
+    if (el.dataset.media) return;
+    el.dataset.media = ok ? "ok" : "error";
+    if (done()) document.body.dataset.media = media.every((m) => m.dataset.media === "ok") ? "ok" : "error";
+  };
+  for (const el of media) {
+    const video = el.tagName === "VIDEO";
+    const loaded = () => settle(el, video ? el.videoWidth > 0 : el.naturalWidth > 0);
+    el.addEventListener(video ? "loadeddata" : "load", loaded);
+    el.addEventListener("error", () => settle(el, false));
+    if (video ? el.readyState >= 2 : el.complete) loaded();
+    else if (video && el.error) settle(el, false);
+  }
+  if (!media.length) document.body.dataset.media = "ok";
+})();
+"""
+
+
+def _e(x: object) -> str:
+    return html.escape(str(x))
+
+
+def _num(x: float) -> str:
+    return "n/a" if np.isnan(x) else f"{x:.3f}"
+
+
+def _est(e: Estimate) -> str:
+    interval = "" if np.isnan(e.low) else f'<span class="ci">[{e.low:.3f}, {e.high:.3f}]</span>'
+    return f"{_num(e.value)}{interval}"
+
+
+def _table(head: Sequence[str], rows: Sequence[Sequence[str]], note: str = "", attrs: Sequence[str] = ()) -> str:
+    """A table of already-escaped cells after an optional note; ``attrs``: per-row attribute strings."""
+    cap = f'<p class="note">{note}</p>' if note else ""
+    th = "".join(f"<th>{h}</th>" for h in head)
+    body = "".join(f"<tr{attrs[i] if attrs else ''}>" + "".join(f"<td>{c}</td>" for c in row) + "</tr>"
+                   for i, row in enumerate(rows))  # fmt: skip
+    return f"{cap}<table><thead><tr>{th}</tr></thead><tbody>{body}</tbody></table>"
+
+
+def _ranges(seeds: Sequence[int]) -> str:
+    """1000, 1001, 1002, 1005 -> '1000–1002, 1005'."""
+    parts: list[list[int]] = []
+    for s in seeds:
+        if parts and s == parts[-1][-1] + 1:
+            parts[-1].append(s)
+        else:
+            parts.append([s])
+    return ", ".join(str(p[0]) if len(p) == 1 else f"{p[0]}–{p[-1]}" for p in parts)
+
+
+# --- sections ---------------------------------------------------------------------------
+
+
+def _sources(result: Agreement, sources: Sequence[Source]) -> str:
+    rows = []
+    for s in sources:
+        n = [s.counts((p, t)) for p in result.policies for t in result.tasks]
+        valid = sorted({v for v, _ in n})
+        per_cell = str(valid[0]) if len(valid) == 1 else f"{valid[0]}–{valid[-1]}"
+        errors = sum(e for _, e in n)
+        rows.append([_e(s.label), f"<code>{_e(s.env)}</code>", f"<code>{_e(s.reward)}</code>",
+                     "<br>".join(f"<code>{_e(p)}</code>" for p in s.stores),
+                     ", ".join(f"<code>{_e(r)}</code>" for r in s.runs), per_cell, str(errors),
+                     f"{_e(_ranges(s.seeds))} ({len(s.seeds)})"])  # fmt: skip
+    head = ["values", "env", "reward source", "store(s)", "run(s)", "episodes per cell", "no verdict", "seeds"]
+    note = ("Episodes per (policy, task) cell that have a verdict; episodes that errored or got no verdict "
+            "are left out of every number and counted under “no verdict”. Episode <i>i</i> of every env starts "
+            "from the same scene seed, and policies draw the same noise from it.")
+    return "<h2>Where the numbers come from</h2>" + _table(head, rows) + f'<p class="note">{note}</p>'
+
+
+def _ranks(values: dict[str, float]) -> dict[str, int]:
+    """1 for the highest value; ties share the best of their ranks."""
+    ranks = scipy.stats.rankdata([-v for v in values.values()], method="min")
+    return {p: int(r) for p, r in zip(values, ranks, strict=True)}
+
+
+def _summary(result: Agreement) -> str:
+    T = len(result.tasks)
+
+    def pooled(values: dict, se: dict, p: str) -> tuple[float, float]:
+        # Equal weight per task, as the agreement metrics pool; cells are independent samples.
+        mean = float(np.mean([values[p, t] for t in result.tasks]))
+        return mean, float(np.sqrt(sum(se[p, t] ** 2 for t in result.tasks)) / T)
+
+    true = {p: pooled(result.true, result.true_se, p) for p in result.policies}
+    wpe = {p: pooled(result.wpe, result.wpe_se, p) for p in result.policies}
+    rank_t, rank_w = _ranks({p: v for p, (v, _) in true.items()}), _ranks({p: v for p, (v, _) in wpe.items()})
+    order = sorted(result.policies, key=lambda p: (rank_t[p], p))
+    rows = [[f"<code>{_e(p)}</code>", f"{true[p][0]:.3f} ± {_num(true[p][1])}",
+             f"{wpe[p][0]:.3f} ± {_num(wpe[p][1])}", str(rank_t[p]),
+             f'<span class="{"good" if rank_t[p] == rank_w[p] else "bad"}">{rank_w[p]}</span>',
+             _est(result.bias_per_policy[p])] for p in order]  # fmt: skip
+    attrs = [f' data-policy="{_e(p)}"' for p in order]
+    head = ["policy", "true ± SE", "WPE ± SE", "true rank", "WPE rank", "bias (WPE − true)"]
+    note = (f"Per policy, the mean over the {T} task(s) of its success rates; SE combines the cells' "
+            "grouped SEs. Rank 1 is the best; tied values share a rank.")
+    return "<h2>Policies</h2>" + _table(head, rows, note, attrs)
+
+
+def _metrics(result: Agreement) -> str:
+    scopes = [("pooled", result.pooled), *result.per_task.items()]
+    rows = [[f"<b>{_e(s)}</b>" if s == "pooled" else f"<code>{_e(s)}</code>", *(_est(m[k]) for k in METRICS)]
+            for s, m in scopes]  # fmt: skip
+    pct = round(100 * result.confidence)
+    note = (f"Value [{pct}% percentile bootstrap interval: {result.n_boot} resamples of every cell's "
+            f"episodes, seed {result.seed}]. Pooled: correlations, MAE and bias over all (policy, task) "
+            "points, MMRV and regret@1 as the mean over tasks; normalised MAE divides by each task's "
+            "range of true values (n/a when all policies tie).")
+    return "<h2>Agreement</h2>" + _table(["scope", *(_e(LABELS.get(m, m)) for m in METRICS)], rows, note)
+
+
+def _breakdown(result: Agreement, wpe: Source, true: Source) -> str:
+    def cell(p: str, t: str) -> str:
+        k = (p, t)
+        (nw, ew), (nt, et) = wpe.counts(k), true.counts(k)
+        missing = f' <span class="bad">({ew} / {et} no verdict)</span>' if ew or et else ""
+        return (f"WPE {result.wpe[k]:.3f} ± {_num(result.wpe_se[k])}<br>true {result.true[k]:.3f} ± "
+                f'{_num(result.true_se[k])}<span class="ci">n = {nw} / {nt}{missing}</span>')
+
+    rows = [[f"<code>{_e(p)}</code>", *(cell(p, t) for t in result.tasks)] for p in result.policies]
+    note = (f"Success rate ± grouped SE (groups of {GROUP_SIZE} episodes in episode order; with fewer "
+            "than two groups, the episode-level SE) per cell; n = WPE / true episodes with a verdict.")
+    return "<h2>Per task</h2>" + _table(["policy", *(f"<code>{_e(t)}</code>" for t in result.tasks)], rows, note)
+
+
+def _verdict(row: Row | None, who: str) -> str:
+    if row is None:
+        return ""
+    r = row.result
+    if r.success is None:
+        text = f'<span class="bad">no verdict ({_e((r.error or "none").split(":", 1)[0])})</span>'
+    else:
+        text = '<span class="good">success</span>' if r.success else '<span class="bad">failure</span>'
+    score = "" if r.score is None or r.score == float(bool(r.success)) else f", score {r.score:.2f}"
+    return f"{_e(who)} <code>{_e(r.key.reward)}</code>: {text}{score}<br>"
+
+
+def _pick(wpe: dict[Start, Row], true: dict[Start, Row], tasks: Sequence[str], per_task: int) -> list[Start]:
+    """Per task, up to ``per_task`` starts with both videos: every policy's first seed before any
+    policy's second, so a few clips cover as many policies as they can."""
+    common = sorted(wpe.keys() & true.keys())
+    picked = []
+    for task in tasks:
+        seeds: dict[str, list[int]] = {}
+        for p, t, s in common:
+            if t == task:
+                seeds.setdefault(p, []).append(s)
+        order = sorted((i, p, s) for p, ss in seeds.items() for i, s in enumerate(ss))
+        picked += [(p, task, s) for _, p, s in order[:per_task]]
+    return picked
+
+
+def _media(path: Path, out: Path, alt: str) -> str:
+    rel = _e(path.relative_to(out).as_posix())
+    if path.suffix == ".gif":
+        return f'<img src="{rel}" alt="{_e(alt)}">'
+    return f'<video src="{rel}" autoplay muted loop playsinline controls preload="auto" title="{_e(alt)}"></video>'
+
+
+def _clips(out: Path, wpe: Source, true: Source, judged: Source | None, tasks: Sequence[str], per_task: int) -> str:
+    head = "<h2>Rollouts</h2>"
+    w, t = wpe.videos(), true.videos()
+    starts = _pick(w, t, tasks, per_task)
+    if not starts:
+        return head + "<p>No start has a stored video in both envs (runs with <code>--no-videos</code> store none).</p>"
+    on_true = {r.start: r for r in judged.rows} if judged else {}
+    figures = []
+    for i, start in enumerate(starts):
+        p, task, seed = start
+        panels = []
+        for name, row, who in (("wpe", w[start], "reward model"), ("true", t[start], "true label")):
+            clip = transcode(row.video, out / "assets" / "videos" / f"{i:03d}-{name}")
+            extra = _verdict(on_true.get(start), "reward model") if name == "true" else ""
+            env = row.result.key.env
+            where = f'<span class="ci">{_e(row.store.name)}: {_e(row.result.video)}</span>'
+            panels.append(f"<div>{_media(clip, out, f'{env}: {p} on {task}, seed {seed}')}<br><b>{_e(env)}</b><br>"
+                          f"{_verdict(row, who)}{extra}{where}</div>")  # fmt: skip
+        caption = f"<code>{_e(p)}</code> on <code>{_e(task)}</code>, seed {seed}"
+        figures.append(f'<figure data-start="{_e(f"{p}|{task}|{seed}")}"><figcaption>{caption}</figcaption>'
+                       f'<div class="pair">{"".join(panels)}</div></figure>')  # fmt: skip
+    note = ("The world-model rollout (left) starts from the simulator's first frame of the same scene seed as "
+            "the simulator rollout (right), with the same policy and policy seed. Under each: the verdict "
+            "its values count, and where the store has one, the reward model's verdict on the true video.")
+    return head + f'<p class="note">{note}</p><div class="clips">{"".join(figures)}</div>'
+
+
+# --- the report -------------------------------------------------------------------------
+
+
+def write_report(
+    out_dir: str | Path,
+    stores: Sequence[str | Path],
+    wpe_env: str,
+    wpe_reward: str,
+    true_env: str = "metaworld",
+    true_reward: str = SIM_REWARD,
+    run_id: str | None = None,
+    videos_per_task: int = 2,
+    title: str = "World-model policy evaluation",
+    n_boot: int = 1000,
+) -> Path:
+    """Write ``out_dir/report.html`` and its ``assets/``; returns the html's path."""
+    out, paths = Path(out_dir), [Path(s) for s in stores]
+    if videos_per_task < 0:
+        raise ReportError(f"videos_per_task must be >= 0, got {videos_per_task}")
+    wpe = load_source("WPE", paths, wpe_env, wpe_reward, run_id)
+    true = load_source("true", paths, true_env, true_reward, run_id)
+    result = agreement(wpe.outcomes, true.outcomes, n_boot=n_boot)
+    # The reward model's verdicts on the true videos, if they were re-scored (`wpe rescore`).
+    judged = load_rows("judged", paths, true_env, wpe_reward, run_id) if wpe_reward != true_reward else None
+    scatter = out / "assets" / "scatter.png"
+    scatter_plot(result, scatter, title=f"{wpe_env} vs {true_env}")
+    body = "".join([
+        f"<h1>{_e(title)}</h1>",
+        f"<p>WPE: <code>{_e(wpe_env)}</code> judged by <code>{_e(wpe_reward)}</code>; true: <code>{_e(true_env)}"
+        f"</code> judged by <code>{_e(true_reward)}</code>. {len(result.policies)} policies, "
+        f"{len(result.tasks)} task(s). Written {datetime.now(UTC):%Y-%m-%d %H:%M} UTC by wpe {_e(__version__)}.</p>",
+        _sources(result, [wpe, true]),
+        _summary(result),
+        _metrics(result),
+        "<h2>WPE against true values</h2>",
+        f'<img id="scatter" src="{_e(scatter.relative_to(out).as_posix())}" alt="WPE against true success rate '
+        'per (policy, task), grouped-SE error bars, y = x dashed" width="600">',
+        _breakdown(result, wpe, true),
+        _clips(out, wpe, true, judged, result.tasks, videos_per_task),
+    ])  # fmt: skip
+    page = (f'<!DOCTYPE html>\n<html lang="en"><head><meta charset="utf-8"><title>{_e(title)}</title>'
+            f"<style>{_CSS}</style></head><body>{body}<script>{_SCRIPT}</script></body></html>\n")
+    path = out / "report.html"
+    write_bytes(path, page.encode())
+    return path

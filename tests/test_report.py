@@ -1,0 +1,140 @@
+"""`wpe report` on a real simulator store, with fake world-model rows pointing at copies of
+the simulator's videos (a test of the report, not of a world model), checked in Chromium."""
+
+from __future__ import annotations
+
+import shutil
+import subprocess
+from html.parser import HTMLParser
+from pathlib import Path
+
+import pytest
+from PIL import Image
+
+from wpe.cli.main import main
+from wpe.data.video import read_video, video_info
+from wpe.errors import WpeError
+from wpe.evaluation.agreement import agreement
+from wpe.evaluation.evaluate import EvalConfig, evaluate
+from wpe.evaluation.store import EpisodeKey, EpisodeResult, ResultStore
+from wpe.report import media, write_report
+
+POLICIES = ("random:", "noise(0.5):random:")
+WPE_ENV, WPE_REWARD = "worldmodel:fake", "classifier:fake"
+
+
+@pytest.fixture(scope="module")
+def store(tmp_path_factory) -> Path:
+    """Meta-World rows of 2 policies x reach x 2 seeds; WPE rows on copies of their videos that
+    call the first episode of 'random:' a success; one WPE reward error; one true video re-scored."""
+    path = tmp_path_factory.mktemp("report") / "results.db"
+    cfg = EvalConfig(policies=POLICIES, tasks=("reach-v3",), episodes=2, max_steps=16, batch_size=2)
+    evaluate(cfg, path, progress=False)
+    with ResultStore(path) as s:
+        true = s.results(env="metaworld")
+        assert len(true) == 4 and all(r.video for r in true)
+        for i, r in enumerate(true):
+            video = Path("videos", "fake", f"{i}.mp4")
+            (path.parent / video).parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy(path.parent / r.video, path.parent / video)
+            k = r.key
+            success = r.success != (k.policy == "random:" and r.episode_index == 0)
+            key = EpisodeKey(k.run_id, k.policy, k.task, k.seed, WPE_ENV, WPE_REWARD)
+            s.record(EpisodeResult(key, r.episode_index, "ok", success, 0.8 if success else 0.1, str(video)))
+        k = true[0].key
+        s.record(EpisodeResult(EpisodeKey(k.run_id, k.policy, k.task, 1002, WPE_ENV, WPE_REWARD), 2, "error",
+                               error="reward_error: RuntimeError: boom"))
+        s.record(EpisodeResult(EpisodeKey(k.run_id, k.policy, k.task, k.seed, "metaworld", WPE_REWARD), 0, "ok",
+                               True, 0.9, true[0].video))
+    return path
+
+
+class _Tags(HTMLParser):
+    def __init__(self, text: str):
+        super().__init__()
+        self.tags: list[tuple[str, dict[str, str | None]]] = []
+        self.feed(text)
+
+    def handle_starttag(self, tag, attrs):
+        self.tags.append((tag, dict(attrs)))
+
+    def __call__(self, name: str) -> list[dict[str, str | None]]:
+        return [a for t, a in self.tags if t == name]
+
+
+def test_report_shows_values_metrics_and_videos(store, tmp_path):
+    out = tmp_path / "out"
+    path = write_report(out, [store], WPE_ENV, WPE_REWARD, videos_per_task=2, title="<WPE> & co", n_boot=50)
+    text = path.read_text()
+    tags = _Tags(text)
+    assert path == out / "report.html"
+    assert "&lt;WPE&gt; &amp; co" in text and "<WPE>" not in text
+    assert {r["data-policy"] for r in tags("tr") if "data-policy" in r} == set(POLICIES)
+
+    with ResultStore(store) as s:
+        result = agreement(s.outcomes(WPE_ENV, WPE_REWARD), s.outcomes("metaworld", "sim"), n_boot=50)
+    assert result.wpe["random:", "reach-v3"] == 0.5
+    for e in (result.pooled["mae"], result.pooled["bias"], result.bias_per_policy["random:"]):
+        assert f"{e.value:.3f}" in text and f"[{e.low:.3f}, {e.high:.3f}]" in text
+    assert str(store) in text and "1000–1002 (3)" in text  # the store, and the WPE seeds with the errored one
+
+    # Every link is relative and resolves inside the folder, so it survives being moved or zipped.
+    links = [a["src"] for a in tags("img") + tags("video")]
+    assert all(not Path(link).is_absolute() and ":" not in link and (out / link).is_file() for link in links)
+    assert links[0] == "assets/scatter.png"
+    videos = tags("video")
+    assert len(videos) == 4 and all(v["src"].endswith(".webm") for v in videos)
+    assert all(video_info(out / v["src"])["codec"] == "vp9" for v in videos)
+    assert read_video(out / videos[0]["src"]).shape == read_video(store.parent / "videos/fake/0.mp4").shape
+    # One clip per policy (each policy's first seed before any second one), both from the same start.
+    starts = [f["data-start"] for f in tags("figure")]
+    assert sorted(s.split("|")[0] for s in starts) == sorted(POLICIES) and all(s.endswith("|1000") for s in starts)
+    assert text.count("classifier:fake</code>: <span") == 3  # 2 WPE verdicts, 1 on a re-scored true video
+
+
+def test_gif_when_no_vp9_encoder(store, tmp_path, monkeypatch):
+    monkeypatch.setattr(media, "VIDEO_CODEC", "no-such-encoder")
+    out = tmp_path / "out"
+    tags = _Tags(write_report(out, [store], WPE_ENV, WPE_REWARD, videos_per_task=1, n_boot=10).read_text())
+    assert not tags("video")
+    gifs = [a["src"] for a in tags("img") if a["src"].endswith(".gif")]
+    assert len(gifs) == 2
+    with Image.open(out / gifs[0]) as gif:
+        assert gif.n_frames == len(read_video(store.parent / "videos/fake/0.mp4"))
+
+
+def test_missing_source_names_the_store_and_the_source(store, tmp_path, capsys):
+    with pytest.raises(WpeError, match=r"results\.db.*'worldmodel:other'.*'classifier:fake'.*metaworld / sim"):
+        write_report(tmp_path, [store], "worldmodel:other", WPE_REWARD)
+    with pytest.raises(WpeError, match="no true episodes of env 'metaworld' with reward 'vlm'"):
+        write_report(tmp_path, [store], WPE_ENV, WPE_REWARD, true_reward="vlm")
+    args = ["report", "--wpe-env", WPE_ENV, "--wpe-reward", WPE_REWARD, "--out", str(tmp_path / "r")]
+    assert main([*args, "--store", str(tmp_path / "missing.db")]) == 2
+    assert "missing.db: no such results store" in capsys.readouterr().err
+    assert not (tmp_path / "missing.db").exists()
+
+
+def test_cli_writes_the_report(store, tmp_path, capsys):
+    out = tmp_path / "r"
+    assert main(["report", "--store", str(store), "--wpe-env", WPE_ENV, "--wpe-reward", WPE_REWARD,
+                 "--run-id", "eval", "--videos-per-task", "1", "--n-boot", "20", "--out", str(out)]) == 0
+    assert f"wrote {out / 'report.html'}" in capsys.readouterr().out
+    assert len(_Tags((out / "report.html").read_text())("video")) == 2
+
+
+def _chromium() -> str | None:
+    return shutil.which("chromium") or shutil.which("chromium-browser")
+
+
+@pytest.mark.skipif(_chromium() is None, reason="no chromium binary (CI installs Debian's `chromium`)")
+def test_chromium_loads_the_plot_and_decodes_the_videos(store, tmp_path):
+    out = tmp_path / "out"
+    path = write_report(out, [store], WPE_ENV, WPE_REWARD, videos_per_task=2, n_boot=50)
+    cmd = [_chromium(), "--headless", "--no-sandbox", "--disable-gpu", f"--user-data-dir={tmp_path / 'profile'}",
+           "--virtual-time-budget=10000", "--dump-dom", path.as_uri()]
+    dom = subprocess.run(cmd, capture_output=True, text=True, timeout=120, check=True).stdout
+    tags = _Tags(dom)
+    assert {r["data-policy"] for r in tags("tr") if "data-policy" in r} == set(POLICIES)
+    assert [i.get("data-media") for i in tags("img")] == ["ok"]  # the scatter plot
+    assert [v.get("data-media") for v in tags("video")] == ["ok"] * 4  # decoded: a first frame of each
+    assert tags("body")[0].get("data-media") == "ok"
