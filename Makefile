@@ -16,9 +16,7 @@ $(STAMP): pyproject.toml
 setup: $(STAMP)
 
 demo: $(STAMP)
-	$(VENV)/bin/wpe collect --env metaworld --tasks reach-v3,push-v3,pick-place-v3,drawer-open-v3,button-press-v3 \
-		--noise 0,0.5 --episodes 2 --max-steps 150 --out $(DEMO_OUT)/data
-	$(VENV)/bin/wpe data info $(DEMO_OUT)/data
+	$(VENV)/bin/wpe demo --out $(DEMO_OUT)
 
 test: $(STAMP)
 	$(VENV)/bin/pytest -q

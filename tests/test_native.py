@@ -184,3 +184,27 @@ def test_npz_without_actions_key(bridge_copy):
 def test_cli_reports_bad_input_without_traceback(tmp_path, capsys):
     assert main(["data", "info", str(tmp_path / "nope")]) == 2
     assert "does not exist" in capsys.readouterr().err
+
+
+def test_concat_dataset_prefixes_ids_and_checks_shapes(tmp_path):
+    from wpe.data.dataset import ConcatDataset, open_datasets
+
+    rng = np.random.default_rng(0)
+    for name, n in (("a", 2), ("b", 1)):
+        w = NativeWriter(tmp_path / name, _info())
+        for i in range(n):
+            w.add(f"train/ep{i}", _episode(rng))
+        w.finalize()
+    w = NativeWriter(tmp_path / "big", _info(size=64))
+    w.add("train/ep0", _episode(rng, size=64))
+    w.finalize()
+    a, b = tmp_path / "a", tmp_path / "b"
+    ds = open_datasets([a, b])
+    assert isinstance(ds, ConcatDataset)
+    ids = [r.episode_id for r in ds.records()]
+    assert len(ids) == 3 and ids[-1].startswith("1:")
+    assert ds.load(ids[-1]).frames.shape == open_datasets(b).load(ids[-1][2:]).frames.shape
+    with pytest.raises(DatasetError, match="names no part"):
+        ds.load("7:x")
+    with pytest.raises(DatasetError, match="height=64 differs"):
+        open_datasets([a, tmp_path / "big"])

@@ -114,3 +114,20 @@ def test_two_process_ddp_on_cpu_stays_in_sync(grid_data, identity_codec, tmp_pat
     state = torch.load(latest_checkpoint(run) / "state.pt", weights_only=True)
     assert state["step"] == 3 and len(state["generators"]) == 2
     assert not torch.equal(state["generators"][0], state["generators"][1]), "ranks must draw different noise"
+
+
+def test_fine_tune_starts_from_another_run_on_several_datasets(grid_data, identity_codec, tmp_path):
+    base = tmp_path / "base"
+    train(grid_data, identity_codec, base, _cfg(), cache_dir=None, progress=False)
+    tuned = tmp_path / "tuned"
+    # lr 0: the fine-tuned weights stay exactly the ones it started from.
+    train([grid_data, grid_data], identity_codec, tuned, _cfg(steps=2, lr=0.0, init_from=str(base), val_every=100),
+          cache_dir=tmp_path / "cache", progress=False)
+    a, b = json.loads((base / "config.json").read_text()), json.loads((tuned / "config.json").read_text())
+    assert b["model"] == a["model"] and b["data"]["action_norm"] == a["data"]["action_norm"]
+    assert len(b["data"]["paths"]) == 2
+    for name, w in _weights(base).items():
+        assert torch.equal(_weights(tuned)[name], w), name
+    with pytest.raises(WpeError, match="do not fit the model"):
+        train(grid_data, identity_codec, tmp_path / "bad", _cfg(clip_length=3, init_from=str(base)),
+              cache_dir=None, progress=False)

@@ -6,10 +6,10 @@ import argparse
 import sys
 
 from wpe import __version__
-from wpe.cli import collect, data, evaluate, fidelity, policy, report, reward, train
+from wpe.cli import collect, data, demo, evaluate, fidelity, policy, report, reward, train
 from wpe.errors import WpeError
 
-COMMANDS = [data, collect, train, reward, evaluate, policy, fidelity, report]
+COMMANDS = [demo, data, collect, train, reward, evaluate, policy, fidelity, report]
 
 
 def build_parser() -> argparse.ArgumentParser:

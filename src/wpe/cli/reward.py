@@ -21,7 +21,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     d = ClassifierConfig()
     t = sub.add_parser("train-reward", help="train the offline success classifier on labelled episodes")
     t.add_argument(
-        "--data", required=True, help="labelled dataset; trains on 'train', validates on 'val' or a hold-out"
+        "--data", required=True, action="append",
+        help="labelled dataset (repeat to train on several); trains on 'train', validates on 'val' or a hold-out",
     )
     t.add_argument("--out", required=True, help="checkpoint file to write (.safetensors)")
     t.add_argument("--steps", type=int, default=d.steps)

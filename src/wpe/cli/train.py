@@ -22,7 +22,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run_train_codec)
 
     p = sub.add_parser("train", help="train the world model (torchrun for several processes)")
-    p.add_argument("--data", required=True, help="dataset directory")
+    p.add_argument("--data", required=True, action="append", help="dataset directory (repeat to train on several)")
     p.add_argument("--codec", required=True, help="codec directory (from train-codec)")
     p.add_argument("--out", required=True, help="run directory")
     p.add_argument("--preset", choices=sorted(PRESETS), default="cpu")
@@ -44,6 +44,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--model", default="{}", help='JSON overrides of the preset, e.g. \'{"dim": 192}\'')
     p.add_argument("--no-cache", action="store_true", help="re-encode latents instead of using the cache")
+    p.add_argument("--init-from", help="fine-tune: start from this run's weights, architecture and action scaling")
     p.set_defaults(func=run_train)
 
     p = sub.add_parser("export-run", help="a world-model run reduced to its sampling weights, to ship or share")
@@ -78,7 +79,7 @@ def run_train(args: argparse.Namespace) -> int:
         frame_skip=args.frame_skip, lr=args.lr, weight_decay=args.weight_decay, betas=tuple(args.betas),
         warmup_steps=args.warmup_steps, grad_clip=args.grad_clip, ema_decay=args.ema_decay,
         precision=args.precision, context_prob=args.context_prob, val_every=args.val_every,
-        ckpt_every=args.ckpt_every, seed=args.seed, model_overrides=json.loads(args.model),
+        ckpt_every=args.ckpt_every, seed=args.seed, model_overrides=json.loads(args.model), init_from=args.init_from,
     )
     metrics = train(args.data, args.codec, args.out, cfg, resume=args.resume,
                     cache_dir=None if args.no_cache else DEFAULT_CACHE)

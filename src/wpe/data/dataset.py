@@ -3,8 +3,8 @@
 from __future__ import annotations
 
 import abc
-from collections.abc import Iterator
-from dataclasses import asdict, dataclass, field
+from collections.abc import Iterator, Sequence
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -144,3 +144,44 @@ def open_dataset(path: str | Path, camera: str | None = None) -> Dataset:
         "unrecognised dataset: expected a native/mp4+npz directory (meta.json or split folders of "
         "NNN.mp4 + NNN.npz), a LeRobot dataset (meta/info.json), or a robomimic/LIBERO .hdf5 file",
     )
+
+
+class ConcatDataset(Dataset):
+    """Several datasets read as one. Episode ids get the part's index as a prefix (``"1:train/x"``)
+    so they stay unique; ``info`` is the first part's, and every part must share its frame size
+    and action dimension."""
+
+    format_name = "concat"
+
+    def __init__(self, parts: Sequence[Dataset]):
+        if not parts:
+            raise DatasetError(Path("."), "no datasets given")
+        first = parts[0].info
+        for part in parts[1:]:
+            for name in ("height", "width", "action_dim"):
+                if getattr(part.info, name) != getattr(first, name):
+                    raise DatasetError(part.path, f"{name}={getattr(part.info, name)} differs from "
+                                                  f"{getattr(first, name)} in {parts[0].path}", name)
+        super().__init__(parts[0].path)
+        self.parts = list(parts)
+
+    @property
+    def info(self) -> DatasetInfo:
+        return self.parts[0].info
+
+    def records(self) -> list[EpisodeRecord]:
+        return [replace(r, episode_id=f"{i}:{r.episode_id}") for i, p in enumerate(self.parts) for r in p.records()]
+
+    def load(self, episode_id: str) -> Episode:
+        index, _, inner = episode_id.partition(":")
+        if not index.isdigit() or int(index) >= len(self.parts):
+            raise DatasetError(self.path, f"episode id {episode_id!r} names no part of this concatenation")
+        return self.parts[int(index)].load(inner)
+
+
+def open_datasets(paths: str | Path | Sequence[str | Path], camera: str | None = None) -> Dataset:
+    """One dataset, or several read as a `ConcatDataset`."""
+    if isinstance(paths, (str, Path)):
+        return open_dataset(paths, camera)
+    parts = [open_dataset(p, camera) for p in paths]
+    return parts[0] if len(parts) == 1 else ConcatDataset(parts)

@@ -166,9 +166,12 @@ class Evaluator:
     # --- environments ----------------------------------------------------------------------
 
     def _sim(self, task: str, n: int):
-        """A Meta-World vector env of n rollouts of ``task`` (kept for the next batch of n)."""
+        """A Meta-World vector env of n rollouts of ``task``, kept for the next batch of n. Batches
+        come task by task, so the envs of other tasks are closed (each sim holds a renderer)."""
         from wpe.sim.vector import MetaWorldVectorEnv
 
+        for old in [k for k in self._sims if k[0] != task]:
+            self._sims.pop(old).close()
         key = (task, n)
         if key not in self._sims:
             c = self.cfg
@@ -182,12 +185,17 @@ class Evaluator:
 
     def _start(self, task: str, seeds: list[int]):
         """Reset the env a batch runs in; returns (env, first observations, info)."""
-        sim = self._sim(task, len(seeds))
-        obs, info = sim.reset(seed=seeds)
         if self._wm is None:
+            sim = self._sim(task, len(seeds))
+            obs, info = sim.reset(seed=seeds)
             return sim, obs, info
         from wpe.rollout.env import WorldModelEnv
 
+        # The world model starts from the simulator's first frames: one sim renders them all.
+        sim = self._sim(task, 1)
+        starts = [sim.reset(seed=[s]) for s in seeds]
+        obs = np.concatenate([o for o, _ in starts])
+        info = {"instruction": np.concatenate([i["instruction"] for _, i in starts])}
         c = self.cfg
         env = WorldModelEnv(self._wm, len(seeds), max_steps=c.max_steps, context=c.context, horizon=c.horizon,
                             ddim_steps=c.ddim_steps, precision=c.precision)

@@ -37,8 +37,7 @@ from safetensors.torch import safe_open, save_file
 from torch import nn
 from tqdm import tqdm
 
-from wpe.data import open_dataset
-from wpe.data.dataset import Dataset, EpisodeRecord
+from wpe.data.dataset import Dataset, EpisodeRecord, open_datasets
 from wpe.errors import DatasetError
 from wpe.io import atomic_path
 from wpe.reward.base import RewardError, RewardModel, Verdict, check_text, check_video
@@ -217,7 +216,7 @@ def _torch_threads(n: int | None) -> Iterator[None]:
 
 
 def train_classifier(
-    data: str | Path, out: str | Path, config: ClassifierConfig | None = None, progress: bool = False
+    data: str | Path | Sequence[str | Path], out: str | Path, config: ClassifierConfig | None = None, progress: bool = False
 ) -> dict[str, Any]:
     """Train on a labelled dataset, calibrate and pick the threshold on validation, save to ``out``."""
     cfg = config or ClassifierConfig()
@@ -225,9 +224,10 @@ def train_classifier(
         return _train(data, out, cfg, progress)
 
 
-def _train(data: str | Path, out: str | Path, cfg: ClassifierConfig, progress: bool) -> dict[str, Any]:
+def _train(data: str | Path | Sequence[str | Path], out: str | Path, cfg: ClassifierConfig,
+           progress: bool) -> dict[str, Any]:
     torch.manual_seed(cfg.seed)
-    ds = open_dataset(data)
+    ds = open_datasets(data)
     train, val = _split_train_val(ds, cfg)
     if len({r.success for r in train}) < 2:
         raise DatasetError(ds.path, "training episodes must include both successes and failures", "success")
@@ -285,7 +285,7 @@ def _train(data: str | Path, out: str | Path, cfg: ClassifierConfig, progress: b
         "max_fpr": cfg.max_fpr,
         "bf16": cfg.bf16,
         "validation": validation,
-        "train": {"data": str(ds.path), "episodes": len(train), "seconds": round(time.time() - t0, 1), **asdict(cfg)},
+        "train": {"data": [str(p.path) for p in getattr(ds, "parts", [ds])], "episodes": len(train), "seconds": round(time.time() - t0, 1), **asdict(cfg)},
     }
     with atomic_path(out, suffix=".safetensors") as tmp:
         save_file(

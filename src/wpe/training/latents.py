@@ -28,14 +28,16 @@ def _cache_key(dataset: Dataset, codec_dir: Path, episode_ids: list[str]) -> str
     for f in sorted(p for p in codec_dir.rglob("*") if p.is_file()):
         h.update(f.relative_to(codec_dir).as_posix().encode())
         h.update(f.read_bytes())
-    h.update(str(dataset.path.resolve()).encode())
     h.update(dataset.info.camera.encode())
     wanted = set(episode_ids)
     h.update(json.dumps([r.__dict__ for r in dataset.records() if r.episode_id in wanted]).encode())
-    files = [dataset.path] if dataset.path.is_file() else sorted(p for p in dataset.path.rglob("*") if p.is_file())
-    for f in files:
-        st = f.stat()
-        h.update(f"{f.relative_to(dataset.path) if f != dataset.path else f.name}:{st.st_size}:{st.st_mtime_ns}".encode())
+    for part in getattr(dataset, "parts", [dataset]):  # every dataset of a concatenation
+        root = part.path
+        h.update(str(root.resolve()).encode())
+        files = [root] if root.is_file() else sorted(p for p in root.rglob("*") if p.is_file())
+        for f in files:
+            st = f.stat()
+            h.update(f"{f.relative_to(root) if f != root else f.name}:{st.st_size}:{st.st_mtime_ns}".encode())
     return h.hexdigest()[:24]
 
 

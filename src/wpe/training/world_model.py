@@ -12,6 +12,7 @@ import math
 import os
 import shutil
 import time
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
@@ -20,7 +21,7 @@ import torch.distributed as dist
 from torch.nn.parallel import DistributedDataParallel
 from tqdm import tqdm
 
-from wpe.data import open_dataset
+from wpe.data.dataset import open_datasets
 from wpe.errors import WpeError
 from wpe.io import write_json
 from wpe.model.codecs import load_codec
@@ -73,6 +74,9 @@ class TrainConfig:
     log_every: int = 10
     seed: int = 0
     model_overrides: dict = field(default_factory=dict)  # e.g. {"dim": 192, "depth": 3}
+    # Fine-tune: start from this run's newest weights (raw and EMA), architecture and action
+    # normalisation, on possibly other data; the optimiser and step count start afresh.
+    init_from: str | None = None
 
     def __post_init__(self) -> None:
         if self.precision not in ("bf16", "fp32"):
@@ -135,21 +139,28 @@ def _lr(cfg: TrainConfig, step: int) -> float:
     return cfg.lr * min(1.0, (step + 1) / cfg.warmup_steps) if cfg.warmup_steps else cfg.lr
 
 
-def train(data: str | Path, codec_dir: str | Path, run: str | Path, cfg: TrainConfig, resume: bool = False,
-          cache_dir: str | Path | None = DEFAULT_CACHE, progress: bool = True) -> dict:
-    """Train (or resume) a world model; returns the last logged metrics."""
+def train(data: str | Path | Sequence[str | Path], codec_dir: str | Path, run: str | Path, cfg: TrainConfig,
+          resume: bool = False, cache_dir: str | Path | None = DEFAULT_CACHE, progress: bool = True) -> dict:
+    """Train (or resume) a world model on one dataset or several; returns the last logged metrics."""
     run, codec_dir = Path(run), Path(codec_dir)
+    paths = [Path(data)] if isinstance(data, (str, Path)) else [Path(d) for d in data]
     dd = _init_distributed()
     device = _device()
-    dataset = open_dataset(data)
+    dataset = open_datasets(paths)
     info = dataset.info
+    init_cfg = None
+    if cfg.init_from and not resume:
+        init_cfg = read_config(Path(cfg.init_from))
+        _check_data(init_cfg, info, paths[0])
+        if latest_checkpoint(Path(cfg.init_from)) is None:
+            raise CheckpointError(f"{cfg.init_from}: no checkpoint to start from")
     torch.manual_seed(cfg.seed)
 
     if resume:
         if latest_checkpoint(run) is None:
             raise CheckpointError(f"{run}: nothing to resume (no checkpoint)")
         run_cfg = read_config(run)
-        _check_data(run_cfg, info, Path(data))
+        _check_data(run_cfg, info, paths[0])
         steps = cfg.steps
         cfg = TrainConfig(**{**run_cfg["train"], "steps": steps})
         codec_dir = run / "codec"
@@ -157,8 +168,8 @@ def train(data: str | Path, codec_dir: str | Path, run: str | Path, cfg: TrainCo
         raise TrainingError(f"{run} already holds a run; pass --resume to continue it or choose another --out")
     codec = load_codec(codec_dir).to(device).eval()
     c, h, w = codec.latent_shape(info.height, info.width)
-    if resume:  # the run's own normalisation, so training and sampling agree whatever the data now says
-        norm = run_cfg["data"]["action_norm"]
+    if resume or init_cfg:  # the run's own normalisation, so training and sampling agree whatever the data says
+        norm = (run_cfg if resume else init_cfg)["data"]["action_norm"]
         normalizer = ActionNormalizer(tuple(norm["mean"]), tuple(norm["std"]))
     elif not info.action_stats:
         raise TrainingError(f"{data}: dataset has no action statistics (an unfinished collection? re-run it)")
@@ -172,8 +183,11 @@ def train(data: str | Path, codec_dir: str | Path, run: str | Path, cfg: TrainCo
 
     preset = get_preset(cfg.preset)
     length = cfg.clip_length or preset.max_frames
-    if resume:
-        model_cfg = DiTConfig(**run_cfg["model"])
+    if resume or init_cfg:
+        model_cfg = DiTConfig(**(run_cfg if resume else init_cfg)["model"])
+        if model_cfg.max_frames != length or model_cfg.action_dim != cfg.frame_skip * info.action_dim:
+            raise TrainingError(f"clip length {length} and frame skip {cfg.frame_skip} do not fit the model's "
+                                f"window {model_cfg.max_frames} and action input {model_cfg.action_dim}")
     else:
         model_cfg = replace(preset, in_channels=c, latent_size=h, action_dim=cfg.frame_skip * info.action_dim,
                             max_frames=length, **cfg.model_overrides)
@@ -215,10 +229,14 @@ def train(data: str | Path, codec_dir: str | Path, run: str | Path, cfg: TrainCo
         sampler.set_state(state["samplers"][dd.rank])
         run_config = run_cfg
     else:
+        if init_cfg:
+            init = latest_checkpoint(Path(cfg.init_from))
+            load_weights(model, init / "model.safetensors")
+            load_weights(ema.module, init / "ema.safetensors")
         run_config = {
             "format": "wpe-world-model", "version": 1,
             "model": asdict(model_cfg), "schedule": asdict(ScheduleConfig()),
-            "data": {"path": str(Path(data).resolve()), "fps": info.fps, "height": info.height, "width": info.width,
+            "data": {"path": str(paths[0].resolve()), "paths": [str(p.resolve()) for p in paths], "fps": info.fps, "height": info.height, "width": info.width,
                      "action_dim": info.action_dim, "action_names": info.action_names, "frame_skip": cfg.frame_skip,
                      "action_norm": normalizer.to_json(), "action_low": info.action_stats.get("min"),
                      "action_high": info.action_stats.get("max"), "camera": info.camera},

@@ -1,0 +1,84 @@
+"""The main job: rank a family of policies inside the shipped metaworld-5 world model, compare
+with the policies' true values in Meta-World, and write an HTML report.
+
+The suite directory (``artifacts/metaworld-5``) holds everything needed without training:
+the world model (exported EMA weights + codec), the success classifier that judges its
+videos, the behaviour-cloning policies, and the true per-episode outcomes of every policy
+measured in Meta-World (``truth.json``, with the true videos of the first seed for the report).
+``--verify-truth`` measures the true side again in the simulator instead of reading it.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+from wpe.evaluation.evaluate import SIM_REWARD, EvalConfig, evaluate
+from wpe.evaluation.store import EpisodeKey, EpisodeResult, ResultStore
+from wpe.suite import SUITE_DIR, Suite, SuiteError, show
+
+RUN_ID = "demo"
+
+
+def load_truth(suite: Suite, store: ResultStore, specs: dict[str, str], tasks: tuple[str, ...]) -> int:
+    """Store the shipped true outcomes of the chosen (policy, task) cells as Meta-World rows of this
+    run (idempotent); their videos are copied beside the store. Returns rows added."""
+    path = suite.root / "truth.json"
+    if not path.is_file():
+        raise SuiteError(f"{path}: no shipped true values; run with --verify-truth to measure them")
+    added = 0
+    plan = []
+    for row in json.loads(path.read_text())["episodes"]:
+        if row["policy"] not in specs or row["task"] not in tasks:
+            continue
+        key = EpisodeKey(RUN_ID, specs[row["policy"]], row["task"], row["seed"], "metaworld", SIM_REWARD)
+        video = None
+        if row.get("video"):
+            video = str(Path("videos", "truth", row["video"]))
+            dst = store.path.parent / video
+            dst.parent.mkdir(parents=True, exist_ok=True)
+            shutil.copyfile(suite.root / "videos" / row["video"], dst)
+        plan.append((key, row["index"]))
+        added += store.record(EpisodeResult(key, row["index"], "ok", bool(row["success"]), float(row["success"]),
+                                            video))
+    store.plan(plan)
+    return added
+
+
+def run_demo(out: str | Path, episodes: int = 4, tasks: tuple[str, ...] | None = None,
+             policies: list[str] | None = None, verify_truth: bool = False, batch_size: int = 14,
+             suite_dir: str | Path = SUITE_DIR, progress: bool = True) -> dict:
+    """Evaluate the suite's policies in its world model and write ``out/report.html``."""
+    from wpe.evaluation.agreement import agreement, format_table, write_table
+    from wpe.io import write_json
+    from wpe.report import write_report
+
+    suite = Suite.load(suite_dir)
+    tasks = tasks or suite.tasks
+    if unknown := sorted(set(tasks) - set(suite.tasks)):
+        raise SuiteError(f"unknown tasks {unknown}; the suite has {list(suite.tasks)}")
+    specs = suite.specs(policies)
+    out = Path(out)
+    store_path = out / "results.db"
+    common = dict(policies=tuple(specs.values()), tasks=tuple(tasks), seed=suite.seed, max_steps=suite.max_steps,
+                  run_id=RUN_ID, batch_size=batch_size)
+    if verify_truth:
+        evaluate(EvalConfig(**common, env="metaworld", episodes=suite.true_episodes), store_path, progress)
+    else:
+        with ResultStore(store_path) as store:
+            load_truth(suite, store, specs, tuple(tasks))
+    wpe_env = f"worldmodel:{show(suite.world_model)}"
+    summary = evaluate(EvalConfig(**common, env=wpe_env, reward=suite.reward, episodes=episodes), store_path,
+                       progress)
+    with ResultStore(store_path) as store:
+        wpe = store.outcomes(wpe_env, suite.reward, RUN_ID)
+        true = store.outcomes("metaworld", SIM_REWARD, RUN_ID)
+    result = agreement(wpe, true)
+    write_table(result, out / "agreement.md")
+    write_json(out / "agreement.json", result.to_dict())
+    report = write_report(out, [store_path], wpe_env, suite.reward, run_id=RUN_ID,
+                          title="wpe demo: metaworld-5 policy family")
+    print(format_table(result))
+    print(f"world-model episodes run now: {summary.ran} in {summary.seconds:.0f} s; report: {report}")
+    return {"report": str(report), "agreement": result.to_dict(), "seconds": summary.seconds}

@@ -1,0 +1,47 @@
+"""`wpe demo` on the shipped metaworld-5 suite (a subset, so it runs in seconds)."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from wpe.cli.main import main
+from wpe.suite import SUITE_DIR, Suite, SuiteError
+
+
+def test_shipped_suite_is_complete_and_small():
+    suite = Suite.load()
+    assert len(suite.tasks) == 5 and len(suite.policies) >= 6
+    files = [p for p in SUITE_DIR.rglob("*") if p.is_file()]
+    assert sum(p.stat().st_size for p in files) <= 50e6
+    truth = json.loads((SUITE_DIR / "truth.json").read_text())["episodes"]
+    cells = {(e["policy"], e["task"]) for e in truth}
+    assert cells == {(p, t) for p in suite.policies for t in suite.tasks}
+    assert all(sum(1 for e in truth if (e["policy"], e["task"]) == c) == suite.true_episodes for c in cells)
+    assert all((SUITE_DIR / "videos" / e["video"]).is_file() for e in truth if e["video"])
+
+
+@pytest.mark.slow
+def test_demo_on_a_subset_writes_the_report(tmp_path, capsys):
+    out = tmp_path / "demo"
+    args = ["demo", "--out", str(out), "--tasks", "reach-v3,button-press-v3", "--policies", "bc-3000,random",
+            "--episodes", "1", "--batch-size", "2"]
+    assert main(args) == 0
+    printed = capsys.readouterr().out
+    assert "| pooled |" in printed and "report:" in printed
+    result = json.loads((out / "agreement.json").read_text())
+    assert len(result["cells"]) == 4
+    html = (out / "report.html").read_text()
+    assert "bc-3000" in html and "<video" in html
+    # Resumable: a second run rolls nothing out again.
+    assert main(args) == 0
+    assert "episodes run now: 0" in capsys.readouterr().out
+
+
+def test_demo_refuses_unknown_names(tmp_path, capsys):
+    assert main(["demo", "--out", str(tmp_path), "--policies", "nope"]) == 2
+    assert "unknown policies ['nope']" in capsys.readouterr().err
+    assert main(["demo", "--out", str(tmp_path), "--tasks", "sweep-v3"]) == 2
+    with pytest.raises(SuiteError, match="no suite description"):
+        Suite.load(tmp_path)
