@@ -40,6 +40,18 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", help="output directory (default RUN/fidelity)")
     p.set_defaults(func=run_fidelity)
 
+    g = sub.add_parser("replay", help="world-model videos of recorded episodes under their actions, as a labelled "
+                                      "dataset (validate a reward on them: the paper's WPE accuracy)")
+    g.add_argument("--run", required=True, help="world-model run directory")
+    g.add_argument("--data", required=True, help="labelled dataset to replay")
+    g.add_argument("--split", default="test")
+    g.add_argument("--episodes-per-task", type=int, default=None, help="at most this many episodes per task")
+    g.add_argument("--batch-size", type=int, default=8)
+    g.add_argument("--precision", choices=["bf16", "fp32"], default="bf16")
+    g.add_argument("--ddim-steps", type=int, default=10)
+    g.add_argument("--out", required=True, help="native dataset to write (resumable)")
+    g.set_defaults(func=run_replay)
+
     s = sub.add_parser("study", help="world-model studies: context-horizon grid, action sweeps")
     ssub = s.add_subparsers(dest="study", required=True, metavar="STUDY")
     ch = ssub.add_parser("context-horizon", parents=[run, data], help="open-loop error per context c and horizon h")
@@ -55,6 +67,15 @@ def register(sub: argparse._SubParsersAction) -> None:
     sw.add_argument("--frames", type=int, default=8, help="world-model frames per sweep")
     sw.add_argument("--out", required=True, help="output directory")
     sw.set_defaults(func=run_sweep)
+
+
+def run_replay(args: argparse.Namespace) -> int:
+    from wpe.rollout.replay import replay_dataset
+
+    n = replay_dataset(args.run, args.data, args.out, args.split, args.episodes_per_task, args.batch_size,
+                       args.precision, args.ddim_steps)
+    print(f"{args.out}: {n} episodes replayed in the world model {args.run}")
+    return 0
 
 
 def _load(args: argparse.Namespace):
