@@ -206,5 +206,11 @@ def test_concat_dataset_prefixes_ids_and_checks_shapes(tmp_path):
     assert ds.load(ids[-1]).frames.shape == open_datasets(b).load(ids[-1][2:]).frames.shape
     with pytest.raises(DatasetError, match="names no part"):
         ds.load("7:x")
+    # Pooled action statistics equal those of all the episodes together.
+    from wpe.data.dataset import action_stats
+
+    every = [ds.load(r.episode_id).actions for r in ds.records()]
+    for name in ("mean", "std", "min", "max"):
+        assert np.allclose(ds.info.action_stats[name], action_stats(every)[name], atol=1e-6), name
     with pytest.raises(DatasetError, match="height=64 differs"):
         open_datasets([a, tmp_path / "big"])

@@ -16,7 +16,7 @@ from pathlib import Path
 
 from wpe.evaluation.evaluate import SIM_REWARD, EvalConfig, evaluate
 from wpe.evaluation.store import EpisodeKey, EpisodeResult, ResultStore
-from wpe.suite import SUITE_DIR, Suite, SuiteError, show
+from wpe.suite import SUITE_DIR, Suite, SuiteError
 
 RUN_ID = "demo"
 
@@ -40,8 +40,9 @@ def load_truth(suite: Suite, store: ResultStore, specs: dict[str, str], tasks: t
             dst.parent.mkdir(parents=True, exist_ok=True)
             shutil.copyfile(suite.root / "videos" / row["video"], dst)
         plan.append((key, row["index"]))
-        added += store.record(EpisodeResult(key, row["index"], "ok", bool(row["success"]), float(row["success"]),
-                                            video))
+        success = None if row["success"] is None else bool(row["success"])
+        added += store.record(EpisodeResult(key, row["index"], "ok", success,
+                                            None if success is None else float(success), video))
     store.plan(plan)
     return added
 
@@ -63,17 +64,24 @@ def run_demo(out: str | Path, episodes: int = 4, tasks: tuple[str, ...] | None =
     store_path = out / "results.db"
     common = dict(policies=tuple(specs.values()), tasks=tuple(tasks), seed=suite.seed, max_steps=suite.max_steps,
                   run_id=RUN_ID, batch_size=batch_size)
+    with ResultStore(store_path) as store:
+        # Shipped and measured truth share keys: mixing them in one store would pass one off as the other.
+        measured = any(r.timings for r in store.results(env="metaworld", reward=SIM_REWARD, run_id=RUN_ID))
+        shipped = bool(store.results(env="metaworld", reward=SIM_REWARD, run_id=RUN_ID)) and not measured
+        if (verify_truth and shipped) or (not verify_truth and measured):
+            raise SuiteError(f"{store_path} already holds {'shipped' if shipped else 'measured'} true values; "
+                             "use a fresh --out for " + ("--verify-truth" if verify_truth else "the shipped values"))
+        if not verify_truth:
+            load_truth(suite, store, specs, tuple(tasks))
     if verify_truth:
         evaluate(EvalConfig(**common, env="metaworld", episodes=suite.true_episodes), store_path, progress)
-    else:
-        with ResultStore(store_path) as store:
-            load_truth(suite, store, specs, tuple(tasks))
-    wpe_env = f"worldmodel:{show(suite.world_model)}"
+    wpe_env = suite.env
     summary = evaluate(EvalConfig(**common, env=wpe_env, reward=suite.reward, episodes=episodes), store_path,
                        progress)
+    cells = {(p, t) for p in specs.values() for t in tasks}  # a store may hold cells of earlier calls
     with ResultStore(store_path) as store:
-        wpe = store.outcomes(wpe_env, suite.reward, RUN_ID)
-        true = store.outcomes("metaworld", SIM_REWARD, RUN_ID)
+        wpe = {c: x for c, x in store.outcomes(wpe_env, suite.reward, RUN_ID).items() if c in cells}
+        true = {c: x for c, x in store.outcomes("metaworld", SIM_REWARD, RUN_ID).items() if c in cells}
     result = agreement(wpe, true)
     write_table(result, out / "agreement.md")
     write_json(out / "agreement.json", result.to_dict())

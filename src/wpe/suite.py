@@ -21,7 +21,6 @@ The suite directory it packs is what `wpe demo` reads.
 from __future__ import annotations
 
 import json
-import os
 import shutil
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -54,10 +53,20 @@ class SuiteError(WpeError):
     """The suite directory is missing or incomplete."""
 
 
-def show(path: Path) -> str:
-    """A path as short as it can be written from here (specs appear in tables and plots)."""
-    rel = os.path.relpath(path)
-    return rel if not rel.startswith("..") else str(path)
+def policy_spec(spec: str, name: str, opts: dict) -> str:
+    """The spec a ``suite:NAME[?root=DIR]`` policy stands for. Suite policies are stored under these
+    short names, so results do not depend on where the suite or the working directory is."""
+    from wpe.policies.base import BAD_SPEC, PolicyError
+
+    if set(opts) - {"root"}:
+        raise PolicyError(spec, BAD_SPEC, f"suite policies take only a root= option, got {sorted(opts)}")
+    try:
+        suite = Suite.load(opts.get("root", SUITE_DIR))
+    except SuiteError as exc:
+        raise PolicyError(spec, BAD_SPEC, str(exc)) from None
+    if name not in suite.policies:
+        raise PolicyError(spec, BAD_SPEC, f"unknown suite policy {name!r}; the suite has {list(suite.policies)}")
+    return suite.policies[name].replace("{root}", str(suite.root.resolve()))
 
 
 @dataclass
@@ -85,17 +94,24 @@ class Suite:
 
     @property
     def reward(self) -> str:
-        return f"classifier:{show(self.root / 'reward.safetensors')}"
+        return f"classifier:{(self.root / 'reward.safetensors').resolve()}"
+
+    @property
+    def env(self) -> str:
+        return f"worldmodel:{self.world_model.resolve()}"
 
     def specs(self, names: list[str] | None = None) -> dict[str, str]:
+        """name -> ``suite:NAME`` spec (with the root when it is not the repository's suite)."""
         names = names or list(self.policies)
         if unknown := sorted(set(names) - set(self.policies)):
             raise SuiteError(f"unknown policies {unknown}; the suite has {list(self.policies)}")
-        return {n: self.policies[n].replace("{root}", show(self.root)) for n in names}
+        root = "" if self.root.resolve() == SUITE_DIR.resolve() else f"?root={self.root.resolve()}"
+        return {n: f"suite:{n}{root}" for n in names}
 
 
 def family(root: Path) -> dict[str, str]:
-    return {n: s.replace("{root}", show(root)) for n, s in POLICIES.items()}
+    """The recipe's policies as plain specs over the checkpoints in ``root``/policies."""
+    return {n: s.replace("{root}", str(root.resolve())) for n, s in POLICIES.items()}
 
 
 # --- the recipe ----------------------------------------------------------------------------
@@ -175,7 +191,7 @@ def pack(work: Path, out: Path, truth_store: Path | None = None, truth_run: str 
             (out / "videos" / video).parent.mkdir(parents=True, exist_ok=True)
             shutil.copyfile(store_path.parent / r.video, out / "videos" / video)
         episodes.append({"policy": names[r.key.policy], "task": r.key.task, "seed": r.key.seed,
-                         "index": r.episode_index, "success": bool(r.success), "video": video})
+                         "index": r.episode_index, "success": r.success, "video": video})
     if not episodes:
         raise SuiteError(f"{store_path}: no ok Meta-World episodes of run {truth_run!r} for the suite's policies")
     write_json(out / "truth.json", {"source": "Meta-World (metaworld 3.1.1), success at any step", "episodes": episodes})
@@ -185,10 +201,10 @@ def pack(work: Path, out: Path, truth_store: Path | None = None, truth_run: str 
 
 
 STAGES: dict[str, tuple[str, Callable[[Path], None]]] = {
-    "data": ("data/meta.json", _data),
+    "data": ("data.done", _data),
     "codec": ("codec/codec.json", _codec),
     "world_model": ("world_model/latest.json", _world_model),
-    "policies": (f"policies/bc-{BC_STEPS[-1]:04d}.safetensors", _policies),
+    "policies": ("policies.done", _policies),
     "reward_data": ("reward_data.done", lambda w: _rollouts(w, "reward_data", REWARD_SEED, REWARD_EPISODES,
                                                            str(w / "reward_data"))),
     "reward": ("reward.safetensors", _reward),
@@ -196,16 +212,19 @@ STAGES: dict[str, tuple[str, Callable[[Path], None]]] = {
 }
 
 
-def reproduce(work: str | Path, out: str | Path, stages: list[str] | None = None) -> Path:
-    """Run the recipe's stages into ``work`` (skipping complete ones) and pack the suite into ``out``."""
+def reproduce(work: str | Path, out: str | Path, stages: list[str] | None = None) -> Path | None:
+    """Run the recipe's stages into ``work`` (skipping complete ones; a ``.done`` marker is written
+    only when a stage returns) and, once every stage is complete, pack the suite into ``out``."""
     work = Path(work)
     work.mkdir(parents=True, exist_ok=True)
-    for name in stages or list(STAGES):
+    for name in [s for s in STAGES if s in (stages or STAGES)]:  # recipe order, whatever the order asked
         marker, run = STAGES[name]
         if name == "world_model" or not (work / marker).exists():  # training resumes to its last step
             print(f"== stage {name}", flush=True)
             run(work)
             if marker.endswith(".done"):
                 (work / marker).write_text("ok\n")
+    if not all((work / marker).exists() for marker, _ in STAGES.values()):
+        return None
     print("== stage pack", flush=True)
     return pack(work, Path(out))

@@ -46,7 +46,8 @@ def test_train_writes_a_loadable_run(grid_data, identity_codec, tmp_path):
     shipped = export_run(run, tmp_path / "shipped", "bf16")
     assert sorted(p.name for p in (shipped / "checkpoints").rglob("*.safetensors")) == ["ema.safetensors"]
     exported = load_world_model(shipped)
-    assert exported.step == 4 and exported.config == wm.config
+    assert exported.step == 4 and exported.config["model"] == wm.config["model"]
+    assert "path" not in exported.config["data"]  # this machine's paths do not travel
     for (name, a), b in zip(wm.model.state_dict().items(), exported.model.state_dict().values()):
         assert b.dtype == a.dtype and torch.equal(b, a.to(torch.bfloat16).to(a.dtype)), name
     with pytest.raises(CheckpointError, match="no 'model' weights"):

@@ -11,7 +11,7 @@ from typing import Any
 from wpe.evaluation.evaluate import SIM_REWARD, EvalConfig
 
 
-def _csv(text: str) -> tuple[str, ...]:
+def csv_list(text: str) -> tuple[str, ...]:
     return tuple(s.strip() for s in text.split(",") if s.strip())
 
 
@@ -21,7 +21,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     e.add_argument("--policy", required=True, action="append", dest="policies",
                    help="policy spec (repeat for several), e.g. bc:runs/bc/final.safetensors, noise(0.3):bc:...")
     e.add_argument("--env", required=True, help="'metaworld' (the true simulator) or 'worldmodel:RUN'")
-    e.add_argument("--tasks", required=True, type=_csv, help="comma-separated Meta-World tasks, e.g. reach-v3,push-v3")
+    e.add_argument("--tasks", required=True, type=csv_list, help="comma-separated Meta-World tasks, e.g. reach-v3,push-v3")
     e.add_argument("--episodes", type=int, default=d.episodes, help="rollouts per (policy, task)")
     e.add_argument("--reward", default=SIM_REWARD,
                    help="'sim' (simulator success; metaworld only), classifier:PATH or vlm[:MODEL[@URL]]")
@@ -107,15 +107,9 @@ def run_evaluate(args: argparse.Namespace) -> int:
 
 
 def _outcomes(stores: list[str], env: str, reward: str, run_id: str | None) -> dict[tuple[str, str], list[Any]]:
-    from wpe.evaluation.store import ResultStore, StoreError
+    from wpe.evaluation.store import StoreError, pooled_outcomes
 
-    out: dict[tuple[str, str], list[Any]] = {}
-    for path in stores:
-        if not Path(path).is_file():
-            raise StoreError(f"{path}: no such results store")
-        with ResultStore(path) as store:
-            for cell, x in store.outcomes(env, reward, run_id).items():
-                out.setdefault(cell, []).extend(x)
+    out = pooled_outcomes(stores, env, reward, run_id)
     if not out:
         raise StoreError(f"{', '.join(stores)}: no episodes of env {env!r} with reward {reward!r}"
                          + (f" in run {run_id!r}" if run_id else ""))

@@ -26,7 +26,9 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return int(args.func(args) or 0)
     except WpeError as e:
-        print(f"wpe: error: {e}", file=sys.stderr)
+        from wpe.policies.base import scrub_spec
+
+        print(f"wpe: error: {scrub_spec(str(e))}", file=sys.stderr)  # errors may quote a spec with credentials
         return 2
 
 

@@ -23,7 +23,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
     p = sub.add_parser("train", help="train the world model (torchrun for several processes)")
     p.add_argument("--data", required=True, action="append", help="dataset directory (repeat to train on several)")
-    p.add_argument("--codec", required=True, help="codec directory (from train-codec)")
+    p.add_argument("--codec", help="codec directory (from train-codec); --resume and --init-from use the run's own")
     p.add_argument("--out", required=True, help="run directory")
     p.add_argument("--preset", choices=sorted(PRESETS), default="cpu")
     p.add_argument("--resume", action="store_true", help="continue the run in --out exactly where it stopped")
@@ -72,7 +72,7 @@ def run_train_codec(args: argparse.Namespace) -> int:
 
 def run_train(args: argparse.Namespace) -> int:
     from wpe.training.latents import DEFAULT_CACHE
-    from wpe.training.world_model import TrainConfig, train
+    from wpe.training.world_model import TrainConfig, TrainingError, train
 
     cfg = TrainConfig(
         preset=args.preset, steps=args.steps, batch_size=args.batch_size, clip_length=args.clip_length,
@@ -81,7 +81,9 @@ def run_train(args: argparse.Namespace) -> int:
         precision=args.precision, context_prob=args.context_prob, val_every=args.val_every,
         ckpt_every=args.ckpt_every, seed=args.seed, model_overrides=json.loads(args.model), init_from=args.init_from,
     )
-    metrics = train(args.data, args.codec, args.out, cfg, resume=args.resume,
+    if not (args.codec or args.resume or args.init_from):
+        raise TrainingError("--codec is needed to start a run (with --resume or --init-from the run's codec is used)")
+    metrics = train(args.data, args.codec or "", args.out, cfg, resume=args.resume,
                     cache_dir=None if args.no_cache else DEFAULT_CACHE)
     print(json.dumps(metrics, indent=2))
     return 0

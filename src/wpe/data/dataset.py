@@ -148,8 +148,9 @@ def open_dataset(path: str | Path, camera: str | None = None) -> Dataset:
 
 class ConcatDataset(Dataset):
     """Several datasets read as one. Episode ids get the part's index as a prefix (``"1:train/x"``)
-    so they stay unique; ``info`` is the first part's, and every part must share its frame size
-    and action dimension."""
+    so they stay unique. Every part must share frame size, action dimension, frame rate and
+    camera; ``info`` is the first part's with action statistics pooled over all parts (mean and
+    std exact, weighted by frames; min/max exact; q01/q99 the outermost of the parts')."""
 
     format_name = "concat"
 
@@ -158,16 +159,18 @@ class ConcatDataset(Dataset):
             raise DatasetError(Path("."), "no datasets given")
         first = parts[0].info
         for part in parts[1:]:
-            for name in ("height", "width", "action_dim"):
+            for name in ("height", "width", "action_dim", "fps", "camera"):
                 if getattr(part.info, name) != getattr(first, name):
                     raise DatasetError(part.path, f"{name}={getattr(part.info, name)} differs from "
                                                   f"{getattr(first, name)} in {parts[0].path}", name)
         super().__init__(parts[0].path)
         self.parts = list(parts)
+        self.complete = all(getattr(p, "complete", True) for p in parts)
+        self._info = replace(first, action_stats=_pool_stats(parts))
 
     @property
     def info(self) -> DatasetInfo:
-        return self.parts[0].info
+        return self._info
 
     def records(self) -> list[EpisodeRecord]:
         return [replace(r, episode_id=f"{i}:{r.episode_id}") for i, p in enumerate(self.parts) for r in p.records()]
@@ -177,6 +180,20 @@ class ConcatDataset(Dataset):
         if not index.isdigit() or int(index) >= len(self.parts):
             raise DatasetError(self.path, f"episode id {episode_id!r} names no part of this concatenation")
         return self.parts[int(index)].load(inner)
+
+
+def _pool_stats(parts: Sequence[Dataset]) -> dict[str, list[float]]:
+    stats = [p.info.action_stats for p in parts]
+    if not all(stats):
+        return {}
+    n = np.array([sum(r.length for r in p.records()) for p in parts], np.float64)[:, None]
+    mean = np.array([s["mean"] for s in stats])
+    var = np.array([s["std"] for s in stats]) ** 2
+    pooled = (n * mean).sum(0) / n.sum()
+    std = np.sqrt(np.maximum((n * (var + mean**2)).sum(0) / n.sum() - pooled**2, 0.0))
+    return {"mean": pooled.tolist(), "std": std.tolist(),
+            "min": np.min([s["min"] for s in stats], 0).tolist(), "max": np.max([s["max"] for s in stats], 0).tolist(),
+            "q01": np.min([s["q01"] for s in stats], 0).tolist(), "q99": np.max([s["q99"] for s in stats], 0).tolist()}
 
 
 def open_datasets(paths: str | Path | Sequence[str | Path], camera: str | None = None) -> Dataset:

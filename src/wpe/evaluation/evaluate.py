@@ -6,7 +6,7 @@ same frames, frame rate and chunk rules in both. World-model rollouts start from
 simulator's first frame of the same scene seed the true run uses, and every policy instance
 is reset with that seed, so a noisy policy draws the same noise in both runs.
 
-Episodes are planned in the results store first and each is stored the moment it ends: a
+Episodes are planned in the results store first and each is stored as soon as its batch ends: a
 killed run started again runs only what is missing. A policy that fails (wrong shape, NaN,
 time-out, disconnect, an exception) ends only its own episode, which is stored as an error
 with the reason; errors are never counted as success or failure.
@@ -17,7 +17,7 @@ from __future__ import annotations
 import hashlib
 import re
 import time
-from collections.abc import Iterable
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -88,6 +88,8 @@ class EvalConfig:
                                   "have: pass a reward model (classifier:PATH, vlm[:MODEL[@URL]])")
         if self.record and self.env != "metaworld":
             raise EvaluationError(f"record: only true-simulator episodes are recorded as data, not {self.env!r}")
+        if self.record and self.shard:
+            raise EvaluationError("record: shards would overwrite each other's dataset index; record unsharded")
 
     @property
     def world_model_run(self) -> str | None:
@@ -111,8 +113,9 @@ class Summary:
     error_reasons: dict[str, int] = field(default_factory=dict)
 
     def table(self) -> str:
-        lines = [f"{self.env}, reward {self.reward}: success rate ± SE (groups of 8) [95% bootstrap]",
-                 "", "| policy | task | n | success | errors |", "|---|---|---|---|---|"]
+        lines = [f"{self.env}, reward {self.reward}: success rate ± SE (over groups of 8 episodes; per episode "
+                 "with fewer than 16) [95% bootstrap]", "",
+                 "| policy | task | n | success | errors or no verdict |", "|---|---|---|---|---|"]
         for (p, t), e in sorted(self.estimates.items()):
             lines.append(f"| {p} | {t} | {e.n} | {e.mean:.3f} ± {e.se:.3f} [{e.low:.3f}, {e.high:.3f}] | "
                          f"{e.n_errors} |")
@@ -149,14 +152,19 @@ class Evaluator:
             from wpe.reward.base import make_reward
 
             self._reward = make_reward(cfg.reward)
-        for spec in cfg.policies:  # a bad spec fails now, not after hours of other policies
-            make_policy(spec, action_dim=self.action_dim, seed=cfg.seed).close()
+        # Store keys hold specs scrubbed of credentials; policies are built from the raw ones.
+        self._specs: dict[str, str] = {}
+        for spec in cfg.policies:
+            key = scrub_spec(spec)
+            if self._specs.setdefault(key, spec) != spec:
+                raise EvaluationError(f"two policy specs differ only in credentials and would share results: {key}")
+            make_policy(spec, action_dim=self.action_dim, seed=cfg.seed).close()  # fail now, not hours later
 
     @property
     def action_dim(self) -> int:
         from wpe.sim.metaworld import MetaWorldSim
 
-        return int(self._wm.config["data"]["action_dim"]) if self._wm else MetaWorldSim.action_dim
+        return self._wm.action_dim if self._wm else MetaWorldSim.action_dim
 
     def plan(self) -> list[tuple[EpisodeKey, int]]:
         c = self.cfg
@@ -216,8 +224,9 @@ class Evaluator:
         raise PolicyError(policy.name, WRONG_SHAPE, f"{self.cfg.max_calls} calls gave {n} actions, not a multiple "
                                                     f"of the frame skip {k}")
 
-    def run_batch(self, task: str, entries: list[tuple[EpisodeKey, int]]) -> list[EpisodeResult]:
-        """Roll out one batch of episodes of ``task`` together and judge them."""
+    def run_batch(self, task: str, entries: list[tuple[EpisodeKey, int]]) -> Iterator[EpisodeResult]:
+        """Roll out one batch of episodes of ``task`` together (they end together) and yield each
+        one's result as soon as it is judged."""
         seeds = [k.seed for k, _ in entries]
         t0 = time.perf_counter()
         env, obs, info = self._start(task, seeds)
@@ -225,43 +234,49 @@ class Evaluator:
         instructions = [str(s) for s in info["instruction"]]
         policy_s, errors = [0.0] * n, [None] * n
         policies: list[Policy | None] = []
-        for i, (key, _) in enumerate(entries):
-            try:
-                p = make_policy(key.policy, action_dim=self.action_dim, seed=key.seed)
-                p.reset(instructions[i], key.seed)
-                policies.append(p)
-            except Exception as exc:  # e.g. a policy server that is down: this episode errs
-                policies.append(None)
-                errors[i] = _reason(exc)
-                env.stop([i])
-        history = [[o] for o in obs]
-        executed: list[list[np.ndarray]] = [[] for _ in range(n)]
-        env_s = time.perf_counter() - t0
-        while not env.done.all():
-            chunks: list[np.ndarray] = [np.zeros((k, self.action_dim), np.float32)] * n
-            for i in np.flatnonzero(~env.done):
-                start = time.perf_counter()
+        try:
+            for i, (key, _) in enumerate(entries):
                 try:
-                    frames = np.stack(history[i][-self.cfg.history:])
-                    chunks[i] = self._chunk(policies[i], frames, instructions[i], k)
-                except Exception as exc:
+                    p = make_policy(self._specs[key.policy], action_dim=self.action_dim, seed=key.seed)
+                    p.reset(instructions[i], key.seed)
+                    policies.append(p)
+                except Exception as exc:  # e.g. a policy server that is down: this episode errs
+                    policies.append(None)
                     errors[i] = _reason(exc)
                     env.stop([i])
-                policy_s[i] += time.perf_counter() - start
-            if env.done.all():
-                break
-            start = time.perf_counter()
-            obs, _, _, _, info = env.step(chunks)
-            env_s += time.perf_counter() - start
-            for i in np.flatnonzero(info["active"]):
-                history[i].append(obs[i])
-                executed[i].append(np.clip(chunks[i], env.action_low, env.action_high))
-        for p in policies:
-            if p is not None:
-                p.close()
-        return [self._finish(env, info, i, key, index, errors[i], {"policy_s": policy_s[i], "env_s": env_s / n},
-                             executed[i])
-                for i, (key, index) in enumerate(entries)]
+            history = [[o] for o in obs]
+            executed: list[list[np.ndarray]] = [[] for _ in range(n)]
+            env_s = time.perf_counter() - t0
+            while not env.done.all():
+                chunks: list[np.ndarray] = [np.zeros((k, self.action_dim), np.float32)] * n
+                for i in np.flatnonzero(~env.done):
+                    start = time.perf_counter()
+                    try:
+                        frames = np.stack(history[i][-self.cfg.history:])
+                        chunks[i] = self._chunk(policies[i], frames, instructions[i], k)
+                    except Exception as exc:
+                        errors[i] = _reason(exc)
+                        env.stop([i])
+                    policy_s[i] += time.perf_counter() - start
+                if env.done.all():
+                    break
+                start = time.perf_counter()
+                obs, _, _, _, info = env.step(chunks)
+                env_s += time.perf_counter() - start
+                for i in np.flatnonzero(info["active"]):
+                    history[i].append(obs[i])
+                    executed[i].append(np.clip(chunks[i], env.action_low, env.action_high))
+        finally:
+            for p in policies:
+                if p is not None:
+                    p.close()
+        for i, (key, index) in enumerate(entries):
+            timings = {"policy_s": policy_s[i], "env_s": env_s / n}
+            try:
+                yield self._finish(env, info, i, key, index, errors[i], timings, executed[i])
+            except Exception as exc:  # e.g. disk full writing the video: this episode errs, the rest are kept
+                yield EpisodeResult(key, index, "error", timings=timings,
+                                    error=f"{RAISED}: storing the episode failed: {type(exc).__name__}: {exc}")
 
     def _record(self, env, i: int, key: EpisodeKey, success: bool, executed: list[np.ndarray]) -> None:
         """Write a finished simulator episode to the ``record`` dataset, one action per frame."""
@@ -313,8 +328,21 @@ class Evaluator:
         timings["reward_s"] = time.perf_counter() - start
         return EpisodeResult(key, index, "ok", verdict.success, verdict.score, path, timings)
 
+    def settings(self) -> dict[str, Any]:
+        """What shapes an episode's outcome besides its key; a resumed run must match them."""
+        c = self.cfg
+        out: dict[str, Any] = {"max_steps": c.max_steps, "history": c.history, "max_calls": c.max_calls,
+                               "fovy": c.fovy}
+        if self._wm is None:
+            out.update(resolution=c.resolution, camera=c.camera, frame_skip=c.frame_skip)
+        else:
+            out.update(context=c.context, horizon=c.horizon, ddim_steps=c.ddim_steps, precision=c.precision,
+                       weights=c.weights, world_model_step=self._wm.step)
+        return out
+
     def run(self) -> Summary:
         start = time.perf_counter()
+        self.store.check_settings(self.cfg.run_id, self.cfg.env, self.cfg.reward, self.settings())
         plan = self.plan()
         self.store.plan(plan)
         mine = {key for key, _ in plan}
@@ -345,19 +373,28 @@ class Evaluator:
                 yield task, [entries[j] for j in part]
 
     def estimates(self) -> dict[tuple[str, str], SuccessEstimate]:
+        """Per (policy, task), over exactly the planned episodes (a store may hold more seeds)."""
         c = self.cfg
-        outcomes = self.store.outcomes(c.env, c.reward, c.run_id)
-        wanted = {(scrub_spec(p), t) for p in c.policies for t in c.tasks}
-        return {cell: success_rate(x) for cell, x in outcomes.items() if cell in wanted and x}
+        planned = {key for key, _ in self.plan()}
+        cells: dict[tuple[str, str], list[float | None]] = {}
+        for r in self.store.results(run_id=c.run_id, env=c.env, reward=c.reward):
+            if r.key in planned:
+                ok = r.status == "ok" and r.success is not None
+                cells.setdefault((r.key.policy, r.key.task), []).append(float(r.success) if ok else None)
+        return {cell: success_rate(x) for cell, x in cells.items()}
 
-    def close(self) -> None:
-        if self._writer is not None:
-            self._writer.finalize()
-        for env in self._sims.values():
-            env.close()
-        self._sims.clear()
-        if self._reward is not None:
-            self._reward.close()
+    def close(self, finished: bool = True) -> None:
+        """Release simulators and the reward model; a finished run also completes its recorded dataset
+        (an interrupted one stays incomplete, and resumes)."""
+        try:
+            if finished and self._writer is not None:
+                self._writer.finalize()
+        finally:
+            for env in self._sims.values():
+                env.close()
+            self._sims.clear()
+            if self._reward is not None:
+                self._reward.close()
 
 
 def evaluate(cfg: EvalConfig, store_path: str | Path, progress: bool = True) -> Summary:
@@ -365,9 +402,12 @@ def evaluate(cfg: EvalConfig, store_path: str | Path, progress: bool = True) -> 
     with ResultStore(store_path) as store:
         evaluator = Evaluator(cfg, store, progress)
         try:
-            return evaluator.run()
-        finally:
-            evaluator.close()
+            summary = evaluator.run()
+        except BaseException:
+            evaluator.close(finished=False)
+            raise
+        evaluator.close()
+        return summary
 
 
 def rescore(store_path: str | Path, reward: str, from_reward: str, env: str | None = None,

@@ -49,6 +49,10 @@ CREATE TABLE IF NOT EXISTS episodes (
     UNIQUE ({", ".join(_KEY)})
 );
 CREATE INDEX IF NOT EXISTS episodes_by_cell ON episodes (env, reward, policy, task);
+CREATE TABLE IF NOT EXISTS settings (
+    run_id TEXT NOT NULL, env TEXT NOT NULL, reward TEXT NOT NULL, value TEXT NOT NULL,
+    UNIQUE (run_id, env, reward)
+);
 """
 # An error row gives way to a later ok row for the same key (a retry); nothing else is
 # ever overwritten, which keeps restarts and merges idempotent.
@@ -156,6 +160,21 @@ class ResultStore:
             self._db.executemany(f"INSERT OR IGNORE INTO plan VALUES ({', '.join('?' * 7)})", rows)
             return self._db.total_changes - before
 
+    def check_settings(self, run_id: str, env: str, reward: str, settings: dict[str, Any]) -> None:
+        """Record the settings that shape a run's episodes (episode length, sampler, ...), or check
+        they match what the run was started with: resuming with other settings would mix two
+        experiments in one cell."""
+        value = json.dumps(settings, sort_keys=True)
+        with self._db:
+            self._db.execute("INSERT OR IGNORE INTO settings VALUES (?, ?, ?, ?)", (run_id, env, reward, value))
+        row = self._db.execute("SELECT value FROM settings WHERE run_id = ? AND env = ? AND reward = ?",
+                               (run_id, env, reward)).fetchone()
+        old = json.loads(row["value"])
+        if old != settings:
+            diff = {k: (old.get(k), settings.get(k)) for k in sorted(set(old) | set(settings)) if old.get(k) != settings.get(k)}
+            raise StoreError(f"{self.path}: run {run_id!r} ({env}, {reward}) was started with other settings "
+                             f"(stored, now): {diff}; use another --run-id or store")
+
     def planned(self, run_id: str) -> list[tuple[EpisodeKey, int]]:
         rows = self._db.execute(
             "SELECT * FROM plan WHERE run_id = ? ORDER BY policy, task, env, reward, episode_index", (run_id,)
@@ -249,6 +268,7 @@ class ResultStore:
             try:
                 with self._db:
                     self._db.execute("INSERT OR IGNORE INTO plan SELECT * FROM src.plan")
+                    self._db.execute("INSERT OR IGNORE INTO settings SELECT * FROM src.settings")
                     before = self._db.total_changes
                     cols = ", ".join(_COLUMNS)
                     self._db.execute(_UPSERT.format(source=f"SELECT {cols} FROM src.episodes WHERE true"))
@@ -256,6 +276,25 @@ class ResultStore:
             finally:
                 self._db.execute("DETACH DATABASE src")
         return added
+
+
+def pooled_outcomes(stores: Iterable[str | Path], env: str, reward: str,
+                    run_id: str | None = None) -> dict[tuple[str, str], list[float | None]]:
+    """`ResultStore.outcomes` over several stores, one outcome per episode key: a merged store
+    passed beside its shards counts each episode once."""
+    seen: dict[EpisodeKey, float | None] = {}
+    where: dict[str, Any] = {"env": env, "reward": reward} | ({"run_id": run_id} if run_id else {})
+    for path in stores:
+        if not Path(path).is_file():
+            raise StoreError(f"{path}: no such results store")
+        with ResultStore(path) as store:
+            for r in store.results(**where):
+                ok = r.status == "ok" and r.success is not None
+                seen.setdefault(r.key, float(r.success) if ok else None)
+    out: dict[tuple[str, str], list[float | None]] = {}
+    for key in sorted(seen, key=lambda k: (k.policy, k.task, k.run_id, k.seed)):
+        out.setdefault((key.policy, key.task), []).append(seen[key])
+    return out
 
 
 # --- planning helpers ---------------------------------------------------------------------

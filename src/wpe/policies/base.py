@@ -15,6 +15,7 @@ Spec grammar (``make_policy``)::
               | "sweep:" opt ("," opt)*              one action dimension at a time
               | "random:" [opt ("," opt)*]           uniform actions
               | "bc:" PATH ["?" query]               image behaviour-cloning checkpoint (wpe train-policy)
+              | "suite:" NAME ["?root=" DIR]         a policy of a benchmark suite by name (wpe.suite)
               | ["py:"] MODULE.PATH ":" FACTORY ["?" query]   factory(**query)
     opt      := KEY "=" VALUE
     query    := KEY "=" VALUE ("&" KEY "=" VALUE)*
@@ -123,7 +124,7 @@ def validate_actions(actions: Any, action_dim: int | None, policy: str = "policy
 
 _WRAPPER = re.compile(r"^(noise|chunk)\(([^()]*)\):(.+)$", re.S)
 _IMPORT = re.compile(r"^([A-Za-z_][\w.]*):([A-Za-z_]\w*)(?:\?(.*))?$", re.S)
-_SCHEMES = ("openpi", "http", "replay", "sweep", "random", "bc", "py")
+_SCHEMES = ("openpi", "http", "replay", "sweep", "random", "bc", "suite", "py")
 
 
 def parse_value(text: str) -> Any:
@@ -212,6 +213,11 @@ def make_policy(spec: str, **ctx: Any) -> Policy:
 
         path, opts = split_url(rest, spec)
         return bc.build(spec, path, opts, ctx)
+    if scheme == "suite":
+        from wpe.suite import policy_spec
+
+        name, opts = split_url(rest, spec)
+        return make_policy(policy_spec(spec, name, opts), **ctx)
     target = rest if scheme == "py" else spec
     if m := _IMPORT.match(target):
         from wpe.policies import adapters

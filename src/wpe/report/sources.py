@@ -11,7 +11,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from wpe.errors import WpeError
-from wpe.evaluation.store import EpisodeResult, ResultStore
+from wpe.evaluation.store import EpisodeResult, ResultStore, pooled_outcomes
 
 Start = tuple[str, str, int]  # (policy, task, seed): the same scene and policy noise in every env
 
@@ -85,13 +85,10 @@ def load_rows(label: str, stores: list[Path], env: str, reward: str, run_id: str
     """The rows of (env, reward) in the stores; the source may be empty."""
     where = {"env": env, "reward": reward} | ({"run_id": run_id} if run_id else {})
     rows: list[Row] = []
-    outcomes: dict[tuple[str, str], list[float | None]] = {}
     for path in stores:
         with _open(path) as store:
             rows += [Row(path, r) for r in store.results(**where)]
-            for cell, x in store.outcomes(env, reward, run_id).items():
-                outcomes.setdefault(cell, []).extend(x)
-    return Source(label, env, reward, run_id, rows, outcomes)
+    return Source(label, env, reward, run_id, rows, pooled_outcomes(stores, env, reward, run_id))
 
 
 def load_source(label: str, stores: list[Path], env: str, reward: str, run_id: str | None = None) -> Source:

@@ -135,11 +135,18 @@ def export_run(run: str | Path, out: str | Path, dtype: str = "bf16") -> Path:
     step = int(json.loads((run / LATEST).read_text())["step"])
     cast = torch.bfloat16 if dtype == "bf16" else torch.float32
     tensors = {k: v.to(cast) if v.is_floating_point() else v for k, v in load_file(str(ckpt / "ema.safetensors")).items()}
-    shutil.copytree(run / "codec", out / "codec", dirs_exist_ok=True)
-    dst = out / "checkpoints" / f"step-{step:08d}"
-    dst.mkdir(parents=True, exist_ok=True)
-    with atomic_path(dst / "ema.safetensors") as tmp:
-        save_file(tensors, str(tmp), metadata={"source_run": str(run), "dtype": dtype})
-    write_json(out / CONFIG, cfg)
-    write_json(out / LATEST, {"step": step, "path": str(dst.relative_to(out))})
+    # This machine's data paths mean nothing where the export goes (episode-id resets need dataset=).
+    cfg["data"] = {k: v for k, v in cfg["data"].items() if k not in ("path", "paths")}
+    cfg["train"] = {**cfg.get("train", {}), "steps": step}
+    # Built beside the target and swapped in, so no stale files of an earlier export remain.
+    tmp = out.with_name(out.name + ".partial")
+    shutil.rmtree(tmp, ignore_errors=True)
+    shutil.copytree(run / "codec", tmp / "codec")
+    dst = tmp / "checkpoints" / f"step-{step:08d}"
+    dst.mkdir(parents=True)
+    save_file(tensors, str(dst / "ema.safetensors"), metadata={"dtype": dtype})
+    write_json(tmp / CONFIG, cfg)
+    write_json(tmp / LATEST, {"step": step, "path": str(dst.relative_to(tmp))})
+    shutil.rmtree(out, ignore_errors=True)
+    tmp.rename(out)
     return out

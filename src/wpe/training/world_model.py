@@ -8,6 +8,7 @@ noisy future frames from clean past ones and the actions in between.
 
 from __future__ import annotations
 
+import json
 import math
 import os
 import shutil
@@ -154,6 +155,7 @@ def train(data: str | Path | Sequence[str | Path], codec_dir: str | Path, run: s
         _check_data(init_cfg, info, paths[0])
         if latest_checkpoint(Path(cfg.init_from)) is None:
             raise CheckpointError(f"{cfg.init_from}: no checkpoint to start from")
+        codec_dir = Path(cfg.init_from) / "codec"  # the latent space the weights were trained in
     torch.manual_seed(cfg.seed)
 
     if resume:
@@ -164,8 +166,9 @@ def train(data: str | Path | Sequence[str | Path], codec_dir: str | Path, run: s
         steps = cfg.steps
         cfg = TrainConfig(**{**run_cfg["train"], "steps": steps})
         codec_dir = run / "codec"
-    elif (run / CONFIG).exists():
+    elif latest_checkpoint(run) is not None:
         raise TrainingError(f"{run} already holds a run; pass --resume to continue it or choose another --out")
+    # (a config without a checkpoint is a run killed before its first save: it starts afresh)
     codec = load_codec(codec_dir).to(device).eval()
     c, h, w = codec.latent_shape(info.height, info.width)
     if resume or init_cfg:  # the run's own normalisation, so training and sampling agree whatever the data says
@@ -231,8 +234,11 @@ def train(data: str | Path | Sequence[str | Path], codec_dir: str | Path, run: s
     else:
         if init_cfg:
             init = latest_checkpoint(Path(cfg.init_from))
-            load_weights(model, init / "model.safetensors")
+            # An exported run keeps only its EMA weights: then both networks start from them.
+            raw = init / "model.safetensors"
+            load_weights(model, raw if raw.is_file() else init / "ema.safetensors")
             load_weights(ema.module, init / "ema.safetensors")
+            ema.updates = int(json.loads((Path(cfg.init_from) / "latest.json").read_text())["step"])
         run_config = {
             "format": "wpe-world-model", "version": 1,
             "model": asdict(model_cfg), "schedule": asdict(ScheduleConfig()),
