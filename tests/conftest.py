@@ -7,8 +7,18 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 from pathlib import Path  # noqa: E402
 
 import pytest  # noqa: E402
+import torch  # noqa: E402
 
 TINY = {"dim": 32, "depth": 1, "num_heads": 2, "patch_size": 4}
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    """Tiny tensors: OpenMP synchronisation across threads costs more than it saves."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
 
 
 @pytest.fixture(scope="session")

@@ -14,7 +14,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import torch
 
 from wpe.cli.main import main
 from wpe.collect import CollectConfig, collect
@@ -29,13 +28,6 @@ from wpe.training.world_model import TrainConfig, train
 HERE = Path(__file__).parent
 NOISY = "noise(0.5):random:"
 
-
-@pytest.fixture(autouse=True)
-def one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
 
 
 @pytest.fixture(scope="session")

@@ -22,13 +22,6 @@ from wpe.training.world_model import TrainConfig, train
 FAST = ["--ddim-steps", "2", "--precision", "fp32"]
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
-
 
 @pytest.fixture(scope="session")
 def mw_run(tmp_path_factory) -> Path:

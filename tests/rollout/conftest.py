@@ -1,4 +1,4 @@
-"""The tiny trained run (`grid_run`, in tests/conftest.py) loaded for the rollout tests, and one-thread torch."""
+"""The tiny trained run (`grid_run`, in tests/conftest.py) loaded for the rollout tests."""
 
 from __future__ import annotations
 
@@ -7,14 +7,6 @@ import torch
 
 from wpe.training.checkpoint import WorldModel, load_world_model
 
-
-@pytest.fixture(autouse=True)
-def one_thread():
-    """Tiny tensors: OpenMP synchronisation across threads costs more than it saves."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
 
 
 def randomise(wm: WorldModel, std: float = 0.2, seed: int = 0) -> WorldModel:

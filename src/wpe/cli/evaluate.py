@@ -50,13 +50,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     e.set_defaults(func=run_evaluate)
 
     c = sub.add_parser("compare", help="agreement of world-model values with true values over policies")
-    c.add_argument("--store", required=True, action="append", dest="stores", help="results store(s) to read")
-    c.add_argument("--wpe-env", required=True, help="env of the estimates, e.g. worldmodel:RUN")
-    c.add_argument("--wpe-reward", required=True, help="reward source of the estimates, e.g. classifier:PATH")
-    c.add_argument("--true-env", default="metaworld")
-    c.add_argument("--true-reward", default=SIM_REWARD)
-    c.add_argument("--run-id", help="only this evaluation run (default: all in the store)")
-    c.add_argument("--n-boot", type=int, default=1000)
+    add_comparison_args(c)
     c.add_argument("--out", help="directory for agreement.json, agreement.md and scatter.png")
     c.set_defaults(func=run_compare)
 
@@ -72,6 +66,17 @@ def register(sub: argparse._SubParsersAction) -> None:
     m.add_argument("--into", required=True, help="the store to merge into")
     m.add_argument("sources", nargs="+", help="shard stores")
     m.set_defaults(func=run_merge)
+
+
+def add_comparison_args(p: argparse.ArgumentParser) -> None:
+    """The stores and the two (env, reward) sources that `compare` and `report` set side by side."""
+    p.add_argument("--store", required=True, action="append", dest="stores", help="results store(s) to read")
+    p.add_argument("--wpe-env", required=True, help="env of the estimates, e.g. worldmodel:RUN")
+    p.add_argument("--wpe-reward", required=True, help="reward source of the estimates, e.g. classifier:PATH")
+    p.add_argument("--true-env", default="metaworld")
+    p.add_argument("--true-reward", default=SIM_REWARD)
+    p.add_argument("--run-id", help="only this evaluation run (default: all in the stores)")
+    p.add_argument("--n-boot", type=int, default=1000, help="bootstrap resamples of the intervals")
 
 
 def _torchrun_shard() -> str | None:
