@@ -9,11 +9,13 @@ inside a stage):
 3. ``world_model``  the ``cpu`` DiT, frame skip 4
 4. ``policies``     behaviour cloning from pixels; checkpoints of graded training budget
 5. ``reward_data``  the policy family rolled out in Meta-World on scenes 2000+, labelled by the
-                    simulator: the failures a success classifier must learn to recognise
-6. ``reward``       the success classifier, on ``reward_data`` + ``data``
-7. ``truth``        the family's true values in Meta-World on scenes 1000+ (the evaluation scenes)
-8. ``pack``         the shipped directory: exported world model (bf16 EMA weights), classifier,
-                    policies, true outcomes and the first seed's true videos
+                    simulator: the failures a success classifier must learn to recognise, and
+                    what the policies do, which expert data never shows the world model
+6. ``world_model_tuned``  the world model fine-tuned on ``data`` + ``reward_data``
+7. ``reward``       the success classifier, on ``reward_data`` + ``data``
+8. ``truth``        the family's true values in Meta-World on scenes 1000+ (the evaluation scenes)
+9. ``pack``         the shipped directory: exported tuned world model (bf16 EMA weights),
+                    classifier, policies, true outcomes and the first seed's true videos
 
 The suite directory it packs is what `wpe demo` reads.
 """
@@ -140,6 +142,17 @@ def _world_model(work: Path) -> None:
     train(work / "data", work / "codec", run, cfg, resume=(run / "latest.json").is_file(), cache_dir=DEFAULT_CACHE)
 
 
+def _world_model_tuned(work: Path) -> None:
+    from wpe.training.latents import DEFAULT_CACHE
+    from wpe.training.world_model import TrainConfig, train
+
+    run = work / "world_model_tuned"
+    cfg = TrainConfig(frame_skip=4, clip_length=8, batch_size=8, lr=1e-4, warmup_steps=50, steps=1500,
+                      ckpt_every=250, val_every=500, init_from=str(work / "world_model"))
+    train([work / "data", work / "reward_data"], "", run, cfg, resume=(run / "latest.json").is_file(),
+          cache_dir=DEFAULT_CACHE)
+
+
 def _policies(work: Path) -> None:
     from wpe.policies.bc import BCConfig, train_bc
 
@@ -171,7 +184,7 @@ def pack(work: Path, out: Path, truth_store: Path | None = None, truth_run: str 
     from wpe.training.checkpoint import export_run
 
     out.mkdir(parents=True, exist_ok=True)
-    export_run(work / "world_model", out / "world_model", "bf16")
+    export_run(work / "world_model_tuned", out / "world_model", "bf16")
     shutil.copyfile(work / "reward.safetensors", out / "reward.safetensors")
     (out / "policies").mkdir(exist_ok=True)
     for step in BC_STEPS:
@@ -207,6 +220,7 @@ STAGES: dict[str, tuple[str, Callable[[Path], None]]] = {
     "policies": ("policies.done", _policies),
     "reward_data": ("reward_data.done", lambda w: _rollouts(w, "reward_data", REWARD_SEED, REWARD_EPISODES,
                                                            str(w / "reward_data"))),
+    "world_model_tuned": ("world_model_tuned/latest.json", _world_model_tuned),
     "reward": ("reward.safetensors", _reward),
     "truth": ("truth.done", lambda w: _rollouts(w, "truth", TRUE_SEED, TRUE_EPISODES, None)),
 }
@@ -219,7 +233,7 @@ def reproduce(work: str | Path, out: str | Path, stages: list[str] | None = None
     work.mkdir(parents=True, exist_ok=True)
     for name in [s for s in STAGES if s in (stages or STAGES)]:  # recipe order, whatever the order asked
         marker, run = STAGES[name]
-        if name == "world_model" or not (work / marker).exists():  # training resumes to its last step
+        if name.startswith("world_model") or not (work / marker).exists():  # training resumes to its last step
             print(f"== stage {name}", flush=True)
             run(work)
             if marker.endswith(".done"):
