@@ -205,8 +205,14 @@ def pack(work: Path, out: Path, truth_store: Path | None = None, truth_run: str 
             shutil.copyfile(store_path.parent / r.video, out / "videos" / video)
         episodes.append({"policy": names[r.key.policy], "task": r.key.task, "seed": r.key.seed,
                          "index": r.episode_index, "success": r.success, "video": video})
-    if not episodes:
-        raise SuiteError(f"{store_path}: no ok Meta-World episodes of run {truth_run!r} for the suite's policies")
+    want = set(range(TRUE_SEED, TRUE_SEED + TRUE_EPISODES))
+    cells: dict[tuple[str, str], set[int]] = {}
+    for e in episodes:
+        cells.setdefault((e["policy"], e["task"]), set()).add(e["seed"])
+    short = sorted(f"{p}/{t}" for p in POLICIES for t in TASKS if cells.get((p, t)) != want)
+    if short:  # suite.json promises these scenes for every cell; errored or missing episodes break that
+        raise SuiteError(f"{store_path}: run {truth_run!r} lacks ok episodes of scenes {min(want)}-{max(want)} "
+                         f"for {short[:5]}{' ...' if len(short) > 5 else ''}")
     write_json(out / "truth.json", {"source": "Meta-World (metaworld 3.1.1), success at any step", "episodes": episodes})
     write_json(out / "suite.json", {"name": "metaworld-5", "tasks": list(TASKS), "policies": POLICIES,
                                     "seed": TRUE_SEED, "true_episodes": TRUE_EPISODES, "max_steps": MAX_STEPS})
