@@ -4,15 +4,15 @@ from __future__ import annotations
 
 import argparse
 
-from wpe.cli.evaluate import csv_list
+from wpe.cli.args import comma_list
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("demo", help="rank the shipped policy family in the shipped world model; write report.html")
     p.add_argument("--out", default="demo_out", help="output directory (results store, report); resumable")
     p.add_argument("--episodes", type=int, default=4, help="world-model rollouts per (policy, task)")
-    p.add_argument("--tasks", type=csv_list, help="a subset of the suite's tasks (comma-separated)")
-    p.add_argument("--policies", type=csv_list, help="a subset of the suite's policy names (comma-separated)")
+    p.add_argument("--tasks", type=comma_list(), help="a subset of the suite's tasks (comma-separated)")
+    p.add_argument("--policies", type=comma_list(), help="a subset of the suite's policy names (comma-separated)")
     p.add_argument("--batch-size", type=int, default=14, help="world-model rollouts advanced together")
     p.add_argument("--verify-truth", action="store_true",
                    help="measure the true values in Meta-World instead of reading the shipped ones (use a fresh --out)")
@@ -22,7 +22,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     r = sub.add_parser("reproduce", help="rebuild every artifact of the metaworld-5 suite from nothing (resumable)")
     r.add_argument("--work", default="runs/metaworld-5", help="directory for the stages' outputs")
     r.add_argument("--out", default="runs/metaworld-5/suite", help="suite directory to pack (wpe demo --suite)")
-    r.add_argument("--stages", type=csv_list, help="only these stages (default: all, in order)")
+    r.add_argument("--stages", type=comma_list(), help="only these stages (default: all, in order)")
     r.set_defaults(func=run_reproduce)
 
 

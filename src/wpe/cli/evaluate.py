@@ -8,11 +8,8 @@ import os
 from pathlib import Path
 from typing import Any
 
+from wpe.cli.args import comma_list
 from wpe.evaluation.evaluate import SIM_REWARD, EvalConfig
-
-
-def csv_list(text: str) -> tuple[str, ...]:
-    return tuple(s.strip() for s in text.split(",") if s.strip())
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -21,7 +18,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     e.add_argument("--policy", required=True, action="append", dest="policies",
                    help="policy spec (repeat for several), e.g. bc:runs/bc/final.safetensors, noise(0.3):bc:...")
     e.add_argument("--env", required=True, help="'metaworld' (the true simulator) or 'worldmodel:RUN'")
-    e.add_argument("--tasks", required=True, type=csv_list, help="comma-separated Meta-World tasks, e.g. reach-v3,push-v3")
+    e.add_argument("--tasks", required=True, type=comma_list(), help="comma-separated Meta-World tasks, e.g. reach-v3,push-v3")
     e.add_argument("--episodes", type=int, default=d.episodes, help="rollouts per (policy, task)")
     e.add_argument("--reward", default=SIM_REWARD,
                    help="'sim' (simulator success; metaworld only), classifier:PATH or vlm[:MODEL[@URL]]")

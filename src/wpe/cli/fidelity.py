@@ -7,12 +7,7 @@ import time
 from dataclasses import asdict
 from pathlib import Path
 
-
-def _ints(s: str) -> tuple[int, ...]:
-    try:
-        return tuple(int(x) for x in s.split(",") if x)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected comma-separated integers, got '{s}'") from None
+from wpe.cli.args import comma_list
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -55,14 +50,14 @@ def register(sub: argparse._SubParsersAction) -> None:
     s = sub.add_parser("study", help="world-model studies: context-horizon grid, action sweeps")
     ssub = s.add_subparsers(dest="study", required=True, metavar="STUDY")
     ch = ssub.add_parser("context-horizon", parents=[run, data], help="open-loop error per context c and horizon h")
-    ch.add_argument("--contexts", type=_ints, default=(1, 2, 4))
-    ch.add_argument("--horizons", type=_ints, default=(1, 2, 4))
+    ch.add_argument("--contexts", type=comma_list(int), default=(1, 2, 4))
+    ch.add_argument("--horizons", type=comma_list(int), default=(1, 2, 4))
     ch.add_argument("--frames", type=int, default=16, help="frames generated open-loop per cell")
     ch.add_argument("--out", required=True, help="output directory")
     ch.set_defaults(func=run_context_horizon)
     sw = ssub.add_parser("sweep", parents=[run], help="drive each action dim both ways: world model vs Meta-World")
     sw.add_argument("--task", default="reach-v3")
-    sw.add_argument("--seeds", type=_ints, default=(0, 1), help="simulator seeds of the start frames")
+    sw.add_argument("--seeds", type=comma_list(int), default=(0, 1), help="simulator seeds of the start frames")
     sw.add_argument("--amplitude", type=float, default=1.0, help="action value of each sweep (raw units)")
     sw.add_argument("--frames", type=int, default=8, help="world-model frames per sweep")
     sw.add_argument("--out", required=True, help="output directory")
