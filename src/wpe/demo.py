@@ -66,8 +66,9 @@ def run_demo(out: str | Path, episodes: int = 4, tasks: tuple[str, ...] | None =
                   run_id=RUN_ID, batch_size=batch_size)
     with ResultStore(store_path) as store:
         # Shipped and measured truth share keys: mixing them in one store would pass one off as the other.
-        measured = any(r.timings for r in store.results(env="metaworld", reward=SIM_REWARD, run_id=RUN_ID))
-        shipped = bool(store.results(env="metaworld", reward=SIM_REWARD, run_id=RUN_ID)) and not measured
+        truth = store.results(env="metaworld", reward=SIM_REWARD, run_id=RUN_ID)
+        measured = any(r.timings for r in truth)
+        shipped = bool(truth) and not measured
         if (verify_truth and shipped) or (not verify_truth and measured):
             raise SuiteError(f"{store_path} already holds {'shipped' if shipped else 'measured'} true values; "
                              "use a fresh --out for " + ("--verify-truth" if verify_truth else "the shipped values"))

@@ -4,14 +4,8 @@ from __future__ import annotations
 
 import argparse
 
+from wpe.cli.args import comma_list
 from wpe.policies.bc import BCConfig, train_bc
-
-
-def _steps(text: str) -> tuple[int, ...]:
-    try:
-        return tuple(int(s) for s in text.split(",") if s.strip())
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected comma-separated step numbers, e.g. 100,300,1000; got {text!r}")
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -20,7 +14,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--data", required=True, help="dataset; trains on 'train', held-out action MSE on 'test'")
     p.add_argument("--out", required=True, help="directory for step-NNNNNN.safetensors/.json and final.*")
     p.add_argument("--steps", type=int, default=d.steps)
-    p.add_argument("--save-at", type=_steps, default=d.save_at, help="steps that also get a checkpoint, e.g. 100,300")
+    p.add_argument("--save-at", type=comma_list(int), default=d.save_at, help="steps that also get a checkpoint, e.g. 100,300")
     p.add_argument("--max-noise", type=float, help="only episodes whose behaviour noise is at most this")
     p.add_argument("--demos-per-task", type=int, help="at most this many training episodes per task (default all)")
     p.add_argument("--chunk", type=int, default=d.chunk, help="raw actions answered per observation")

@@ -57,6 +57,12 @@ class Dataset(abc.ABC):
     """A read-only collection of episodes with stable ids."""
 
     format_name: str = ""
+    complete: bool = True  # False for a dataset whose writing was interrupted
+
+    @property
+    def parts(self) -> list[Dataset]:
+        """The datasets this one reads: itself, or those it concatenates."""
+        return [self]
 
     def __init__(self, path: str | Path):
         self.path = Path(path)
@@ -106,7 +112,7 @@ class Dataset(abc.ABC):
         return {
             "path": str(self.path),
             "format": self.format_name,
-            "complete": getattr(self, "complete", True),
+            "complete": self.complete,
             "episodes": len(recs),
             "frames": int(sum(r.length for r in recs)),
             "splits": {k: len(v) for k, v in self.splits().items()},
@@ -164,9 +170,13 @@ class ConcatDataset(Dataset):
                     raise DatasetError(part.path, f"{name}={getattr(part.info, name)} differs from "
                                                   f"{getattr(first, name)} in {parts[0].path}", name)
         super().__init__(parts[0].path)
-        self.parts = list(parts)
-        self.complete = all(getattr(p, "complete", True) for p in parts)
+        self._parts = list(parts)
+        self.complete = all(p.complete for p in parts)
         self._info = replace(first, action_stats=_pool_stats(parts))
+
+    @property
+    def parts(self) -> list[Dataset]:
+        return self._parts
 
     @property
     def info(self) -> DatasetInfo:

@@ -148,6 +148,9 @@ class Evaluator:
 
             device = cfg.device or "cpu"
             self._wm = load_world_model(run, device, weights=cfg.weights)
+        from wpe.sim.metaworld import MetaWorldSim
+
+        self.action_dim = self._wm.action_dim if self._wm else MetaWorldSim.action_dim
         if cfg.reward != SIM_REWARD:
             from wpe.reward.base import make_reward
 
@@ -159,12 +162,6 @@ class Evaluator:
             if self._specs.setdefault(key, spec) != spec:
                 raise EvaluationError(f"two policy specs differ only in credentials and would share results: {key}")
             make_policy(spec, action_dim=self.action_dim, seed=cfg.seed).close()  # fail now, not hours later
-
-    @property
-    def action_dim(self) -> int:
-        from wpe.sim.metaworld import MetaWorldSim
-
-        return self._wm.action_dim if self._wm else MetaWorldSim.action_dim
 
     def plan(self) -> list[tuple[EpisodeKey, int]]:
         c = self.cfg
@@ -309,7 +306,8 @@ class Evaluator:
             return EpisodeResult(key, index, "error", error=error, timings=timings)
         if self.cfg.record:
             self._record(env, i, key, bool(info["success_any"][i]), executed)
-        video = env.video(i)
+        # World-model videos are decoded on demand: only when stored or judged.
+        video = env.video(i) if self.cfg.save_videos or self._reward is not None else None
         path = None
         if self.cfg.save_videos:
             rel = Path(_slug(key.run_id), _slug(key.env), _slug(key.policy), key.task, f"seed{key.seed}.mp4")
@@ -379,8 +377,7 @@ class Evaluator:
         cells: dict[tuple[str, str], list[float | None]] = {}
         for r in self.store.results(run_id=c.run_id, env=c.env, reward=c.reward):
             if r.key in planned:
-                ok = r.status == "ok" and r.success is not None
-                cells.setdefault((r.key.policy, r.key.task), []).append(float(r.success) if ok else None)
+                cells.setdefault((r.key.policy, r.key.task), []).append(r.outcome)
         return {cell: success_rate(x) for cell, x in cells.items()}
 
     def close(self, finished: bool = True) -> None:

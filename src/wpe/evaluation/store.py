@@ -98,6 +98,11 @@ class EpisodeResult:
         if self.status not in ("ok", "error"):
             raise StoreError(f"episode status must be 'ok' or 'error', got {self.status!r}")
 
+    @property
+    def outcome(self) -> float | None:
+        """1.0 / 0.0, or None for an error or a missing verdict (left out of success rates)."""
+        return float(self.success) if self.status == "ok" and self.success is not None else None
+
 
 def _now() -> str:
     return datetime.now(UTC).isoformat(timespec="seconds")
@@ -220,8 +225,7 @@ class ResultStore:
         where: dict[str, Any] = {"env": env, "reward": reward} | ({"run_id": run_id} if run_id else {})
         out: dict[tuple[str, str], list[float | None]] = {}
         for r in self.results(**where):
-            ok = r.status == "ok" and r.success is not None
-            out.setdefault((r.key.policy, r.key.task), []).append(float(r.success) if ok else None)
+            out.setdefault((r.key.policy, r.key.task), []).append(r.outcome)
         return out
 
     # --- re-scoring and merging -------------------------------------------------------
@@ -282,15 +286,21 @@ def pooled_outcomes(stores: Iterable[str | Path], env: str, reward: str,
                     run_id: str | None = None) -> dict[tuple[str, str], list[float | None]]:
     """`ResultStore.outcomes` over several stores, one outcome per episode key: a merged store
     passed beside its shards counts each episode once."""
-    seen: dict[EpisodeKey, float | None] = {}
     where: dict[str, Any] = {"env": env, "reward": reward} | ({"run_id": run_id} if run_id else {})
+    rows: list[EpisodeResult] = []
     for path in stores:
         if not Path(path).is_file():
             raise StoreError(f"{path}: no such results store")
         with ResultStore(path) as store:
-            for r in store.results(**where):
-                ok = r.status == "ok" and r.success is not None
-                seen.setdefault(r.key, float(r.success) if ok else None)
+            rows += store.results(**where)
+    return pool_outcomes(rows)
+
+
+def pool_outcomes(results: Iterable[EpisodeResult]) -> dict[tuple[str, str], list[float | None]]:
+    """Outcomes by (policy, task), one per episode key (the first row of a key wins)."""
+    seen: dict[EpisodeKey, float | None] = {}
+    for r in results:
+        seen.setdefault(r.key, r.outcome)
     out: dict[tuple[str, str], list[float | None]] = {}
     for key in sorted(seen, key=lambda k: (k.policy, k.task, k.run_id, k.seed)):
         out.setdefault((key.policy, key.task), []).append(seen[key])

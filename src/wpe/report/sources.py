@@ -11,7 +11,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from wpe.errors import WpeError
-from wpe.evaluation.store import EpisodeResult, ResultStore, pooled_outcomes
+from wpe.evaluation.store import EpisodeResult, ResultStore, pool_outcomes
 
 Start = tuple[str, str, int]  # (policy, task, seed): the same scene and policy noise in every env
 
@@ -88,7 +88,7 @@ def load_rows(label: str, stores: list[Path], env: str, reward: str, run_id: str
     for path in stores:
         with _open(path) as store:
             rows += [Row(path, r) for r in store.results(**where)]
-    return Source(label, env, reward, run_id, rows, pooled_outcomes(stores, env, reward, run_id))
+    return Source(label, env, reward, run_id, rows, pool_outcomes(r.result for r in rows))
 
 
 def load_source(label: str, stores: list[Path], env: str, reward: str, run_id: str | None = None) -> Source:

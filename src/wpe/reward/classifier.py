@@ -285,7 +285,7 @@ def _train(data: str | Path | Sequence[str | Path], out: str | Path, cfg: Classi
         "max_fpr": cfg.max_fpr,
         "bf16": cfg.bf16,
         "validation": validation,
-        "train": {"data": [str(p.path) for p in getattr(ds, "parts", [ds])], "episodes": len(train), "seconds": round(time.time() - t0, 1), **asdict(cfg)},
+        "train": {"data": [str(p.path) for p in ds.parts], "episodes": len(train), "seconds": round(time.time() - t0, 1), **asdict(cfg)},
     }
     with atomic_path(out, suffix=".safetensors") as tmp:
         save_file(

@@ -53,6 +53,7 @@ from gymnasium import spaces
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
+from wpe.data.episode import first_non_finite
 from wpe.errors import WpeError
 
 
@@ -262,9 +263,8 @@ class RolloutVectorEnv(VectorEnv):
             if r.ndim != 2 or r.shape[1] != a_dim or r.shape[0] == 0 or r.shape[0] % k:
                 raise RolloutError(self.name, i, f"expected raw actions of shape {want}, got {r.shape}")
             r = r.astype(np.float32)
-            bad = ~np.isfinite(r)
-            if bad.any():
-                t, d = np.argwhere(bad)[0]
+            if (bad := first_non_finite(r)) is not None:
+                t, d = bad
                 raise RolloutError(self.name, i, f"non-finite action {r[t, d]} at chunk step {t}, dim {d}")
             out[i] = r
         return out

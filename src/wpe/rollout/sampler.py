@@ -148,7 +148,6 @@ class WindowSampler:
             xs, ts, acts = x_in[:, lo:hi], t_in[:, lo:hi], actions[:, lo:hi]
             if past_kv is None:  # the first pass also computes the context's k/v
                 xs, ts, acts = torch.cat([x_ctx, xs], 1), torch.cat([t_ctx, ts], 1), torch.cat([context_actions, acts], 1)
-            past = 0 if past_kv is None else past_kv[0][0].shape[2]
             out, kv = self._net_counted(xs, ts, acts, past_kv)
             v = out[:, -(hi - lo):].to(x.dtype)
             xw, tw = x_in[:, lo:hi], t_in[:, lo:hi]
@@ -161,8 +160,8 @@ class WindowSampler:
             finished = lo
             while finished < hi and bool(clean[finished]):
                 finished += 1
-            keep = (c if past_kv is None else past) + (finished - lo)
-            past_kv = [(k[:, :, :keep], val[:, :, :keep]) for k, val in kv]
+            # The cache holds the context and frames [0, lo): it grows to the context and [0, finished).
+            past_kv = [(k[:, :, : c + finished], val[:, :, : c + finished]) for k, val in kv]
             cached = finished
         return x
 

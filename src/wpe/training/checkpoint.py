@@ -60,6 +60,11 @@ def latest_checkpoint(run: Path) -> Path | None:
     return run / json.loads((run / LATEST).read_text())["path"]
 
 
+def latest_step(run: Path) -> int:
+    """Step of the run's newest checkpoint (latest.json must exist)."""
+    return int(json.loads((Path(run) / LATEST).read_text())["step"])
+
+
 def load_state(ckpt: Path) -> dict:
     return torch.load(ckpt / "state.pt", weights_only=True, map_location="cpu")
 
@@ -117,7 +122,7 @@ def load_world_model(run: str | Path, device: str | torch.device = "cpu", weight
         normalizer=ActionNormalizer(tuple(data["action_norm"]["mean"]), tuple(data["action_norm"]["std"])),
         frame_skip=int(data["frame_skip"]),
         config=cfg,
-        step=int(json.loads((run / LATEST).read_text())["step"]),
+        step=latest_step(run),
     )
 
 
@@ -132,7 +137,7 @@ def export_run(run: str | Path, out: str | Path, dtype: str = "bf16") -> Path:
     ckpt = latest_checkpoint(run)
     if ckpt is None:
         raise CheckpointError(f"{run}: no checkpoint yet (latest.json missing)")
-    step = int(json.loads((run / LATEST).read_text())["step"])
+    step = latest_step(run)
     cast = torch.bfloat16 if dtype == "bf16" else torch.float32
     tensors = {k: v.to(cast) if v.is_floating_point() else v for k, v in load_file(str(ckpt / "ema.safetensors")).items()}
     # This machine's data paths mean nothing where the export goes (episode-id resets need dataset=).

@@ -31,7 +31,7 @@ def _cache_key(dataset: Dataset, codec_dir: Path, episode_ids: list[str]) -> str
     h.update(dataset.info.camera.encode())
     wanted = set(episode_ids)
     h.update(json.dumps([r.__dict__ for r in dataset.records() if r.episode_id in wanted]).encode())
-    for part in getattr(dataset, "parts", [dataset]):  # every dataset of a concatenation
+    for part in dataset.parts:  # every dataset of a concatenation
         root = part.path
         h.update(str(root.resolve()).encode())
         files = [root] if root.is_file() else sorted(p for p in root.rglob("*") if p.is_file())

@@ -8,7 +8,6 @@ noisy future frames from clean past ones and the actions in between.
 
 from __future__ import annotations
 
-import json
 import math
 import os
 import shutil
@@ -35,6 +34,7 @@ from wpe.training.checkpoint import (
     CheckpointError,
     WorldModel,
     latest_checkpoint,
+    latest_step,
     load_state,
     load_weights,
     read_config,
@@ -42,7 +42,7 @@ from wpe.training.checkpoint import (
 )
 from wpe.training.clips import ActionNormalizer, ClipSampler
 from wpe.training.latents import DEFAULT_CACHE, encode_episodes
-from wpe.evaluation.fidelity import FidelityConfig, fidelity
+from wpe.evaluation.fidelity import FidelityConfig, fidelity, frames_needed
 
 
 class TrainingError(WpeError):
@@ -149,11 +149,12 @@ def train(data: str | Path | Sequence[str | Path], codec_dir: str | Path, run: s
     device = _device()
     dataset = open_datasets(paths)
     info = dataset.info
-    init_cfg = None
+    init_cfg, init_ckpt = None, None
     if cfg.init_from and not resume:
         init_cfg = read_config(Path(cfg.init_from))
         _check_data(init_cfg, info, paths[0])
-        if latest_checkpoint(Path(cfg.init_from)) is None:
+        init_ckpt = latest_checkpoint(Path(cfg.init_from))
+        if init_ckpt is None:
             raise CheckpointError(f"{cfg.init_from}: no checkpoint to start from")
         codec_dir = Path(cfg.init_from) / "codec"  # the latent space the weights were trained in
     torch.manual_seed(cfg.seed)
@@ -209,7 +210,7 @@ def train(data: str | Path | Sequence[str | Path], codec_dir: str | Path, run: s
                           seed=cfg.seed + 1000 * dd.rank)
     # Validation: short open-loop rollouts of held-out episodes (rank 0), as `wpe fidelity` runs them.
     val_cfg = FidelityConfig(context=min(cfg.val_context, length - 1), frames=cfg.val_frames, precision=cfg.precision)
-    need = (val_cfg.context + val_cfg.frames - 1) * cfg.frame_skip + 1
+    need = frames_needed(val_cfg, cfg.frame_skip)
     val_episodes = [e for e in (dataset.load(i) for i in val_ids) if len(e) >= need] if dd.main else []
 
     model = DiT(model_cfg).to(device)
@@ -233,12 +234,11 @@ def train(data: str | Path | Sequence[str | Path], codec_dir: str | Path, run: s
         run_config = run_cfg
     else:
         if init_cfg:
-            init = latest_checkpoint(Path(cfg.init_from))
             # An exported run keeps only its EMA weights: then both networks start from them.
-            raw = init / "model.safetensors"
-            load_weights(model, raw if raw.is_file() else init / "ema.safetensors")
-            load_weights(ema.module, init / "ema.safetensors")
-            ema.updates = int(json.loads((Path(cfg.init_from) / "latest.json").read_text())["step"])
+            raw = init_ckpt / "model.safetensors"
+            load_weights(model, raw if raw.is_file() else init_ckpt / "ema.safetensors")
+            load_weights(ema.module, init_ckpt / "ema.safetensors")
+            ema.updates = latest_step(Path(cfg.init_from))
         run_config = {
             "format": "wpe-world-model", "version": 1,
             "model": asdict(model_cfg), "schedule": asdict(ScheduleConfig()),
