@@ -118,6 +118,33 @@ def test_convert_bridge_and_cli(tmp_path, capsys):
     assert summary["episodes"] == 8 and summary["frames"] == 284
 
 
+def test_convert_resizes_bridge_frames(tmp_path):
+    out = tmp_path / "small"
+    assert main(["data", "convert", str(BRIDGE / "test"), str(out), "--size", "64"]) == 0
+    ds, src = open_dataset(out), open_dataset(BRIDGE / "test")
+    assert (ds.info.height, ds.info.width) == (64, 64)
+    small, big = ds.load("all/000000008"), src.load("000000008")
+    assert small.frames.shape == (len(big), 64, 64, 3)
+    np.testing.assert_array_equal(small.actions, big.actions)
+    # each output pixel is close to the mean of the 4x4 block it came from (up to H.264 loss)
+    pooled = big.frames.reshape(len(big), 64, 4, 64, 4, 3).mean((2, 4))
+    assert np.abs(small.frames.astype(float) - pooled).mean() < 6
+    with pytest.raises(DatasetError, match="height=64"):  # a resumed conversion must not mix sizes
+        convert(open_dataset(BRIDGE / "test"), out, size=32)
+
+
+def test_convert_resizes_masks_by_nearest_label(tmp_path):
+    src = tmp_path / "src"
+    writer = NativeWriter(src, _info())
+    writer.add("train/a", _episode(np.random.default_rng(0)))
+    writer.finalize()
+    ep = convert(open_dataset(src), tmp_path / "dst", size=16).load("train/a")
+    assert ep.masks.shape == (12, 16, 16) and set(np.unique(ep.masks)) == {0, 1}
+    assert ep.masks[0, 2:6, 4:8].all() and not ep.masks[0, 8:].any()  # the square, halved
+    with pytest.raises(DatasetError, match="even"):
+        convert(open_dataset(src), tmp_path / "odd", size=15)
+
+
 # --- bad input: each error names the file and the field ---------------------------------
 
 

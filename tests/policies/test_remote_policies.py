@@ -20,7 +20,8 @@ from wpe.policies.base import (
     PolicyError,
     make_policy,
 )
-from wpe.policies.remote import json_numpy_dumps, json_numpy_loads, msgpack_dumps, msgpack_loads, resize_image
+from wpe.data.resize import resize_image
+from wpe.policies.remote import json_numpy_dumps, json_numpy_loads, msgpack_dumps, msgpack_loads
 
 RNG = np.random.default_rng(0)
 FRAMES = RNG.integers(0, 256, size=(3, 12, 16, 3), dtype=np.uint8)

@@ -21,6 +21,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     conv = dsub.add_parser("convert", help="write any supported dataset in the native format")
     conv.add_argument("src", help="source dataset directory or HDF5 file")
     conv.add_argument("dst", help="output directory (re-running resumes)")
+    conv.add_argument("--size", type=int, help="resize frames (and masks) to SIZE x SIZE pixels, e.g. 64 for the "
+                                               "cpu world-model preset")
     conv.set_defaults(func=run_convert)
 
 
@@ -59,6 +61,6 @@ def run_info(args: argparse.Namespace) -> int:
 
 
 def run_convert(args: argparse.Namespace) -> int:
-    out = convert(open_dataset(args.src), args.dst, progress=True)
+    out = convert(open_dataset(args.src), args.dst, progress=True, size=args.size)
     print(format_summary(out.summary()))
     return 0

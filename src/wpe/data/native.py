@@ -14,7 +14,7 @@ episode cut short by a crash are ignored and rewritten by the next run.
 from __future__ import annotations
 
 import json
-from dataclasses import asdict
+from dataclasses import asdict, replace
 from pathlib import Path
 
 import numpy as np
@@ -22,6 +22,7 @@ from tqdm import tqdm
 
 from wpe.data.dataset import Dataset, DatasetInfo, EpisodeRecord, action_stats
 from wpe.data.episode import Episode
+from wpe.data.resize import resize_image, resize_masks
 from wpe.data.video import read_video, video_info, write_video
 from wpe.errors import DatasetError
 from wpe.io import atomic_path, write_json
@@ -278,12 +279,28 @@ class NativeWriter:
         )
 
 
-def convert(src: Dataset, dst: str | Path, progress: bool = False) -> NativeDataset:
-    """Write any dataset in the native format, keeping ids and splits; re-running resumes."""
-    info = DatasetInfo(**{**src.info.to_json(), "action_stats": {}})
-    writer = NativeWriter(dst, info)
+def convert(src: Dataset, dst: str | Path, progress: bool = False, size: int | None = None) -> NativeDataset:
+    """Write any dataset in the native format, keeping ids and splits; re-running resumes.
+
+    ``size`` resizes frames (antialiased) and masks (nearest) to size x size, e.g. 256-pixel
+    robot video to the 64 pixels the CPU world-model preset takes; non-square frames are
+    refused rather than distorted.
+    """
+    base = src.info.to_json()
+    if size is not None:
+        if size < 2 or size % 2:
+            raise DatasetError(dst, f"size must be an even number of pixels >= 2 (H.264), got {size}", "size")
+        if base["height"] != base["width"]:
+            raise DatasetError(src.path, f"frames are {base['height']}x{base['width']}; resizing to {size}x{size} "
+                                         "would distort them", "size")
+        base.update(height=size, width=size)
+    writer = NativeWriter(dst, DatasetInfo(**{**base, "action_stats": {}}))
     for rec in tqdm(src.records(), desc="convert", unit="ep", disable=not progress):
         eid = rec.episode_id if "/" in rec.episode_id else f"{rec.split}/{rec.episode_id}"
         if not writer.has(eid):
-            writer.add(eid, src.load(rec.episode_id))
+            episode = src.load(rec.episode_id)
+            if size is not None:
+                episode = replace(episode, frames=resize_image(episode.frames, (size, size)),
+                                  masks=None if episode.masks is None else resize_masks(episode.masks, (size, size)))
+            writer.add(eid, episode)
     return writer.finalize()

@@ -31,6 +31,7 @@ import msgpack
 import numpy as np
 from numpy.lib.format import descr_to_dtype, dtype_to_descr
 
+from wpe.data.resize import resize_image
 from wpe.policies.base import (
     BAD_REPLY,
     BAD_SPEC,
@@ -112,26 +113,6 @@ def _size(resize: int | str | None) -> tuple[int, int] | None:
         return int(h), int(w or h)
     except ValueError:
         raise ValueError(f"resize must be N or HxW (e.g. 224x224), got {resize!r}") from None
-
-
-def resize_image(image: np.ndarray, size: tuple[int, int], pad: bool) -> np.ndarray:
-    """Bilinear resize of a uint8 (H, W, 3) image; with ``pad`` keep the aspect ratio and
-    pad with black, like openpi's ``image_tools.resize_with_pad``."""
-    import torch
-    import torch.nn.functional as F
-
-    h, w = size
-    H, W = image.shape[:2]
-    if (H, W) == (h, w):
-        return image
-    nh, nw = (h, w) if not pad else (max(1, round(H * min(h / H, w / W))), max(1, round(W * min(h / H, w / W))))
-    t = torch.from_numpy(np.ascontiguousarray(image)).permute(2, 0, 1)[None].float()
-    r = F.interpolate(t, size=(nh, nw), mode="bilinear", antialias=True, align_corners=False)
-    r = r.round().clamp(0, 255).to(torch.uint8)[0].permute(1, 2, 0).numpy()
-    out = np.zeros((h, w, 3), dtype=np.uint8)
-    top, left = (h - nh) // 2, (w - nw) // 2
-    out[top : top + nh, left : left + nw] = r
-    return out
 
 
 def _newest_frame(frames: np.ndarray, size: tuple[int, int] | None, pad: bool) -> np.ndarray:
