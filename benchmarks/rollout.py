@@ -1,22 +1,25 @@
-"""Rollout-engine throughput: KV-cached vs uncached sampling vs the naive reference algorithm.
+"""Rollout-engine throughput: KV-cached (per block, and rolling across blocks) vs uncached
+sampling vs the naive reference algorithm.
 
 For each preset, precision, batch B, context c and horizon h, B rollouts with c frames of
-history generate blocks of h frames (`wpe.rollout.sampler.Rollouts`, cached or not), or the
-naive reference re-denoises the whole c + h window every block (`reference_block`). Reported
+history generate blocks of h frames (`wpe.rollout.sampler.Rollouts`: the exact per-block
+cache, the approximate rolling cache, or no cache), or the naive reference re-denoises the
+whole c + h window every block (`reference_block`). Reported
 per configuration: generated frames/s, peak memory (CUDA: allocator peak; CPU: peak growth of
 the C heap in use, sampled every 2 ms), achieved FLOP/s and its fraction of this machine's
 measured matmul peak.
-Derived: cached / uncached / naive speed-ups, batch-scaling efficiency fps(B) / (B fps(1)),
-bf16 / fp32 throughput, bf16's fidelity cost against fp32 (same noise), `torch.compile` vs
-eager, and the end-to-end time of a 150-step `WorldModelEnv` episode (reset, steps with
-decoding, full video).
+Derived: cached / rolling / uncached / naive speed-ups, batch-scaling efficiency
+fps(B) / (B fps(1)), bf16 / fp32 throughput, the fidelity cost of bf16 and of the rolling cache
+against fp32 with the exact cache (same noise), `torch.compile` vs eager, and the end-to-end
+time of a 150-step `WorldModelEnv` episode (reset, steps with decoding, full video).
 
 The models carry random weights (throughput does not depend on them) and a window stretched
 to the largest c + h measured (rotary positions: ``max_frames`` is only a bound). FLOPs are
 counted per frame-pass with `torch.utils.flop_counter` (one frame through the network), times
-the frame-passes the sampler counts (per block: cached c + h*S + h - 1, uncached (c + h)*R,
-naive (c + h)*S, with S DDIM steps and R = S + lag*(h - 1) schedule rows; at h = 1 the cache's
-best possible speed-up is (c + 1) S / (c + S), 5.0 at c = 8, S = 10). Configurations whose
+the frame-passes the sampler counts (per block: cached c + h*S + h - 1, rolling the same with
+min(h, c) in place of c, uncached (c + h)*R, naive (c + h)*S, with S DDIM steps and
+R = S + lag*(h - 1) schedule rows; at h = 1 the exact cache's best possible speed-up is
+(c + 1) S / (c + S), 5.0 at c = 8, S = 10, the rolling cache's (c + 1) S / (1 + S), 8.2). Configurations whose
 estimated time exceeds ``--max-config-seconds`` are skipped and listed (on CPU the ``small``
 preset at large B, c, h takes hours). Pass ``--run`` for a trained world model: the bf16
 fidelity figures and the episode then use it instead of random weights.
@@ -56,7 +59,7 @@ from wpe.training.clips import ActionNormalizer
 ROOT = Path(__file__).resolve().parent
 OUT = ROOT / "results" / "rollout.json"
 MD = ROOT.parent / "docs" / "rollout-benchmark.md"
-METHODS = ("cached", "uncached", "naive")
+METHODS = ("cached", "rolling", "uncached", "naive")
 
 
 # --- measurement helpers ---------------------------------------------------------------------
@@ -167,14 +170,14 @@ def frame_passes(method: str, c: int, h: int, steps: int, lag: int) -> int:
     """Frames through the network per block of h frames after c context frames (for estimates;
     the rows report the sampler's own count)."""
     rows = steps + lag * (h - 1)
-    cached = c + h * steps + (h - 1 if lag else 0)
-    return {"cached": cached, "uncached": (c + h) * rows, "naive": (c + h) * steps}[method]
+    new = h * steps + (h - 1 if lag else 0)
+    return {"cached": c + new, "rolling": min(h, c) + new, "uncached": (c + h) * rows, "naive": (c + h) * steps}[method]
 
 
 def time_blocks(sampler: WindowSampler, method: str, b: int, c: int, h: int, blocks: int, device: torch.device,
                 seed: int = 0) -> tuple[float, float, int]:
-    """Seconds for ``blocks`` blocks of B x h frames (after one untimed warm-up block), peak MiB,
-    and the frames the network processed."""
+    """Seconds for ``blocks`` blocks of B x h frames (after one untimed warm-up block, which also
+    fills the rolling cache), peak MiB, and the frames the network processed."""
     cfg = sampler.model.config
     g = torch.Generator(device="cpu").manual_seed(seed)
     lat = (cfg.in_channels, cfg.latent_size, cfg.latent_size)
@@ -222,7 +225,7 @@ def throughput_grid(args: argparse.Namespace, device: torch.device, peaks: dict[
             for method in args.methods:
                 sampler = WindowSampler(model, diffusion, SamplerConfig(
                     context=max(args.contexts), horizon=1, ddim_steps=args.ddim_steps, lag=args.lag,
-                    use_cache=method != "uncached", precision=precision))
+                    use_cache=method != "uncached", rolling_cache=method == "rolling", precision=precision))
                 for b in args.batches:
                     for c in args.contexts:
                         for h in args.horizons:
@@ -259,49 +262,54 @@ def replace_cfg(sampler: WindowSampler, **changes) -> WindowSampler:
 def derived(rows: list[dict], steps: int, lag: int) -> dict:
     """Speed-ups of the cache, batch scaling, and bf16 gains, from the grid rows."""
     by = {(r["preset"], r["precision"], r["method"], r["B"], r["c"], r["h"]): r["frames_per_s"] for r in rows}
-    out: dict = {"cached_over_uncached": {}, "cached_over_naive": {}, "batch_efficiency": {}, "bf16_over_fp32": {}}
+    ratios = [("cached", "uncached"), ("cached", "naive"), ("rolling", "uncached"), ("rolling", "cached")]
+    out: dict = {f"{a}_over_{b}": {} for a, b in ratios}
+    out.update(batch_efficiency={}, bf16_over_fp32={})
     for (p, prec, m, b, c, h), fps in by.items():
         tag = f"{p}/{prec}/B={b}/c={c}/h={h}"
-        if m == "cached":
-            for other, name in (("uncached", "cached_over_uncached"), ("naive", "cached_over_naive")):
-                if (p, prec, other, b, c, h) in by:
-                    out[name][tag] = fps / by[(p, prec, other, b, c, h)]
+        for method, other in ratios:
+            if m == method and (p, prec, other, b, c, h) in by:
+                out[f"{method}_over_{other}"][tag] = fps / by[(p, prec, other, b, c, h)]
         if (p, prec, m, 1, c, h) in by and b > 1:
             out["batch_efficiency"][f"{p}/{prec}/{m}/B={b}/c={c}/h={h}"] = fps / (b * by[(p, prec, m, 1, c, h)])
         if prec == "bf16" and (p, "fp32", m, b, c, h) in by:
             out["bf16_over_fp32"][f"{p}/{m}/B={b}/c={c}/h={h}"] = fps / by[(p, "fp32", m, b, c, h)]
     targets = {}
-    # The cache cannot skip the c context passes of a block, so in frame-passes the best possible
-    # ratio is (c + h) R / (c + h R): 5.0 at c=8, h=1 with 10 DDIM steps.
-    ceiling = frame_passes("uncached", 8, 1, steps, lag) / frame_passes("cached", 8, 1, steps, lag)
-    for tag, ratio in out["cached_over_uncached"].items():
-        if "/c=8/h=1" in tag:
-            targets[tag] = {"cached_over_uncached": ratio, "frame_pass_ceiling": ceiling, "meets_5x": ratio >= 5}
+    # The exact cache cannot skip the c context passes of a block, so in frame-passes its best
+    # possible ratio is (c + h) R / (c + h R): 5.0 at c=8, h=1 with 10 DDIM steps; the rolling
+    # cache computes one context frame per block instead of c.
+    for method in ("cached", "rolling"):
+        ceiling = frame_passes("uncached", 8, 1, steps, lag) / frame_passes(method, 8, 1, steps, lag)
+        for tag, ratio in out[f"{method}_over_uncached"].items():
+            if "/c=8/h=1" in tag:
+                targets[f"{method}/{tag}"] = {"over_uncached": ratio, "frame_pass_ceiling": ceiling,
+                                              "meets_5x": ratio >= 5}
     out["target_c8_h1_5x"] = targets
     return out
 
 
-def bf16_fidelity(model: DiT, diffusion: Diffusion, codec, device: torch.device, frames: int, c: int,
-                  steps: int) -> dict:
-    """bf16 against fp32 on the same noise: open-loop latents (and decoded frames where a codec is given)."""
+def sampler_fidelity(model: DiT, diffusion: Diffusion, codec, device: torch.device, frames: int, c: int,
+                     steps: int, **variant) -> dict:
+    """A sampler ``variant`` (e.g. precision="bf16", rolling_cache=True) against fp32 with the exact
+    cache, on the same noise: open-loop latents (and decoded frames where a codec is given)."""
     cfg = model.config
     g = torch.Generator().manual_seed(0)
     ctx = torch.randn(2, c, cfg.in_channels, cfg.latent_size, cfg.latent_size, generator=g).to(device)
     acts = torch.randn(2, c + frames, cfg.action_dim, generator=g).to(device)
     out = {}
-    for precision in ("fp32", "bf16"):
-        sampler = WindowSampler(model, diffusion, SamplerConfig(context=c, horizon=1, ddim_steps=steps,
-                                                                 precision=precision))
-        out[precision] = sampler.generate(ctx, acts, generator=torch.Generator(device=device).manual_seed(1))
-    err = (out["bf16"] - out["fp32"]).flatten(2).norm(dim=-1) / out["fp32"].flatten(2).norm(dim=-1).clamp(min=1e-8)
-    res = {"frames": frames, "context": c, "latent_rel_error_mean": float(err.mean()),
+    for name, changes in (("reference", {}), ("variant", variant)):
+        sampler = WindowSampler(model, diffusion, SamplerConfig(context=c, horizon=1, ddim_steps=steps, **changes))
+        out[name] = sampler.generate(ctx, acts, generator=torch.Generator(device=device).manual_seed(1))
+    ref, var = out["reference"], out["variant"]
+    err = (var - ref).flatten(2).norm(dim=-1) / ref.flatten(2).norm(dim=-1).clamp(min=1e-8)
+    res = {"variant": variant, "frames": frames, "context": c, "latent_rel_error_mean": float(err.mean()),
            "latent_rel_error_first_frame": float(err[:, 0].mean()),
            "latent_rel_error_last_frame": float(err[:, -1].mean())}
     if codec is not None:
-        a = codec.decode(out["fp32"]).float() / 255
-        b = codec.decode(out["bf16"]).float() / 255
+        a = codec.decode(ref).float() / 255
+        b = codec.decode(var).float() / 255
         mse = ((a - b) ** 2).mean().clamp(min=1e-12)
-        res["decoded_psnr_db_bf16_vs_fp32"] = float(10 * torch.log10(1 / mse))
+        res["decoded_psnr_db_vs_reference"] = float(10 * torch.log10(1 / mse))
     return res
 
 
@@ -319,10 +327,11 @@ def stand_in_world_model(preset: str, device: torch.device, max_frames: int) -> 
                       normalizer=ActionNormalizer((0.0,) * a, (1.0,) * a), frame_skip=1, config={"data": data}, step=0)
 
 
-def episode_time(wm: WorldModel, b: int, steps: int, c: int, precision: str, ddim_steps: int) -> dict:
+def episode_time(wm: WorldModel, b: int, steps: int, c: int, precision: str, ddim_steps: int,
+                 rolling_cache: bool = False) -> dict:
     """Wall time of one ``steps``-raw-step episode per rollout in WorldModelEnv, one WM frame per env step."""
     env = WorldModelEnv(wm, b, max_steps=steps, context=min(c, wm.model.config.max_frames - 1), precision=precision,
-                        ddim_steps=ddim_steps)
+                        ddim_steps=ddim_steps, rolling_cache=rolling_cache)
     data = wm.config["data"]
     rng = np.random.default_rng(0)
     first = rng.integers(0, 256, (b, data["height"], data["width"], 3), dtype=np.uint8)
@@ -337,7 +346,7 @@ def episode_time(wm: WorldModel, b: int, steps: int, c: int, precision: str, ddi
     videos = env.videos()
     total = time.perf_counter() - start
     return {"B": b, "raw_steps": steps, "env_steps": n, "context": env.sampler.config.context,
-            "precision": precision, "seconds_steps": stepped, "seconds_with_video": total,
+            "precision": precision, "rolling_cache": rolling_cache, "seconds_steps": stepped, "seconds_with_video": total,
             "ms_per_env_step": 1000 * stepped / n, "video_frames": len(videos[0])}
 
 
@@ -376,14 +385,15 @@ def markdown(result: dict) -> str:
         lines.append(f"| {r['preset']} | {r['precision']} | {r['method']} | {r['B']} | {r['c']} | {r['h']} | "
                      f"{r['frames_per_s']:.2f} | {r['peak_mib']:.1f} | {100 * r['fraction_of_matmul_peak']:.1f} |")
     d = result["derived"]
-    lines += ["", "## Cached over uncached", ""] + [f"- {k}: {v:.2f}x" for k, v in d["cached_over_uncached"].items()]
+    for name in ("cached_over_uncached", "rolling_over_uncached", "rolling_over_cached"):
+        lines += ["", f"## {name.replace('_', ' ').capitalize()}", ""] + [f"- {k}: {v:.2f}x" for k, v in d[name].items()]
     lines += ["", "## Batch efficiency fps(B) / (B fps(1))", ""] + [f"- {k}: {v:.2f}" for k, v in
                                                                      d["batch_efficiency"].items()]
     lines += ["", "## Target: cached over uncached at c=8, h=1 (>= 5x)", ""] + [
-        f"- {k}: {v['cached_over_uncached']:.2f}x (frame-pass ceiling {v['frame_pass_ceiling']:.2f}x)"
+        f"- {k}: {v['over_uncached']:.2f}x (frame-pass ceiling {v['frame_pass_ceiling']:.2f}x)"
         for k, v in d["target_c8_h1_5x"].items()]
     lines += ["", "## bf16 over fp32 throughput", ""] + [f"- {k}: {v:.2f}x" for k, v in d["bf16_over_fp32"].items()]
-    for name in ("bf16_fidelity", "compile", "episode"):
+    for name in ("bf16_fidelity", "rolling_cache_fidelity", "compile", "episode"):
         if result.get(name):
             lines += ["", f"## {name}", "", "```json", json.dumps(result[name], indent=2), "```"]
     if result["skipped"]:
@@ -436,10 +446,14 @@ def main() -> None:
         wm = stand_in_world_model(args.presets[0], device, max(args.contexts) + 1)
         fid_model, codec, source = wm.model, wm.codec, f"random weights ({args.presets[0]} preset)"
     c_fid = min(4, fid_model.config.max_frames - 1)
-    fidelity = {"model": source, **bf16_fidelity(fid_model, wm.diffusion, codec, device, 4 if args.quick else 16,
-                                                c_fid, args.ddim_steps)}
-    episodes = [episode_time(wm, b, args.episode_steps, 4, prec, args.ddim_steps)
-                for b in args.episode_batches for prec in args.precisions]
+    n_fid = 4 if args.quick else 16
+    fidelity = {"model": source, **sampler_fidelity(fid_model, wm.diffusion, codec, device, n_fid, c_fid,
+                                                   args.ddim_steps, precision="bf16")}
+    rolling = {"model": source, "runs": [sampler_fidelity(fid_model, wm.diffusion, codec, device, n_fid, c,
+                                                          args.ddim_steps, rolling_cache=True)
+                                         for c in sorted({c_fid, fid_model.config.max_frames - 1})]}
+    episodes = [episode_time(wm, b, args.episode_steps, 4, prec, args.ddim_steps, rolling)
+                for b in args.episode_batches for prec in args.precisions for rolling in (False, True)]
     compiled = None if args.no_compile else compile_check(args, device)
 
     result = {
@@ -449,12 +463,13 @@ def main() -> None:
         "memory": "CUDA allocator peak" if device.type == "cuda" else CPU_MEMORY,
         "settings": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()},
         "matmul_peak": peaks, "rows": rows, "skipped": skipped, "derived": derived(rows, args.ddim_steps, args.lag),
-        "bf16_fidelity": fidelity, "episode": {"model": source, "runs": episodes}, "compile": compiled,
+        "bf16_fidelity": fidelity, "rolling_cache_fidelity": rolling, "episode": {"model": source, "runs": episodes}, "compile": compiled,
     }
     write_json(args.out, result)
     args.md.parent.mkdir(parents=True, exist_ok=True)
     args.md.write_text(markdown(result))
-    print(json.dumps({k: result[k] for k in ("derived", "bf16_fidelity", "episode", "compile")}, indent=2))
+    print(json.dumps({k: result[k] for k in ("derived", "bf16_fidelity", "rolling_cache_fidelity", "episode",
+                                             "compile")}, indent=2))
 
 
 if __name__ == "__main__":

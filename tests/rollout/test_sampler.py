@@ -48,8 +48,9 @@ def test_window_longer_than_training_is_refused():
 # --- batched closed-loop rollouts --------------------------------------------------------------
 
 
-def _rollouts(model, cache: bool, context: int = 3, num: int = 3, lag: int = 1) -> Rollouts:
-    sampler = WindowSampler(model, Diffusion(), SamplerConfig(context=context, horizon=1, lag=lag, use_cache=cache))
+def _rollouts(model, cache: bool, context: int = 3, num: int = 3, lag: int = 1, rolling: bool = False) -> Rollouts:
+    sampler = WindowSampler(model, Diffusion(), SamplerConfig(context=context, horizon=1, lag=lag, use_cache=cache,
+                                                              rolling_cache=rolling))
     return Rollouts(sampler, num)
 
 
@@ -141,3 +142,67 @@ def test_the_cache_skips_context_finished_and_unstarted_frames(lag, cached, unca
         sampler.block(torch.randn(2, 3, 4, 8, 8), torch.randn(2, 3, 3), torch.randn(2, 4, 3))
         passes[cache] = sampler.frame_passes
     assert passes == {True: 2 * cached, False: 2 * uncached}
+
+
+# --- the rolling cache: context k/v kept across blocks ------------------------------------------
+
+
+def test_rotating_keys_out_of_and_into_a_window_round_trips():
+    from wpe.rollout.sampler import _rotate
+
+    k, v = torch.randn(6, 2, 5, 16), torch.randn(6, 2, 5, 16)
+    (k2, v2), = _rotate(_rotate([(k, v)], 3, -1), 3, +1)
+    torch.testing.assert_close(k2, k, rtol=0, atol=1e-5)
+    assert v2 is v
+
+
+@pytest.mark.parametrize("lag", [1, 0])
+def test_rolling_cache_is_exact_until_the_window_slides(lag):
+    """While no frame has left the window, kept k/v saw exactly what recomputed ones would."""
+    model = _model()
+    g = torch.Generator().manual_seed(6)
+    ctx, ctx_a = torch.randn(3, 1, 4, 8, 8, generator=g), torch.randn(3, 1, 3, generator=g)
+    acts = [torch.randn(3, n, 3, generator=g) for n in (1, 1, 2)]  # history 1 -> 5 frames, context 5
+    out = {}
+    for rolling in (True, False):
+        r = _rollouts(model, cache=True, context=5, lag=lag, rolling=rolling)
+        _start(r, ctx, ctx_a)
+        for a in acts:
+            r.advance({i: a[i] for i in range(3)}, max_block=1)
+        out[rolling] = torch.stack([r.latents(i) for i in range(3)])
+    torch.testing.assert_close(out[True], out[False], rtol=0, atol=1e-4)
+
+
+def test_rolling_cache_computes_only_the_new_context_frames():
+    model = _model()
+    g = torch.Generator().manual_seed(7)
+    steps = SamplerConfig().ddim_steps
+    passes = {}
+    for rolling in (True, False):
+        r = _rollouts(model, cache=True, context=4, num=2, rolling=rolling)
+        _start(r, torch.randn(2, 4, 4, 8, 8, generator=g), torch.randn(2, 4, 3, generator=g), seeds=(1, 2))
+        r.advance({i: torch.randn(1, 3, generator=g) for i in range(2)})  # the first block computes all 4
+        before = r.sampler.frame_passes
+        for _ in range(3):  # then slides by one frame per block
+            out = r.advance({i: torch.randn(1, 3, generator=g) for i in range(2)})
+        passes[rolling] = (r.sampler.frame_passes - before) // (3 * 2)
+        assert torch.isfinite(out[0]).all() and r.length(0) == 8
+    assert passes == {True: 1 + steps, False: 4 + steps}
+
+
+def test_rolling_cache_keeps_rollouts_independent_of_their_batch():
+    model = _model()
+    g = torch.Generator().manual_seed(8)
+    ctx, ctx_a = torch.randn(3, 2, 4, 8, 8, generator=g), torch.randn(3, 2, 3, generator=g)
+    acts = [torch.randn(3, 1, 3, generator=g) for _ in range(5)]
+    together = _rollouts(model, cache=True, rolling=True)
+    _start(together, ctx, ctx_a)
+    for step, a in enumerate(acts):
+        together.advance({i: a[i] for i in range(3) if step < (2, 5, 5)[i]})
+    alone = _rollouts(model, cache=True, num=1, rolling=True)
+    alone.reset(0, ctx[1], ctx_a[1], seed=11)
+    for a in acts:
+        alone.advance({0: a[1]})
+    torch.testing.assert_close(together.latents(1), alone.latents(0), rtol=0, atol=1e-4)
+    with pytest.raises(ValueError, match="rolling_cache needs use_cache"):
+        SamplerConfig(use_cache=False, rolling_cache=True)

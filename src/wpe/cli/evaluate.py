@@ -42,6 +42,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     w.add_argument("--horizon", type=int, help="at most this many frames per block (default: the chunk's)")
     w.add_argument("--ddim-steps", type=int, default=d.ddim_steps)
     w.add_argument("--precision", choices=["bf16", "fp32"], default=d.precision)
+    w.add_argument("--rolling-cache", action="store_true",
+                   help="keep context keys/values across blocks: fewer frame passes, approximate")
     w.add_argument("--weights", choices=["ema", "model"], default=d.weights)
     w.add_argument("--device", help="torch device (default cpu; cuda:LOCAL_RANK under torchrun)")
     e.set_defaults(func=run_evaluate)
@@ -99,7 +101,7 @@ def run_evaluate(args: argparse.Namespace) -> int:
         shard=args.shard or _torchrun_shard(), retry_errors=args.retry_errors, save_videos=not args.no_videos, record=args.record,
         resolution=args.resolution, camera=args.camera, fovy=args.fovy, frame_skip=args.frame_skip,
         context=args.context, horizon=args.horizon, ddim_steps=args.ddim_steps, precision=args.precision,
-        weights=args.weights, device=_device(args.device),
+        rolling_cache=args.rolling_cache, weights=args.weights, device=_device(args.device),
     )
     summary = evaluate(cfg, args.store)
     print(summary.table())

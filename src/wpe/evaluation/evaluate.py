@@ -70,6 +70,7 @@ class EvalConfig:
     horizon: int | None = None
     ddim_steps: int = 10
     precision: str = "bf16"
+    rolling_cache: bool = False  # keep context k/v across blocks: faster, approximate (wpe.rollout.sampler)
     weights: str = "ema"
     device: str | None = None
     history: int = 8  # most recent frames handed to the policy
@@ -203,7 +204,7 @@ class Evaluator:
         info = {"instruction": np.concatenate([i["instruction"] for _, i in starts])}
         c = self.cfg
         env = WorldModelEnv(self._wm, len(seeds), max_steps=c.max_steps, context=c.context, horizon=c.horizon,
-                            ddim_steps=c.ddim_steps, precision=c.precision)
+                            ddim_steps=c.ddim_steps, precision=c.precision, rolling_cache=c.rolling_cache)
         obs, info = env.reset(seed=seeds, options={"frames": obs, "instruction": info["instruction"]})
         return env, obs, info
 
@@ -336,6 +337,8 @@ class Evaluator:
         else:
             out.update(context=c.context, horizon=c.horizon, ddim_steps=c.ddim_steps, precision=c.precision,
                        weights=c.weights, world_model_step=self._wm.step)
+            if c.rolling_cache:  # only when on, so stores written before the option existed still resume
+                out["rolling_cache"] = True
         return out
 
     def run(self) -> Summary:

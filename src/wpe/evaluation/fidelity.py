@@ -38,6 +38,7 @@ class FidelityConfig:
     horizon: int = 1
     ddim_steps: int = 10
     precision: str = "bf16"
+    rolling_cache: bool = False  # keep context k/v across blocks (approximate; wpe.rollout.sampler)
     moving_threshold: float = 0.1  # max-channel |true - last context| in [0, 1] that counts as moving
     batch: int = 16
     seed: int = 0
@@ -77,15 +78,15 @@ def episode_view(wm: WorldModel, ep: Episode, cfg: FidelityConfig) -> EpisodeVie
 def generate(wm: WorldModel, context: np.ndarray, actions: np.ndarray, cfg: FidelityConfig) -> np.ndarray:
     """uint8 context (B, c, H, W, 3) and actions (B, c + n, k*A) -> uint8 generated (B, n, H, W, 3)."""
     sampler = WindowSampler(wm.model, wm.diffusion, SamplerConfig(
-        context=cfg.context, horizon=cfg.horizon, ddim_steps=cfg.ddim_steps))
+        context=cfg.context, horizon=cfg.horizon, ddim_steps=cfg.ddim_steps, precision=cfg.precision,
+        rolling_cache=cfg.rolling_cache))
     device = next(wm.model.parameters()).device
     g = torch.Generator(device=device).manual_seed(cfg.seed)
     out = []
     for i in range(0, len(context), cfg.batch):
         z = wm.codec.encode(torch.from_numpy(context[i : i + cfg.batch]).to(device))
         a = torch.from_numpy(actions[i : i + cfg.batch]).to(device)
-        with torch.autocast(device.type, dtype=torch.bfloat16, enabled=cfg.precision == "bf16"):
-            gen = sampler.generate(z, a, generator=g)
+        gen = sampler.generate(z, a, generator=g)
         out.append(wm.codec.decode(gen.float()).cpu().numpy())
     return np.concatenate(out)
 

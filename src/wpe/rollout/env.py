@@ -58,6 +58,7 @@ class WorldModelEnv(RolloutVectorEnv):
         lag: int = 1,
         stabilization_t: int = 14,
         use_cache: bool = True,
+        rolling_cache: bool = False,
         precision: str = "fp32",
         compile: bool = False,
         device: str | torch.device | None = None,
@@ -84,7 +85,8 @@ class WorldModelEnv(RolloutVectorEnv):
         try:
             self.sampler = WindowSampler(world_model.model, world_model.diffusion, SamplerConfig(
                 context=context, horizon=horizon or 1, ddim_steps=ddim_steps, lag=lag,
-                stabilization_t=stabilization_t, use_cache=use_cache, precision=precision, compile=compile))
+                stabilization_t=stabilization_t, use_cache=use_cache, rolling_cache=rolling_cache,
+                precision=precision, compile=compile))
         except ValueError as exc:
             raise RolloutError(self.name, None, str(exc)) from None
         self.horizon = horizon

@@ -16,6 +16,15 @@ within a block, so both give the same frames (up to float rounding; tested withi
 Per block of h frames after c context frames with S DDIM steps, the network sees c + h*S + h - 1
 frames with the cache (c + h*S for lag 0) against (c + h)(S + lag*(h - 1)) without.
 
+``rolling_cache`` goes further, across blocks (an approximation, off by default): a context
+frame's keys/values are computed once, in the first block that has it as context, and kept
+while it stays in the window, so a block computes only the u = min(h, c) context frames that
+are new since the last block: u + h*S + h - 1 frames, 11 instead of 18 at c=8, h=1, S=10. It
+is not exact because a kept frame's keys/values were computed while it attended to frames
+that have since left the window; rotary embeddings see only position differences, so the kept
+keys are stored unrotated and re-rotated to their place in each new window. Its fidelity cost
+against the exact cache is measured in benchmarks/rollout.py.
+
 `Rollouts` advances B independent rollouts together (each with its own history length, episode
 step, noise generator and done state): per block the rollouts that still need frames are
 gathered (index-selected) into one batch per (context length, block length), so finished
@@ -35,7 +44,7 @@ import torch
 from torch import Tensor
 
 from wpe.model.diffusion import CLEAN, Diffusion, ddim_sample, ddim_timesteps, rollout_schedule
-from wpe.model.dit import DiT
+from wpe.model.dit import KV, DiT, apply_rope, rope_angles
 
 PRECISIONS = ("fp32", "bf16")
 
@@ -48,6 +57,7 @@ class SamplerConfig:
     lag: int = 1  # pyramid schedule: frame j of a block starts j*lag steps later; 0 = all frames together
     stabilization_t: int = 14
     use_cache: bool = True
+    rolling_cache: bool = False  # keep context k/v across blocks (approximate, see the module doc); needs use_cache
     precision: str = "fp32"  # "bf16": bf16 autocast around the network (CPU and CUDA)
     compile: bool = False  # torch.compile the network (see benchmarks/rollout.py for whether it pays)
 
@@ -57,6 +67,8 @@ class SamplerConfig:
                 f"need context >= 1, horizon >= 1, ddim_steps >= 1 and lag >= 0, got context={self.context}, "
                 f"horizon={self.horizon}, ddim_steps={self.ddim_steps}, lag={self.lag}"
             )
+        if self.rolling_cache and not self.use_cache:
+            raise ValueError("rolling_cache needs use_cache")
         if self.precision not in PRECISIONS:
             raise ValueError(f"precision must be one of {PRECISIONS}, got {self.precision!r}")
 
@@ -86,17 +98,23 @@ class WindowSampler:
         return contextlib.nullcontext()
 
     @torch.no_grad()
-    def block(self, context: Tensor, context_actions: Tensor, actions: Tensor, noise: Tensor | None = None) -> Tensor:
-        """One block: ``context`` (B, c, C, h, w) clean latents with the actions that caused them,
-        ``actions`` (B, n, A) for the n new frames; returns the n new latents."""
+    def block(self, context: Tensor, context_actions: Tensor, actions: Tensor, noise: Tensor | None = None,
+              past_kv: list[KV] | None = None) -> tuple[Tensor, list[KV] | None]:
+        """One block: ``context`` (B, u, C, h, w) clean latents with the actions that caused them,
+        ``actions`` (B, n, A) for the n new frames; returns the n new latents and the context's
+        per-layer temporal k/v (None without the cache).
+
+        ``past_kv`` (cache only): k/v of P earlier context frames, rotated to positions 0..P-1,
+        that ``context`` follows (the rolling cache); the window is then P + u + n frames.
+        """
         cfg = self.config
         b, n = actions.shape[:2]
-        c = context.shape[1]
+        c = context.shape[1] + (0 if past_kv is None else past_kv[0][0].shape[2])
         if c + n > self.max_frames:
             raise ValueError(f"block of {c} context + {n} new frames exceeds the model's trained window of "
                              f"{self.max_frames} frames")
         noise = torch.randn(b, n, *context.shape[2:], device=context.device) if noise is None else noise
-        schedule = rollout_schedule(c, n, cfg.ddim_steps, cfg.lag, self.diffusion.num_timesteps)
+        schedule = rollout_schedule(context.shape[1], n, cfg.ddim_steps, cfg.lag, self.diffusion.num_timesteps)
         with self._autocast(context.device):
             if not cfg.use_cache:
                 all_actions = torch.cat([context_actions, actions], dim=1)
@@ -105,15 +123,16 @@ class WindowSampler:
                     return self._net_counted(x, t, all_actions)[0]
 
                 x = torch.cat([context, noise], dim=1)
-                return ddim_sample(model_fn, self.diffusion, x, schedule, cfg.stabilization_t)[:, c:]
-            return self._cached_block(context, context_actions, actions, noise, schedule[:, c:])
+                return ddim_sample(model_fn, self.diffusion, x, schedule, cfg.stabilization_t)[:, c:], None
+            return self._cached_block(context, context_actions, actions, noise, schedule[:, context.shape[1]:],
+                                      past_kv)
 
     def _net_counted(self, x: Tensor, t: Tensor, actions: Tensor, past_kv: list | None = None):
         self.frame_passes += x.shape[0] * x.shape[1]
         return self._net(x, t, actions, past_kv)
 
     def _cached_block(self, context: Tensor, context_actions: Tensor, actions: Tensor, x: Tensor,
-                      schedule: Tensor) -> Tensor:
+                      schedule: Tensor, past_kv: list[KV] | None) -> tuple[Tensor, list[KV]]:
         """DDIM over the new frames with the context (and finished new frames) in the KV cache.
 
         Exactly what ``ddim_sample`` computes on context + new frames (`block` without the
@@ -127,63 +146,70 @@ class WindowSampler:
         Each step runs the network once, on the frames from the first unfinished one to the
         last changing one. Within a pyramid block of h frames this makes c + h*S + h - 1 frame
         passes instead of (c + h)(S + h - 1) for S DDIM steps.
+        The schedule steers the loop from the CPU, so on CUDA nothing waits for the device.
         """
         diffusion, stab = self.diffusion, self.config.stabilization_t
         b, n = x.shape[:2]
-        c = context.shape[1]
-        schedule = schedule.to(x.device)
-        t_ctx = torch.full((b, c), stab, device=x.device, dtype=torch.long)
+        p = 0 if past_kv is None else past_kv[0][0].shape[2]
+        c = p + context.shape[1]
+        schedule_dev = schedule.to(x.device)
+        t_ctx = torch.full((b, context.shape[1]), stab, device=x.device, dtype=torch.long)
         x_ctx = diffusion.q_sample(context, t_ctx, torch.zeros_like(context))
-        past_kv: list | None = None  # context + the finished prefix of the new frames
+        context_kv: list[KV] | None = None
         cached = 0  # new frames whose k/v are in past_kv
-        for t, t_next in zip(schedule[:-1], schedule[1:]):
-            changing = torch.nonzero(t != t_next).flatten()
-            if changing.numel() == 0:
+        for step in range(len(schedule) - 1):
+            t, t_next = schedule[step], schedule[step + 1]
+            changing = torch.nonzero(t != t_next).flatten().tolist()
+            if not changing:
                 continue
-            hi = int(changing[-1]) + 1
-            clean = t == CLEAN
-            lo = cached
-            t_in = torch.where(clean, torch.full_like(t, stab), t).expand(b, n)
-            x_in = torch.where(clean.view(1, n, 1, 1, 1), diffusion.q_sample(x, t_in, torch.zeros_like(x)), x)
+            hi, lo = changing[-1] + 1, cached
+            clean = (t == CLEAN).tolist()
+            t_dev = schedule_dev[step]
+            clean_dev = t_dev == CLEAN
+            t_in = torch.where(clean_dev, torch.full_like(t_dev, stab), t_dev).expand(b, n)
+            x_in = torch.where(clean_dev.view(1, n, 1, 1, 1), diffusion.q_sample(x, t_in, torch.zeros_like(x)), x)
             xs, ts, acts = x_in[:, lo:hi], t_in[:, lo:hi], actions[:, lo:hi]
-            if past_kv is None:  # the first pass also computes the context's k/v
+            if context_kv is None:  # the first pass also computes the context's k/v
                 xs, ts, acts = torch.cat([x_ctx, xs], 1), torch.cat([t_ctx, ts], 1), torch.cat([context_actions, acts], 1)
             out, kv = self._net_counted(xs, ts, acts, past_kv)
+            if context_kv is None:
+                context_kv = [(k[:, :, p:c], v[:, :, p:c]) for k, v in kv]
             v = out[:, -(hi - lo):].to(x.dtype)
             xw, tw = x_in[:, lo:hi], t_in[:, lo:hi]
             x0 = diffusion.x0_from_v(xw, tw, v)
             eps = diffusion.eps_from_v(xw, tw, v)
-            x_next = diffusion.q_sample(x0, t_next[lo:hi].expand(b, hi - lo), eps)
-            hold = (t[lo:hi] == t_next[lo:hi]).view(1, hi - lo, 1, 1, 1)
+            x_next = diffusion.q_sample(x0, schedule_dev[step + 1, lo:hi].expand(b, hi - lo), eps)
+            hold = (t[lo:hi] == t_next[lo:hi]).to(x.device).view(1, hi - lo, 1, 1, 1)
             x = torch.cat([x[:, :lo], torch.where(hold, x[:, lo:hi], x_next), x[:, hi:]], 1)
-            # Cache the context (first pass) and every new frame that was already finished in this pass.
+            # Cache every new frame that was already finished in this pass: the cache grows to the
+            # context and new frames [0, finished).
             finished = lo
-            while finished < hi and bool(clean[finished]):
+            while finished < hi and clean[finished]:
                 finished += 1
-            # The cache holds the context and frames [0, lo): it grows to the context and [0, finished).
             past_kv = [(k[:, :, : c + finished], val[:, :, : c + finished]) for k, val in kv]
             cached = finished
-        return x
+        return x, context_kv
 
     @torch.no_grad()
     def generate(self, context: Tensor, actions: Tensor, generator: torch.Generator | None = None) -> Tensor:
         """Open-loop rollout: ``context`` (B, c0, ...) latents, ``actions`` (B, c0 + N, A) for the
         context frames and the N frames to generate; returns (B, N, ...) latents."""
-        cfg = self.config
-        frames = list(context.unbind(1))
-        c0, total = context.shape[1], actions.shape[1]
-        while len(frames) < total:
-            c = min(cfg.context, len(frames))
-            n = min(cfg.horizon, total - len(frames))
-            start = len(frames)
-            noise = torch.randn(
-                context.shape[0], n, *context.shape[2:], device=context.device, generator=generator
-            )
-            new = self.block(
-                torch.stack(frames[start - c :], 1), actions[:, start - c : start], actions[:, start : start + n], noise
-            )
-            frames.extend(new.unbind(1))
-        return torch.stack(frames[c0:], 1)
+        b, c0 = context.shape[:2]
+        rollouts = Rollouts(self, b, generator=generator)
+        for i in range(b):
+            rollouts.reset(i, context[i], actions[i, :c0])
+        new = rollouts.advance({i: actions[i, c0:] for i in range(b)}, max_block=self.config.horizon)
+        return torch.stack([new[i] for i in range(b)])
+
+
+def _rotate(kv: list[KV], start: int, sign: int) -> list[KV]:
+    """Keys rotated by ``sign`` x their temporal positions start, start+1, ... (values unchanged):
+    sign -1 takes keys out of the window they were computed in, +1 puts them into a new one."""
+    out = []
+    for k, v in kv:
+        angles = rope_angles(torch.arange(start, start + k.shape[2], device=k.device), k.shape[-1])
+        out.append((apply_rope(k, sign * angles), v))
+    return out
 
 
 class Rollouts:
@@ -194,15 +220,20 @@ class Rollouts:
     any subset of rollouts (the others, e.g. finished ones, are not computed at all) and
     returns their new latents. Blocks are at most ``max_block`` frames (default: as many as
     the actions ask for, capped by the trained window), so a chunk of h actions is generated
-    as one block of h frames when it fits.
+    as one block of h frames when it fits. With the sampler's ``rolling_cache`` each rollout
+    also keeps the unrotated temporal k/v of its newest context frames, per layer
+    (tokens, heads, frames, head_dim).
     """
 
-    def __init__(self, sampler: WindowSampler, num: int):
+    def __init__(self, sampler: WindowSampler, num: int, generator: torch.Generator | None = None):
         self.sampler = sampler
         self.num = num
         self._latents: list[list[Tensor]] = [[] for _ in range(num)]
         self._actions: list[list[Tensor]] = [[] for _ in range(num)]
         self._generators: list[torch.Generator | None] = [None] * num
+        self._shared_generator = generator  # for rollouts reset without a seed
+        self._kv: list[list[KV] | None] = [None] * num  # rolling cache: k/v of frames [end - F, end) of the history
+        self._kv_end = [0] * num
         self.model_calls = 0  # blocks run (one batched model pass sequence each), for tests and reports
 
     def reset(self, index: int, latents: Tensor, actions: Tensor, seed: int | None = None) -> None:
@@ -213,8 +244,9 @@ class Rollouts:
             raise ValueError(f"rollout {index}: {latents.shape[0]} context frames but {actions.shape[0]} actions")
         self._latents[index] = list(latents.float().unbind(0))
         self._actions[index] = list(actions.float().unbind(0))
+        self._kv[index] = None
         if seed is None:
-            self._generators[index] = None
+            self._generators[index] = self._shared_generator
         else:
             self._generators[index] = torch.Generator(device=latents.device).manual_seed(int(seed))
 
@@ -227,6 +259,13 @@ class Rollouts:
 
     def _noise(self, index: int, n: int, like: Tensor) -> Tensor:
         return torch.randn(n, *like.shape, device=like.device, dtype=like.dtype, generator=self._generators[index])
+
+    def _kept(self, index: int, c: int) -> int:
+        """Context frames of rollout ``index``'s next block whose k/v the rolling cache holds:
+        the oldest c - u of the window, u >= 1 being those generated since the last block."""
+        kv = self._kv[index]
+        need = c - (len(self._latents[index]) - self._kv_end[index])
+        return need if kv is not None and 0 < need <= kv[0][0].shape[2] else 0
 
     @torch.no_grad()
     def advance(self, actions: Mapping[int, Tensor], max_block: int | None = None) -> dict[int, Tensor]:
@@ -242,18 +281,23 @@ class Rollouts:
         done = {i: 0 for i in todo}
         out: dict[int, list[Tensor]] = {i: [] for i in actions}
         while todo:
-            groups: dict[tuple[int, int], list[int]] = {}
+            groups: dict[tuple[int, int, int], list[int]] = {}
             for i, a in todo.items():
                 c = min(cfg.context, len(self._latents[i]))
                 n = min(a.shape[0] - done[i], max_frames - c, max_block or max_frames)
-                groups.setdefault((c, n), []).append(i)
-            for (c, n), idx in groups.items():
-                ctx = torch.stack([torch.stack(self._latents[i][-c:]) for i in idx])
-                ctx_a = torch.stack([torch.stack(self._actions[i][-c:]) for i in idx])
+                kept = self._kept(i, c) if cfg.rolling_cache else 0
+                groups.setdefault((c, n, kept), []).append(i)
+            for (c, n, kept), idx in groups.items():
+                ctx = torch.stack([torch.stack(self._latents[i][-(c - kept):]) for i in idx])
+                ctx_a = torch.stack([torch.stack(self._actions[i][-(c - kept):]) for i in idx])
                 new_a = torch.stack([todo[i][done[i] : done[i] + n] for i in idx]).to(ctx_a)
                 noise = torch.stack([self._noise(i, n, ctx[0, 0]) for i in idx])
-                new = self.sampler.block(ctx, ctx_a, new_a, noise).float()
+                past = self._gather_kv(idx, kept) if kept else None
+                new, context_kv = self.sampler.block(ctx, ctx_a, new_a, noise, past)
+                new = new.float()
                 self.model_calls += 1
+                if cfg.rolling_cache:
+                    self._store_kv(idx, context_kv, kept, c)
                 for row, i in enumerate(idx):
                     frames = list(new[row].unbind(0))
                     self._latents[i].extend(frames)
@@ -263,6 +307,30 @@ class Rollouts:
             todo = {i: a for i, a in todo.items() if done[i] < a.shape[0]}
         empty = next(iter(self._latents[i][0] for i in actions), None)
         return {i: torch.stack(f) if f else empty.new_zeros((0, *empty.shape)) for i, f in out.items()}
+
+    def _gather_kv(self, idx: list[int], kept: int) -> list[KV]:
+        """The rolling cache's last ``kept`` frames of each rollout, batched and rotated to 0..kept-1."""
+        layers = []
+        for layer in range(len(self._kv[idx[0]])):
+            k = torch.cat([self._kv[i][layer][0][:, :, -kept:] for i in idx])
+            v = torch.cat([self._kv[i][layer][1][:, :, -kept:] for i in idx])
+            layers.append((k, v))
+        return _rotate(layers, 0, +1)
+
+    def _store_kv(self, idx: list[int], context_kv: list[KV], kept: int, c: int) -> None:
+        """Add the k/v of the block's new context frames (positions kept..c-1) to each rollout's
+        rolling cache, unrotated, keeping the last c frames."""
+        unrotated = _rotate(context_kv, kept, -1)
+        tokens = unrotated[0][0].shape[0] // len(idx)
+        for row, i in enumerate(idx):
+            rows = slice(row * tokens, (row + 1) * tokens)
+            fresh = [(k[rows], v[rows]) for k, v in unrotated]
+            old = self._kv[i] if kept else None
+            if old is not None:
+                fresh = [(torch.cat([ok, k], 2)[:, :, -c:], torch.cat([ov, v], 2)[:, :, -c:])
+                         for (ok, ov), (k, v) in zip(old, fresh)]
+            self._kv[i] = fresh
+            self._kv_end[i] = len(self._latents[i])  # the cache ends where this block's context ends
 
 
 # --- the naive reference (benchmarks only) ---------------------------------------------------
