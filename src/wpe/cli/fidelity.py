@@ -1,4 +1,5 @@
-"""`wpe fidelity` and `wpe study context-horizon|sweep`: how faithfully a world-model run follows actions."""
+"""`wpe fidelity` and `wpe study context-horizon|sweep|action-encoding`: how faithfully a world-model run
+follows actions, and how to feed actions in."""
 
 from __future__ import annotations
 
@@ -62,6 +63,38 @@ def register(sub: argparse._SubParsersAction) -> None:
     sw.add_argument("--frames", type=int, default=8, help="world-model frames per sweep")
     sw.add_argument("--out", required=True, help="output directory")
     sw.set_defaults(func=run_sweep)
+    ae = ssub.add_parser("action-encoding", help="gridworld: train a small model per action encoding (linear, "
+                                                 "bins, digits) and n squares, score square positions")
+    ae.add_argument("--squares", type=comma_list(int), default=(1, 3), help="numbers of squares n")
+    ae.add_argument("--encodings", type=comma_list(str), default=("linear", "bins", "digits"))
+    ae.add_argument("--episodes", type=int, default=40, help="scenes per (policy, noise); every 5th is a test scene")
+    ae.add_argument("--max-steps", type=int, default=30, help="steps per episode")
+    ae.add_argument("--noise", type=comma_list(float), default=(0.3, 1.0), help="expert action-noise sigmas "
+                                                                                "(a random-policy set is added)")
+    ae.add_argument("--resolution", type=int, default=64, help="frame size, pixels")
+    ae.add_argument("--steps", type=int, default=800, help="training steps per model")
+    ae.add_argument("--batch-size", type=int, default=16)
+    ae.add_argument("--clip-length", type=int, default=4, help="world-model frames per training clip (the window)")
+    ae.add_argument("--dim", type=int, default=128)
+    ae.add_argument("--depth", type=int, default=2, help="layers (spatial + temporal block each)")
+    ae.add_argument("--num-heads", type=int, default=4)
+    ae.add_argument("--patch-size", type=int, default=8, help="pixels per patch side (64 px / 8: 64 tokens)")
+    ae.add_argument("--lr", type=float, default=5e-4)
+    ae.add_argument("--warmup-steps", type=int, default=100)
+    ae.add_argument("--action-bins", type=int, default=21, help="bins: bins per action dim")
+    ae.add_argument("--action-range", type=float, default=3.0,
+                    help="bins, digits: normalised actions are clipped to [-range, range]")
+    ae.add_argument("--action-decimals", type=int, default=2, help="digits: decimals per value")
+    ae.add_argument("--context", type=int, default=1, help="true frames before the generated ones")
+    ae.add_argument("--frames", type=int, default=20, help="frames generated open-loop per test episode")
+    ae.add_argument("--test-episodes", type=int, default=16, help="at most, per dataset (expert, random) and n")
+    ae.add_argument("--ddim-steps", type=int, default=10)
+    ae.add_argument("--precision", choices=["bf16", "fp32"], default="bf16")
+    ae.add_argument("--workers", type=int, default=2, help="collection worker processes")
+    ae.add_argument("--seed", type=int, default=0)
+    ae.add_argument("--device", default=None, help="torch device for scoring (default: cuda if available, else cpu)")
+    ae.add_argument("--out", required=True, help="output directory: data, runs and the report (re-running resumes)")
+    ae.set_defaults(func=run_action_encoding)
 
 
 def run_replay(args: argparse.Namespace) -> int:
@@ -149,4 +182,26 @@ def run_sweep(args: argparse.Namespace) -> int:
     contact_sheet(result, true, gen, out / "sweep.png")
     print(format_table(result))
     print(f"wrote {out / 'sweep.json'} and {out / 'sweep.png'}")
+    return 0
+
+
+def run_action_encoding(args: argparse.Namespace) -> int:
+    import torch
+
+    from wpe.evaluation.action_encoding import (ActionEncodingStudyConfig, action_encoding_study, format_table,
+                                                write_outputs)
+
+    cfg = ActionEncodingStudyConfig(
+        squares=args.squares, encodings=args.encodings, episodes=args.episodes, max_steps=args.max_steps,
+        noise=args.noise, resolution=args.resolution, workers=args.workers, steps=args.steps,
+        batch_size=args.batch_size, clip_length=args.clip_length, dim=args.dim, depth=args.depth,
+        num_heads=args.num_heads, patch_size=args.patch_size, lr=args.lr, warmup_steps=args.warmup_steps,
+        precision=args.precision, action_bins=args.action_bins, action_range=args.action_range,
+        action_decimals=args.action_decimals, context=args.context, frames=args.frames,
+        ddim_steps=args.ddim_steps, test_episodes=args.test_episodes, seed=args.seed)
+    device = args.device or ("cuda" if torch.cuda.is_available() else "cpu")
+    result = action_encoding_study(cfg, args.out, device=device)
+    paths = write_outputs(result, args.out)
+    print(format_table(result))
+    print("wrote " + ", ".join(str(p) for p in paths))
     return 0

@@ -6,6 +6,10 @@ by a temporal DiT block (causal attention across frames at one spatial location)
 carries its own diffusion timestep (diffusion forcing) and action; both enter only through the
 per-frame adaLN-Zero modulation. The network predicts v (Salimans & Ho 2022).
 
+The (normalised) action vector is embedded as the config's ``action_encoding`` says: a linear map
+of its values, a learned vector per quantisation bin of each dim, or learned vectors for the
+characters of each dim's value written out in decimal (`action_embedding`).
+
 Temporal attention is causal, so a frame's keys and values depend only on itself and earlier
 frames: a rollout can compute context frames once, keep their per-layer temporal k/v (`KV`), and
 run only the new frames with `forward_with_cache(..., past_kv=...)`.
@@ -138,6 +142,70 @@ def timestep_embedding(t: Tensor, dim: int = 256, max_period: float = 10_000.0) 
     return torch.cat([torch.cos(args), torch.sin(args)], dim=-1)
 
 
+# --- action embeddings -----------------------------------------------------------------------
+
+DIGIT_VOCAB = "+-.0123456789"  # the characters of a signed decimal value
+
+
+class BinnedActionEmbedding(nn.Module):
+    """Each action dim clipped to [-r, r] and quantised to K equal bins; a learned vector per
+    (dim, bin), summed over the dims."""
+
+    def __init__(self, action_dim: int, dim: int, bins: int, value_range: float) -> None:
+        super().__init__()
+        self.bins, self.value_range = bins, value_range
+        self.table = nn.Embedding(action_dim * bins, dim)
+
+    def tokens(self, actions: Tensor) -> Tensor:
+        """Bin index (..., A) of each dim, in [0, K)."""
+        r = self.value_range
+        unit = (actions.float().clamp(-r, r) + r) / (2 * r)
+        return (unit * self.bins).long().clamp(max=self.bins - 1)
+
+    def forward(self, actions: Tensor) -> Tensor:
+        offsets = torch.arange(actions.shape[-1], device=actions.device) * self.bins
+        return self.table(self.tokens(actions) + offsets).sum(-2)
+
+
+class DigitActionEmbedding(nn.Module):
+    """Each action dim clipped to [-r, r], rounded to d decimals and written as a fixed-width
+    signed string ("+1.25", "-0.03" for r = 3, d = 2); a learned vector per (character, position
+    in the string, dim), summed over positions and dims. A stand-in for embedding the action as text."""
+
+    def __init__(self, action_dim: int, dim: int, value_range: float, decimals: int) -> None:
+        super().__init__()
+        self.value_range, self.decimals = value_range, decimals
+        self.int_digits = len(str(round(value_range * 10**decimals) // 10**decimals))
+        self.length = 1 + self.int_digits + (1 + decimals if decimals else 0)  # sign, digits, point, decimals
+        self.table = nn.Embedding(action_dim * self.length * len(DIGIT_VOCAB), dim)
+
+    def tokens(self, actions: Tensor) -> Tensor:
+        """Character indices into `DIGIT_VOCAB` (..., A, length) of each dim's string."""
+        fixed = torch.round(actions.float().clamp(-self.value_range, self.value_range) * 10**self.decimals).long()
+        n = self.int_digits + self.decimals
+        powers = 10 ** torch.arange(n - 1, -1, -1, device=actions.device)
+        digits = fixed.abs()[..., None] // powers % 10 + DIGIT_VOCAB.index("0")
+        sign = torch.where(fixed < 0, DIGIT_VOCAB.index("-"), DIGIT_VOCAB.index("+"))[..., None]
+        parts = [sign, digits[..., : self.int_digits]]
+        if self.decimals:
+            parts += [torch.full_like(sign, DIGIT_VOCAB.index(".")), digits[..., self.int_digits :]]
+        return torch.cat(parts, dim=-1)
+
+    def forward(self, actions: Tensor) -> Tensor:
+        a, vocab = actions.shape[-1], len(DIGIT_VOCAB)
+        offsets = torch.arange(a * self.length, device=actions.device).view(a, self.length) * vocab
+        return self.table(self.tokens(actions) + offsets).sum((-3, -2))
+
+
+def action_embedding(c: DiTConfig) -> nn.Module:
+    """The module mapping normalised actions (..., A) to conditioning (..., D) for ``c.action_encoding``."""
+    if c.action_encoding == "bins":
+        return BinnedActionEmbedding(c.action_dim, c.dim, c.action_bins, c.action_range)
+    if c.action_encoding == "digits":
+        return DigitActionEmbedding(c.action_dim, c.dim, c.action_range, c.action_decimals)
+    return nn.Linear(c.action_dim, c.dim)  # "linear": state-dict keys action_embed.weight / .bias
+
+
 # --- the model -------------------------------------------------------------------------------
 
 
@@ -152,7 +220,7 @@ class DiT(nn.Module):
         c = config
         self.patch_embed = nn.Conv2d(c.in_channels, c.dim, kernel_size=c.patch_size, stride=c.patch_size)
         self.timestep_mlp = nn.Sequential(nn.Linear(self.frequency_dim, c.dim), nn.SiLU(), nn.Linear(c.dim, c.dim))
-        self.action_embed = nn.Linear(c.action_dim, c.dim)
+        self.action_embed = action_embedding(c)
         blocks = []
         for _ in range(c.depth):  # one paper "layer" = spatial block + temporal block
             blocks.append(DiTBlock(c.dim, c.num_heads, c.mlp_ratio, temporal=False))
@@ -162,12 +230,15 @@ class DiT(nn.Module):
         self.initialize_weights()
 
     def initialize_weights(self) -> None:
-        """DiT's initialisation: xavier linears, and zeros wherever adaLN-Zero needs them."""
+        """DiT's initialisation: xavier linears, N(0, 0.02) embedding tables (as DiT's label
+        embedding), and zeros wherever adaLN-Zero needs them."""
         for module in self.modules():
             if isinstance(module, nn.Linear):
                 nn.init.xavier_uniform_(module.weight)
                 if module.bias is not None:
                     nn.init.zeros_(module.bias)
+            elif isinstance(module, nn.Embedding):
+                nn.init.normal_(module.weight, std=0.02)
         w = self.patch_embed.weight
         nn.init.xavier_uniform_(w.view(w.shape[0], -1))
         nn.init.zeros_(self.patch_embed.bias)
@@ -182,7 +253,7 @@ class DiT(nn.Module):
             nn.init.zeros_(layer.bias)
 
     def condition(self, t: Tensor, actions: Tensor) -> Tensor:
-        """Per-frame conditioning (B, T, D): timestep MLP plus a linear embedding of the action."""
+        """Per-frame conditioning (B, T, D): timestep MLP plus the embedding of the action."""
         return self.timestep_mlp(timestep_embedding(t, self.frequency_dim)) + self.action_embed(actions)
 
     def forward(self, x: Tensor, t: Tensor, actions: Tensor) -> Tensor:

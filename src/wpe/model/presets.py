@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+ACTION_ENCODINGS = ("linear", "bins", "digits")
+
 
 @dataclass(frozen=True)
 class DiTConfig:
@@ -11,6 +13,12 @@ class DiTConfig:
 
     ``depth`` counts *layers* as the paper does: one layer is a spatial DiT block followed by a
     causal temporal DiT block, so ``depth=16`` holds 32 DiT blocks.
+
+    ``action_encoding`` is how the normalised action vector enters the conditioning (see
+    `wpe.model.dit.action_embedding`): "linear" (a linear map of the raw values, the default),
+    "bins" (each dim clipped to +-``action_range`` and quantised to ``action_bins`` bins) or
+    "digits" (each dim clipped and written as a signed decimal string with ``action_decimals``
+    decimals, one token per character).
     """
 
     in_channels: int = 16  # latent channels of the frame codec
@@ -22,8 +30,20 @@ class DiTConfig:
     mlp_ratio: float = 4.0
     action_dim: int = 7
     max_frames: int = 20  # training window; the rollout engine's context limit
+    action_encoding: str = "linear"  # one of ACTION_ENCODINGS
+    action_bins: int = 21  # "bins": bins per action dim
+    action_range: float = 3.0  # "bins", "digits": normalised actions are clipped to [-range, range]
+    action_decimals: int = 2  # "digits": decimals of each value's string
 
     def __post_init__(self) -> None:
+        if self.action_encoding not in ACTION_ENCODINGS:
+            raise ValueError(f"action_encoding {self.action_encoding!r} is not one of {list(ACTION_ENCODINGS)}")
+        if self.action_bins < 2:
+            raise ValueError(f"action_bins must be >= 2, got {self.action_bins}")
+        if not self.action_range > 0:
+            raise ValueError(f"action_range must be positive, got {self.action_range}")
+        if not 0 <= self.action_decimals <= 4:
+            raise ValueError(f"action_decimals must be in [0, 4], got {self.action_decimals}")
         if self.dim % self.num_heads:
             raise ValueError(f"dim {self.dim} is not divisible by num_heads {self.num_heads}")
         if self.head_dim % 4:
