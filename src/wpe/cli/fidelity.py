@@ -1,9 +1,10 @@
-"""`wpe fidelity` and `wpe study context-horizon|sweep|action-encoding`: how faithfully a world-model run
-follows actions, and how to feed actions in."""
+"""`wpe fidelity` and `wpe study context-horizon|sweep|action-encoding|data-size`: how faithfully a
+world-model run follows actions, how to feed actions in, and how much data it takes."""
 
 from __future__ import annotations
 
 import argparse
+import json
 import time
 from dataclasses import asdict
 from pathlib import Path
@@ -29,6 +30,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--context", type=int, default=4, help="true world-model frames before the generated ones")
     p.add_argument("--frames", type=int, default=32, help="frames generated open-loop")
     p.add_argument("--horizon", type=int, default=1, help="frames generated per block")
+    p.add_argument("--rolling-cache", action="store_true",
+                   help="keep context keys/values across blocks (faster, approximate): measure what it costs")
     p.add_argument("--videos", type=int, default=4, help="write true | generated | difference videos of N episodes")
     p.add_argument("--lpips", action="store_true",
                    help="also LPIPS (AlexNet), from local weights in $TORCH_HOME/hub/checkpoints "
@@ -95,6 +98,28 @@ def register(sub: argparse._SubParsersAction) -> None:
     ae.add_argument("--device", default=None, help="torch device for scoring (default: cuda if available, else cpu)")
     ae.add_argument("--out", required=True, help="output directory: data, runs and the report (re-running resumes)")
     ae.set_defaults(func=run_action_encoding)
+    ds = ssub.add_parser("data-size", help="one training recipe on fractions of a dataset, scored on the same "
+                                           "held-out episodes (Table 2)")
+    ds.add_argument("--data", required=True, help="dataset with train and test splits")
+    ds.add_argument("--codec", required=True, help="codec directory (from train-codec), shared by every run")
+    ds.add_argument("--fractions", type=comma_list(float), default=(0.1, 1.0),
+                    help="shares of each task's training episodes")
+    ds.add_argument("--preset", default="cpu")
+    ds.add_argument("--model", default="{}", help='JSON overrides of the preset, e.g. \'{"dim": 192}\'')
+    ds.add_argument("--steps", type=int, default=1500, help="training steps of every run")
+    ds.add_argument("--batch-size", type=int, default=8)
+    ds.add_argument("--clip-length", type=int, help="frames per training clip (default: the preset's window)")
+    ds.add_argument("--frame-skip", type=int, default=1, help="dataset steps per world-model frame")
+    ds.add_argument("--lr", type=float, help="learning rate (default: wpe train's)")
+    ds.add_argument("--precision", choices=["bf16", "fp32"], default="bf16")
+    ds.add_argument("--seed", type=int, default=0)
+    ds.add_argument("--episodes-per-task", type=int, default=4, help="held-out test episodes per task")
+    ds.add_argument("--context", type=int, default=4)
+    ds.add_argument("--frames", type=int, default=32, help="frames generated open-loop per test episode")
+    ds.add_argument("--ddim-steps", type=int, default=10)
+    ds.add_argument("--device", default=None, help="torch device for scoring (default: cuda if available, else cpu)")
+    ds.add_argument("--out", required=True, help="output directory: runs and the report (re-running resumes)")
+    ds.set_defaults(func=run_data_size)
 
 
 def run_replay(args: argparse.Namespace) -> int:
@@ -126,7 +151,7 @@ def run_fidelity(args: argparse.Namespace) -> int:
     from wpe.io import write_json
 
     cfg = FidelityConfig(context=args.context, frames=args.frames, horizon=args.horizon, ddim_steps=args.ddim_steps,
-                         precision=args.precision, lpips=args.lpips)
+                         precision=args.precision, rolling_cache=args.rolling_cache, lpips=args.lpips)
     wm = _load(args)
     out = Path(args.out) if args.out else Path(args.run) / "fidelity"
     episodes = heldout_episodes(wm, args.data, args.split, args.episodes_per_task, frames_needed(cfg, wm.frame_skip),
@@ -201,6 +226,30 @@ def run_action_encoding(args: argparse.Namespace) -> int:
         ddim_steps=args.ddim_steps, test_episodes=args.test_episodes, seed=args.seed)
     device = args.device or ("cuda" if torch.cuda.is_available() else "cpu")
     result = action_encoding_study(cfg, args.out, device=device)
+    paths = write_outputs(result, args.out)
+    print(format_table(result))
+    print("wrote " + ", ".join(str(p) for p in paths))
+    return 0
+
+
+def run_data_size(args: argparse.Namespace) -> int:
+    import torch
+
+    from wpe.evaluation.data_size import DataSizeConfig, data_size_study, format_table, write_outputs
+    from wpe.evaluation.fidelity import FidelityConfig
+    from wpe.training.world_model import TrainConfig
+
+    cfg = DataSizeConfig(
+        fractions=args.fractions,
+        train=TrainConfig(preset=args.preset, steps=args.steps, batch_size=args.batch_size,
+                          clip_length=args.clip_length, frame_skip=args.frame_skip,
+                          precision=args.precision, seed=args.seed, model_overrides=json.loads(args.model),
+                          **({"lr": args.lr} if args.lr else {})),
+        fidelity=FidelityConfig(context=args.context, frames=args.frames, ddim_steps=args.ddim_steps,
+                                precision=args.precision),
+        episodes_per_task=args.episodes_per_task)
+    device = args.device or ("cuda" if torch.cuda.is_available() else "cpu")
+    result = data_size_study(args.data, args.codec, args.out, cfg, device=device)
     paths = write_outputs(result, args.out)
     print(format_table(result))
     print("wrote " + ", ".join(str(p) for p in paths))

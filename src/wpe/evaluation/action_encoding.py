@@ -31,7 +31,6 @@ not trained again (a shorter one resumes from its checkpoint).
 
 from __future__ import annotations
 
-import json
 import math
 import time
 from dataclasses import asdict, dataclass
@@ -48,12 +47,11 @@ from wpe.io import atomic_path, write_bytes, write_json
 from wpe.model.codecs import IdentityCodec
 from wpe.model.presets import ACTION_ENCODINGS, DiTConfig
 from wpe.sim.gridworld import PALETTE, GridWorldConfig, square_positions
-from wpe.training.checkpoint import WorldModel, latest_checkpoint, latest_step, load_world_model, read_config
-from wpe.training.world_model import TrainConfig, train
+from wpe.training.checkpoint import WorldModel, load_world_model
+from wpe.training.world_model import TrainConfig, ensure_trained
 
 ERROR = "Euclidean distance (px) between each square's top-left corner measured in the frame and the true one"
 MISS = "a square whose colour is not found in a frame counts as the frame diagonal"
-TRAIN_LOG = "study_train.json"  # in each run: steps and seconds trained by the study
 
 
 class ActionEncodingStudyError(WpeError, ValueError):
@@ -187,39 +185,13 @@ def collect_data(cfg: ActionEncodingStudyConfig, n: int, root: Path, progress: b
     return paths
 
 
-def train_model(cfg: ActionEncodingStudyConfig, encoding: str, data: list[Path], codec: Path, run: Path,
-                cache: Path, progress: bool = True) -> dict:
-    """Train (or resume, or skip if it has its steps) one run; returns its steps and seconds trained."""
-    tcfg = TrainConfig(steps=cfg.steps, batch_size=cfg.batch_size, clip_length=cfg.clip_length, frame_skip=1,
+def train_config(cfg: ActionEncodingStudyConfig, encoding: str) -> TrainConfig:
+    """The study's recipe, the same for every encoding but the encoding."""
+    return TrainConfig(steps=cfg.steps, batch_size=cfg.batch_size, clip_length=cfg.clip_length, frame_skip=1,
                        lr=cfg.lr, warmup_steps=cfg.warmup_steps, precision=cfg.precision,
                        model_overrides=cfg.model_overrides(encoding), val_every=cfg.steps, val_episodes=2,
                        val_context=cfg.context, val_frames=min(8, cfg.frames), ckpt_every=max(50, cfg.steps // 4),
                        log_every=max(1, min(50, cfg.steps)), seed=cfg.seed)
-    resume = latest_checkpoint(run) is not None
-    log = json.loads((run / TRAIN_LOG).read_text()) if resume and (run / TRAIN_LOG).is_file() else {"seconds": 0.0}
-    if resume:
-        _check_recipe(run, tcfg)
-        if latest_step(run) >= cfg.steps:
-            return {"steps": latest_step(run), "seconds": log["seconds"]}
-    start = time.perf_counter()
-    train(data, codec, run, tcfg, resume=resume, cache_dir=cache, progress=progress)
-    log = {"steps": latest_step(run), "seconds": log["seconds"] + time.perf_counter() - start}
-    write_json(run / TRAIN_LOG, log)
-    return log
-
-
-_SCHEDULE_ONLY = ("steps", "val_every", "ckpt_every", "log_every")  # follow --steps; may differ on resume
-
-
-def _check_recipe(run: Path, tcfg: TrainConfig) -> None:
-    """A run is resumed only if it was started with this study's recipe (all but the step count)."""
-    have = {k: v for k, v in read_config(run)["train"].items() if k not in _SCHEDULE_ONLY}
-    want = {k: v for k, v in json.loads(json.dumps(asdict(tcfg))).items() if k not in _SCHEDULE_ONLY}
-    differ = sorted(k for k in want.keys() | have.keys() if want.get(k) != have.get(k))
-    if differ:
-        was = ", ".join(f"{k} {have.get(k)!r}" for k in differ)
-        now = ", ".join(f"{k} {want.get(k)!r}" for k in differ)
-        raise ActionEncodingStudyError(f"{run} was trained with {was}; this study asks for {now}: choose another --out")
 
 
 def action_encoding_study(cfg: ActionEncodingStudyConfig, out: str | Path, device: str = "cpu",
@@ -237,7 +209,7 @@ def action_encoding_study(cfg: ActionEncodingStudyConfig, out: str | Path, devic
         episodes = None
         for encoding in cfg.encodings:
             run = out / "runs" / f"n{n}-{encoding}"
-            trained = train_model(cfg, encoding, data, codec, run, out / "cache", progress)
+            trained = ensure_trained(data, codec, run, train_config(cfg, encoding), out / "cache", progress)
             wm = load_world_model(run, device=device)
             if episodes is None:
                 need = frames_needed(cfg.fidelity_config(), wm.frame_skip)

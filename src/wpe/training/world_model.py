@@ -8,6 +8,7 @@ noisy future frames from clean past ones and the actions in between.
 
 from __future__ import annotations
 
+import json
 import math
 import os
 import shutil
@@ -16,6 +17,7 @@ from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
+import numpy as np
 import torch
 import torch.distributed as dist
 from torch.nn.parallel import DistributedDataParallel
@@ -66,6 +68,7 @@ class TrainConfig:
     context_prob: float = 0.5
     context_max_t: int = 50  # near-clean context frames get timesteps in [0, context_max_t)
     train_split: str = "train"
+    train_fraction: float = 1.0  # train on this share of each task's training episodes (data-size studies)
     val_split: str = "test"
     val_every: int = 500
     val_episodes: int = 4
@@ -84,6 +87,8 @@ class TrainConfig:
             raise TrainingError(f"precision must be 'bf16' or 'fp32', got {self.precision!r}")
         if self.frame_skip < 1:
             raise TrainingError(f"frame_skip must be >= 1, got {self.frame_skip}")
+        if not 0 < self.train_fraction <= 1:
+            raise TrainingError(f"train_fraction must be in (0, 1], got {self.train_fraction}")
         if self.clip_length is not None and self.clip_length < 2:
             raise TrainingError(f"clip_length must be >= 2 (context and a frame to predict), got {self.clip_length}")
         fixed = {"in_channels", "latent_size", "action_dim", "max_frames"} & set(self.model_overrides)
@@ -136,6 +141,56 @@ def _timesteps(cfg: TrainConfig, b: int, frames: int, n_t: int, g: torch.Generat
     return t, torch.where(prefix, 0.0, mask)
 
 
+def subset_episodes(dataset, ids: list[str], fraction: float, seed: int) -> list[str]:
+    """``fraction`` of each task's episodes among ``ids`` (at least one per task), drawn with
+    ``seed``; for one seed the subsets are nested, so a smaller fraction's episodes are all in a
+    larger one's. Keeps the order of ``ids``."""
+    if fraction >= 1:
+        return ids
+    wanted = set(ids)
+    by_task: dict[str, list[str]] = {}
+    for r in dataset.records():
+        if r.episode_id in wanted:
+            by_task.setdefault(r.task, []).append(r.episode_id)
+    rng = np.random.default_rng(seed)
+    keep: set[str] = set()
+    for task in sorted(by_task):
+        members = by_task[task]
+        order = rng.permutation(len(members))
+        keep.update(members[i] for i in order[: max(1, round(fraction * len(members)))])
+    return [i for i in ids if i in keep]
+
+
+TRAIN_LOG = "study_train.json"  # in a run trained by `ensure_trained`: steps and seconds over all calls
+_SCHEDULE_ONLY = ("steps", "val_every", "ckpt_every", "log_every")  # follow the step budget; may differ on resume
+
+
+def ensure_trained(data: str | Path | Sequence[str | Path], codec_dir: str | Path, run: str | Path,
+                   cfg: TrainConfig, cache_dir: str | Path | None = DEFAULT_CACHE, progress: bool = True) -> dict:
+    """Bring ``run`` to ``cfg.steps`` for a study: start it, resume it (only if it was started with
+    this recipe, all but the step budget), or leave it if it has its steps. Returns its steps and
+    the seconds spent training it, summed over calls."""
+    run = Path(run)
+    resume = latest_checkpoint(run) is not None
+    log_path = run / TRAIN_LOG
+    seconds = json.loads(log_path.read_text())["seconds"] if resume and log_path.is_file() else 0.0
+    if resume:
+        have = {k: v for k, v in read_config(run)["train"].items() if k not in _SCHEDULE_ONLY}
+        want = {k: v for k, v in json.loads(json.dumps(asdict(cfg))).items() if k not in _SCHEDULE_ONLY}
+        differ = sorted(k for k in want.keys() | have.keys() if want.get(k) != have.get(k))
+        if differ:
+            was = ", ".join(f"{k} {have.get(k)!r}" for k in differ)
+            now = ", ".join(f"{k} {want.get(k)!r}" for k in differ)
+            raise TrainingError(f"{run} was trained with {was}; this study asks for {now}: choose another --out")
+        if latest_step(run) >= cfg.steps:
+            return {"steps": latest_step(run), "seconds": seconds}
+    start = time.perf_counter()
+    train(data, codec_dir, run, cfg, resume=resume, cache_dir=cache_dir, progress=progress)
+    log = {"steps": latest_step(run), "seconds": seconds + time.perf_counter() - start}
+    write_json(log_path, log)
+    return log
+
+
 def _lr(cfg: TrainConfig, step: int) -> float:
     return cfg.lr * min(1.0, (step + 1) / cfg.warmup_steps) if cfg.warmup_steps else cfg.lr
 
@@ -183,6 +238,7 @@ def train(data: str | Path | Sequence[str | Path], codec_dir: str | Path, run: s
     train_ids = dataset.episode_ids(cfg.train_split)
     if not train_ids:
         raise TrainingError(f"{data}: no episodes in split {cfg.train_split!r}; splits: {sorted(dataset.splits())}")
+    train_ids = subset_episodes(dataset, train_ids, cfg.train_fraction, cfg.seed)
     val_ids = dataset.episode_ids(cfg.val_split)[: cfg.val_episodes]
 
     preset = get_preset(cfg.preset)
