@@ -213,8 +213,8 @@ def run_sweep(args: argparse.Namespace) -> int:
 def run_action_encoding(args: argparse.Namespace) -> int:
     import torch
 
-    from wpe.evaluation.action_encoding import (ActionEncodingStudyConfig, action_encoding_study, format_table,
-                                                write_outputs)
+    from wpe.evaluation.action_encoding import ActionEncodingStudyConfig, action_encoding_study, format_table, plot
+    from wpe.evaluation.fidelity import write_study
 
     cfg = ActionEncodingStudyConfig(
         squares=args.squares, encodings=args.encodings, episodes=args.episodes, max_steps=args.max_steps,
@@ -226,7 +226,7 @@ def run_action_encoding(args: argparse.Namespace) -> int:
         ddim_steps=args.ddim_steps, test_episodes=args.test_episodes, seed=args.seed)
     device = args.device or ("cuda" if torch.cuda.is_available() else "cpu")
     result = action_encoding_study(cfg, args.out, device=device)
-    paths = write_outputs(result, args.out)
+    paths = write_study(args.out, "action_encoding", result, format_table(result), plot)
     print(format_table(result))
     print("wrote " + ", ".join(str(p) for p in paths))
     return 0
@@ -235,8 +235,8 @@ def run_action_encoding(args: argparse.Namespace) -> int:
 def run_data_size(args: argparse.Namespace) -> int:
     import torch
 
-    from wpe.evaluation.data_size import DataSizeConfig, data_size_study, format_table, write_outputs
-    from wpe.evaluation.fidelity import FidelityConfig
+    from wpe.evaluation.data_size import DataSizeConfig, data_size_study, format_table, plot
+    from wpe.evaluation.fidelity import FidelityConfig, write_study
     from wpe.training.world_model import TrainConfig
 
     cfg = DataSizeConfig(
@@ -250,7 +250,7 @@ def run_data_size(args: argparse.Namespace) -> int:
         episodes_per_task=args.episodes_per_task)
     device = args.device or ("cuda" if torch.cuda.is_available() else "cpu")
     result = data_size_study(args.data, args.codec, args.out, cfg, device=device)
-    paths = write_outputs(result, args.out)
+    paths = write_study(args.out, "data_size", result, format_table(result), plot)
     print(format_table(result))
     print("wrote " + ", ".join(str(p) for p in paths))
     return 0

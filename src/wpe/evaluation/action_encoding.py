@@ -43,7 +43,7 @@ from wpe.data.episode import Episode
 from wpe.errors import WpeError
 from wpe.evaluation.fidelity import FidelityConfig, fidelity, frames_needed, jsonable
 from wpe.evaluation.heldout import heldout_episodes
-from wpe.io import atomic_path, write_bytes, write_json
+from wpe.io import atomic_path
 from wpe.model.codecs import IdentityCodec
 from wpe.model.presets import ACTION_ENCODINGS, DiTConfig
 from wpe.sim.gridworld import PALETTE, GridWorldConfig, square_positions
@@ -197,7 +197,7 @@ def train_config(cfg: ActionEncodingStudyConfig, encoding: str) -> TrainConfig:
 def action_encoding_study(cfg: ActionEncodingStudyConfig, out: str | Path, device: str = "cpu",
                           progress: bool = True) -> dict:
     """Collect, train every (n, encoding) model, score them; writes nothing but the data and runs
-    under ``out`` (`write_outputs` writes the report files)."""
+    under ``out`` (`wpe.evaluation.fidelity.write_study` writes the report files)."""
     out = Path(out)
     codec = out / "codec"
     if not (codec / "codec.json").is_file():
@@ -280,12 +280,3 @@ def plot(result: dict, path: str | Path) -> None:
     with atomic_path(path, suffix=".png") as tmp:
         fig.savefig(tmp, format="png")
 
-
-def write_outputs(result: dict, out: str | Path) -> list[Path]:
-    """OUT/action_encoding.json, .md (table) and .png (error vs frame)."""
-    out = Path(out)
-    paths = [out / f"action_encoding.{ext}" for ext in ("json", "md", "png")]
-    write_json(paths[0], result)
-    write_bytes(paths[1], format_table(result).encode())
-    plot(result, paths[2])
-    return paths

@@ -22,7 +22,7 @@ import numpy as np
 from wpe.data.dataset import open_datasets
 from wpe.evaluation.fidelity import FidelityConfig, FidelityError, fidelity, frames_needed, jsonable
 from wpe.evaluation.heldout import heldout_episodes
-from wpe.io import atomic_path, write_bytes, write_json
+from wpe.io import atomic_path
 from wpe.training.checkpoint import load_world_model
 from wpe.training.world_model import TrainConfig, ensure_trained, subset_episodes
 
@@ -104,12 +104,3 @@ def plot(result: dict, path: str | Path) -> None:
     with atomic_path(path, suffix=".png") as tmp:
         fig.savefig(tmp, format="png")
 
-
-def write_outputs(result: dict, out: str | Path) -> list[Path]:
-    """OUT/data_size.json, .md (table) and .png (error vs frame)."""
-    out = Path(out)
-    paths = [out / f"data_size.{ext}" for ext in ("json", "md", "png")]
-    write_json(paths[0], result)
-    write_bytes(paths[1], format_table(result).encode())
-    plot(result, paths[2])
-    return paths

@@ -25,7 +25,7 @@ from pytorch_msssim import ssim
 from wpe.data.episode import MASK_OBJECT, MASK_ROBOT, Episode
 from wpe.data.video import write_video
 from wpe.errors import WpeError
-from wpe.io import atomic_path
+from wpe.io import atomic_path, write_bytes, write_json
 from wpe.rollout.sampler import SamplerConfig, WindowSampler
 from wpe.training.checkpoint import WorldModel
 from wpe.training.clips import frame_actions
@@ -300,3 +300,13 @@ def format_table(summary: dict) -> str:
     ratios = ("mse_ratio", "moving_mse_ratio", "action_sensitivity")
     lines.append("  ".join(f"{r} {cell(r)}" for r in ratios if r in summary))
     return "\n".join(lines)
+
+
+def write_study(out: str | Path, name: str, result: dict, table: str,
+                plot: Callable[[dict, Path], None]) -> list[Path]:
+    """A study's report files: OUT/NAME.json (``result``), NAME.md (``table``) and NAME.png (``plot``)."""
+    paths = [Path(out) / f"{name}.{ext}" for ext in ("json", "md", "png")]
+    write_json(paths[0], result)
+    write_bytes(paths[1], table.encode())
+    plot(result, paths[2])
+    return paths
