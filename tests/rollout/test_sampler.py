@@ -148,12 +148,49 @@ def test_the_cache_skips_context_finished_and_unstarted_frames(lag, cached, unca
 
 
 def test_rotating_keys_out_of_and_into_a_window_round_trips():
+    from wpe.model.dit import apply_rope, rope_angles
     from wpe.rollout.sampler import _rotate
 
     k, v = torch.randn(6, 2, 5, 16), torch.randn(6, 2, 5, 16)
-    (k2, v2), = _rotate(_rotate([(k, v)], 3, -1), 3, +1)
+    (plain, _), = _rotate([(k, v)], 3, -1)
+    assert (plain - k).abs().max() > 0.1  # a real rotation
+    (k2, v2), = _rotate([(plain, v)], 3, +1)
     torch.testing.assert_close(k2, k, rtol=0, atol=1e-5)
     assert v2 is v
+    # into a window: what the network's own rotary embedding gives at those positions
+    torch.testing.assert_close(_rotate([(k, v)], 2, +1)[0][0], apply_rope(k, rope_angles(torch.arange(2, 7), 16)))
+
+
+def test_rolling_cache_is_exact_for_a_one_layer_model_however_the_window_slides():
+    """With one layer a frame's temporal k/v depend on that frame alone, so kept k/v are exact:
+    any bookkeeping or rotation error shows. Mixed history lengths, chunks, h >= c and a reset."""
+    torch.manual_seed(1)
+    model = DiT(DiTConfig(in_channels=4, latent_size=8, patch_size=2, dim=32, depth=1, num_heads=2, action_dim=3,
+                          max_frames=8))
+    for p in model.parameters():
+        torch.nn.init.normal_(p, std=0.2)
+    model.eval()
+    g = torch.Generator().manual_seed(9)
+    starts = [torch.randn(n, 4, 8, 8, generator=g) for n in (1, 3, 5)]
+    plan = [({0: 1, 1: 2, 2: 1}, None), ({0: 3, 1: 1}, 2), ({0: 1, 1: 1, 2: 4}, None), ("reset", None),
+            ({0: 2, 1: 1, 2: 1}, 1), ({0: 1, 1: 3, 2: 2}, None)]
+    steps = [{i: torch.randn(n, 3, generator=g) for i, n in chunk.items()} if chunk != "reset" else chunk
+             for chunk, _ in plan]
+    out, passes = {}, {}
+    for rolling in (True, False):
+        r = _rollouts(model, cache=True, context=4, rolling=rolling)
+        for i, z in enumerate(starts):
+            r.reset(i, z, torch.zeros(len(z), 3), seed=i)
+        for (chunk, max_block), acts in zip(plan, steps):
+            if chunk == "reset":
+                r.reset(1, starts[0], torch.zeros(1, 3), seed=7)
+                continue
+            r.advance(acts, max_block=max_block)
+        out[rolling] = [r.latents(i) for i in range(3)]
+        passes[rolling] = r.sampler.frame_passes
+    for a, b in zip(out[True], out[False]):
+        torch.testing.assert_close(a, b, rtol=0, atol=1e-4)
+    assert passes[True] < passes[False]
 
 
 @pytest.mark.parametrize("lag", [1, 0])

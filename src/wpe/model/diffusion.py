@@ -55,10 +55,14 @@ class Diffusion:
         self.config = config
         self.num_timesteps = config.num_timesteps
         self.alphas_cumprod = sigmoid_alphas_cumprod(config)
+        self._on_device: dict[torch.device, Tensor] = {}  # copies, so sampling steps copy nothing to the GPU
 
     def coefficients(self, t: Tensor, like: Tensor) -> tuple[Tensor, Tensor]:
         """(alpha, sigma) = (sqrt(abar_t), sqrt(1 - abar_t)) shaped (B, T, 1, 1, 1) like ``like``."""
-        abar = self.alphas_cumprod.to(t.device)[t.clamp(min=0)]
+        table = self._on_device.get(t.device)
+        if table is None:
+            table = self._on_device[t.device] = self.alphas_cumprod.to(t.device)
+        abar = table[t.clamp(min=0)]
         abar = torch.where(t == CLEAN, torch.ones_like(abar), abar)
         shape = (*t.shape, *([1] * (like.dim() - t.dim())))
         return abar.sqrt().to(like.dtype).view(shape), (1 - abar).sqrt().to(like.dtype).view(shape)

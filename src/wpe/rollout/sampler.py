@@ -27,9 +27,9 @@ against the exact cache is measured in benchmarks/rollout.py.
 
 `Rollouts` advances B independent rollouts together (each with its own history length, episode
 step, noise generator and done state): per block the rollouts that still need frames are
-gathered (index-selected) into one batch per (context length, block length), so finished
-rollouts cost nothing. Noise comes from each rollout's own generator, so a rollout's frames do
-not depend on which other rollouts share its batch.
+gathered (index-selected) into one batch per (context length, block length, rolling-cache
+frames kept), so finished rollouts cost nothing. Noise comes from each rollout's own
+generator, so a rollout's frames do not depend on which other rollouts share its batch.
 
 `reference_block` is the naive baseline the benchmark compares against and nothing else uses.
 """
@@ -108,6 +108,8 @@ class WindowSampler:
         that ``context`` follows (the rolling cache); the window is then P + u + n frames.
         """
         cfg = self.config
+        if past_kv is not None and not cfg.use_cache:
+            raise ValueError("past_kv (the rolling cache) needs use_cache")
         b, n = actions.shape[:2]
         c = context.shape[1] + (0 if past_kv is None else past_kv[0][0].shape[2])
         if c + n > self.max_frames:
@@ -179,7 +181,7 @@ class WindowSampler:
             x0 = diffusion.x0_from_v(xw, tw, v)
             eps = diffusion.eps_from_v(xw, tw, v)
             x_next = diffusion.q_sample(x0, schedule_dev[step + 1, lo:hi].expand(b, hi - lo), eps)
-            hold = (t[lo:hi] == t_next[lo:hi]).to(x.device).view(1, hi - lo, 1, 1, 1)
+            hold = (schedule_dev[step, lo:hi] == schedule_dev[step + 1, lo:hi]).view(1, hi - lo, 1, 1, 1)
             x = torch.cat([x[:, :lo], torch.where(hold, x[:, lo:hi], x_next), x[:, hi:]], 1)
             # Cache every new frame that was already finished in this pass: the cache grows to the
             # context and new frames [0, finished).
@@ -206,9 +208,9 @@ def _rotate(kv: list[KV], start: int, sign: int) -> list[KV]:
     """Keys rotated by ``sign`` x their temporal positions start, start+1, ... (values unchanged):
     sign -1 takes keys out of the window they were computed in, +1 puts them into a new one."""
     out = []
-    for k, v in kv:
+    for k, v in kv:  # in fp32: bf16 keys would pick up rounding error on each rotation
         angles = rope_angles(torch.arange(start, start + k.shape[2], device=k.device), k.shape[-1])
-        out.append((apply_rope(k, sign * angles), v))
+        out.append((apply_rope(k.float(), sign * angles).to(k.dtype), v))
     return out
 
 
@@ -296,7 +298,7 @@ class Rollouts:
                 new, context_kv = self.sampler.block(ctx, ctx_a, new_a, noise, past)
                 new = new.float()
                 self.model_calls += 1
-                if cfg.rolling_cache:
+                if cfg.rolling_cache and n < cfg.context:  # else the next block keeps none of this context
                     self._store_kv(idx, context_kv, kept, c)
                 for row, i in enumerate(idx):
                     frames = list(new[row].unbind(0))
@@ -324,7 +326,7 @@ class Rollouts:
         tokens = unrotated[0][0].shape[0] // len(idx)
         for row, i in enumerate(idx):
             rows = slice(row * tokens, (row + 1) * tokens)
-            fresh = [(k[rows], v[rows]) for k, v in unrotated]
+            fresh = [(k[rows].clone(), v[rows].clone()) for k, v in unrotated]  # not views pinning the batch
             old = self._kv[i] if kept else None
             if old is not None:
                 fresh = [(torch.cat([ok, k], 2)[:, :, -c:], torch.cat([ov, v], 2)[:, :, -c:])
