@@ -175,8 +175,9 @@ def ensure_trained(data: str | Path | Sequence[str | Path], codec_dir: str | Pat
     log_path = run / TRAIN_LOG
     seconds = json.loads(log_path.read_text())["seconds"] if resume and log_path.is_file() else 0.0
     if resume:
-        have = {k: v for k, v in read_config(run)["train"].items() if k not in _SCHEDULE_ONLY}
-        want = {k: v for k, v in json.loads(json.dumps(asdict(cfg))).items() if k not in _SCHEDULE_ONLY}
+        # Through TrainConfig, so a setting added since the run was made counts at its default.
+        have, want = ({k: v for k, v in json.loads(json.dumps(asdict(c))).items() if k not in _SCHEDULE_ONLY}
+                      for c in (TrainConfig(**read_config(run)["train"]), cfg))
         differ = sorted(k for k in want.keys() | have.keys() if want.get(k) != have.get(k))
         if differ:
             was = ", ".join(f"{k} {have.get(k)!r}" for k in differ)
