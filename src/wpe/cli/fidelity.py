@@ -170,11 +170,9 @@ def run_fidelity(args: argparse.Namespace) -> int:
 
 
 def run_context_horizon(args: argparse.Namespace) -> int:
-    from wpe.evaluation.context_horizon import (ContextHorizonConfig, context_horizon, format_table, heatmap,
-                                                write_table)
-    from wpe.evaluation.fidelity import FidelityConfig, frames_needed
+    from wpe.evaluation.context_horizon import ContextHorizonConfig, context_horizon, format_table, heatmap
+    from wpe.evaluation.fidelity import FidelityConfig, frames_needed, write_study
     from wpe.evaluation.heldout import heldout_episodes
-    from wpe.io import write_json
 
     cfg = ContextHorizonConfig(contexts=args.contexts, horizons=args.horizons, base=FidelityConfig(
         frames=args.frames, ddim_steps=args.ddim_steps, precision=args.precision))
@@ -184,12 +182,9 @@ def run_context_horizon(args: argparse.Namespace) -> int:
     episodes = heldout_episodes(wm, args.data, args.split, args.episodes_per_task, need, args.masks_dir)
     result = {**_run_info(args, wm), "data": str(args.data), "split": args.split,
               **context_horizon(wm, episodes, cfg)}
-    out = Path(args.out)
-    write_json(out / "context_horizon.json", result)
-    write_table(result, out / "context_horizon.md")
-    heatmap(result, out / "context_horizon.png")
+    paths = write_study(args.out, "context_horizon", result, format_table(result), heatmap)
     print(format_table(result))
-    print(f"wrote {out / 'context_horizon.json'}, context_horizon.md and context_horizon.png")
+    print("wrote " + ", ".join(str(p) for p in paths))
     return 0
 
 

@@ -19,7 +19,7 @@ import numpy as np
 
 from wpe.data.episode import Episode
 from wpe.evaluation.fidelity import FidelityConfig, FidelityError, fidelity, jsonable
-from wpe.io import atomic_path, write_bytes
+from wpe.io import atomic_path
 from wpe.training.checkpoint import WorldModel
 
 METRICS = ("arm_mse", "mse", "moving_mse")
@@ -129,6 +129,3 @@ def heatmap(result: dict, path: str | Path) -> None:
     with atomic_path(path, suffix=".png") as tmp:
         fig.savefig(tmp, format="png")
 
-
-def write_table(result: dict, path: str | Path) -> None:
-    write_bytes(path, format_table(result).encode())

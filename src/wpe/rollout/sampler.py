@@ -326,11 +326,12 @@ class Rollouts:
         tokens = unrotated[0][0].shape[0] // len(idx)
         for row, i in enumerate(idx):
             rows = slice(row * tokens, (row + 1) * tokens)
-            fresh = [(k[rows].clone(), v[rows].clone()) for k, v in unrotated]  # not views pinning the batch
-            old = self._kv[i] if kept else None
-            if old is not None:
+            fresh = [(k[rows], v[rows]) for k, v in unrotated]
+            if kept:  # torch.cat copies
                 fresh = [(torch.cat([ok, k], 2)[:, :, -c:], torch.cat([ov, v], 2)[:, :, -c:])
-                         for (ok, ov), (k, v) in zip(old, fresh)]
+                         for (ok, ov), (k, v) in zip(self._kv[i], fresh)]
+            else:  # copies, not views pinning the whole batch's tensors
+                fresh = [(k.clone(), v.clone()) for k, v in fresh]
             self._kv[i] = fresh
             self._kv_end[i] = len(self._latents[i])  # the cache ends where this block's context ends
 
