@@ -4,7 +4,7 @@ Per frame, against the repeat-last-frame baseline: whole-frame MSE, PSNR, SSIM, 
 MSE (true frame differs from the last context frame, plus the arm mask), and the same rollouts
 under another held-out episode's actions (same task) for action sensitivity. Also the codec
 floor (encode -> decode of the true frames). Writes benchmarks/results/world_model_targets.json
-and a per-frame plot. The measurement is `wpe fidelity`'s (wpe.evaluation.fidelity and .heldout);
+and a per-frame plot (one per guidance scale, with --action-guidance W ...). The measurement is `wpe fidelity`'s (wpe.evaluation.fidelity and .heldout);
 this script adds the issue's targets.
 
     python benchmarks/world_model_targets.py --run RUN --data DIR [--episodes-per-task 5]
@@ -15,12 +15,14 @@ from __future__ import annotations
 import argparse
 import json
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 
 from wpe.evaluation.fidelity import FidelityConfig, codec_floor, fidelity, frames_needed, plot_error_vs_time
 from wpe.evaluation.heldout import heldout_episodes
+from wpe.evaluation.swap_reference import swap_reference
 from wpe.io import write_json
 from wpe.training.checkpoint import load_world_model
 
@@ -37,38 +39,49 @@ def main() -> None:
     p.add_argument("--frames", type=int, default=32)
     p.add_argument("--precision", default="bf16")
     p.add_argument("--weights", choices=["ema", "model"], default="ema")
+    p.add_argument("--action-guidance", type=float, nargs="+", default=[1.0], metavar="W",
+                   help="guidance scales to score (each a full fidelity run; needs a model trained with action dropout)")
+    p.add_argument("--sim-reference", action="store_true",
+                   help="also replay the swaps in Meta-World: what a perfect or a fully following model would score")
     p.add_argument("--out", default=str(RESULTS / "world_model_targets.json"))
     args = p.parse_args()
 
     wm = load_world_model(args.run, weights=args.weights)
-    cfg = FidelityConfig(context=args.context, frames=args.frames, precision=args.precision)
-    episodes = heldout_episodes(wm, args.data, args.split, args.episodes_per_task, frames_needed(cfg, wm.frame_skip))
-    start = time.perf_counter()
-    report = fidelity(wm, episodes, cfg, swap=True)
-    seconds = time.perf_counter() - start
-
-    scores = report.to_json()
-    summary, per_frame = scores["summary"], scores["per_frame"]
-    model_mse, base_mse = np.array(per_frame["model/mse"]), np.array(per_frame["baseline/mse"])
-    result = {
-        "run": str(args.run), "step": wm.step, "weights": args.weights, "data": str(args.data),
-        "episodes": report.episodes,
-        "summary": summary,
-        "targets": {
-            "moving_mse_ratio (<= 0.5)": summary["moving_mse_ratio"],
-            "whole-frame MSE below baseline from frame 16 on": bool((model_mse[15:] < base_mse[15:]).all()),
-            "first frame from which MSE stays below baseline": int(next(
-                (i + 1 for i in range(len(model_mse)) if (model_mse[i:] < base_mse[i:]).all()), -1)),
-            "action_sensitivity (>= 2)": summary.get("action_sensitivity"),
-        },
-        "codec_floor": codec_floor(wm, report.true),
-        "per_frame": per_frame,
-        "seconds": seconds,
-    }
-    write_json(args.out, result)
-    plot_error_vs_time(per_frame, Path(args.out).with_suffix(".png"))
-    print(json.dumps({k: result[k] for k in ("summary", "targets", "codec_floor", "seconds")}, indent=2))
-
+    base = FidelityConfig(context=args.context, frames=args.frames, precision=args.precision)
+    episodes = heldout_episodes(wm, args.data, args.split, args.episodes_per_task, frames_needed(base, wm.frame_skip))
+    result = {"run": str(args.run), "step": wm.step, "weights": args.weights, "data": str(args.data), "guidance": []}
+    out = Path(args.out)
+    for w in args.action_guidance:  # same episodes and noise seed for every scale
+        start = time.perf_counter()
+        report = fidelity(wm, episodes, replace(base, action_guidance=w), swap=True)
+        seconds = time.perf_counter() - start
+        scores = report.to_json()
+        summary, per_frame = scores["summary"], scores["per_frame"]
+        model_mse, base_mse = np.array(per_frame["model/mse"]), np.array(per_frame["baseline/mse"])
+        result["episodes"] = report.episodes
+        result.setdefault("codec_floor", codec_floor(wm, report.true))
+        result["guidance"].append({
+            "action_guidance": w,
+            "summary": summary,
+            "targets": {
+                "moving_mse_ratio (<= 0.5)": summary["moving_mse_ratio"],
+                "whole-frame MSE below baseline from frame 16 on": bool((model_mse[15:] < base_mse[15:]).all()),
+                "first frame from which MSE stays below baseline": int(next(
+                    (i + 1 for i in range(len(model_mse)) if (model_mse[i:] < base_mse[i:]).all()), -1)),
+                "action_sensitivity (>= 2)": summary.get("action_sensitivity"),
+            },
+            "per_frame": per_frame,
+            "seconds": seconds,
+        })
+        if args.sim_reference:
+            result["guidance"][-1]["swap_reference"] = swap_reference(wm, episodes, report)
+        write_json(out, result)  # after each scale, so a stopped run keeps what it measured
+        suffix = "" if len(args.action_guidance) == 1 else f"_w{w:g}"
+        plot_error_vs_time(per_frame, out.with_name(out.stem + suffix + ".png"))
+        last = result["guidance"][-1]
+        print(json.dumps({"action_guidance": w, **last["targets"], **last.get("swap_reference", {}),
+                          "seconds": round(seconds, 1)}))
+    print(json.dumps({"codec_floor": result["codec_floor"]}))
 
 if __name__ == "__main__":
     main()

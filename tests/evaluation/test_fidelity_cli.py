@@ -136,6 +136,12 @@ def test_bad_input_exits_2_with_a_clear_message(grid_run, mw_run, tmp_path, caps
     assert "exceeds the model's trained window of 6 frames" in error(
         "fidelity", "--run", str(grid_run), "--data", _data(grid_run), "--context", "4", "--horizon", "3",
         "--frames", "3", "--out", out)
+    assert "action_guidance 2.0 needs a world model trained with action dropout" in error(
+        "fidelity", "--run", str(grid_run), "--data", _data(grid_run), "--context", "2", "--frames", "3",
+        "--action-guidance", "2", "--out", out)
+    assert "was not collected in Meta-World (source 'gridworld" in error(
+        "fidelity", "--run", str(grid_run), "--data", _data(grid_run), "--context", "2", "--frames", "3",
+        "--sim-reference", "--out", out)
     assert "drives Meta-World's 4 action dims; this run was trained on 2-dim" in error(
         "study", "sweep", "--run", str(grid_run), "--out", out)
 
@@ -174,3 +180,27 @@ def test_sweep_compares_each_direction_with_the_simulator(mw_run, tmp_path, caps
     sheet = Image.open(out / "sweep.png")
     assert sheet.format == "PNG" and sheet.height > sheet.width  # 16 rows of 3 frames
     assert "| dx+ |" in capsys.readouterr().out
+
+
+def test_swap_reference_replays_the_swaps_in_the_simulator(mw_run):
+    from wpe.evaluation.fidelity import FidelityConfig, fidelity
+    from wpe.evaluation.swap_reference import SwapReferenceError, simulated_swaps, swap_reference
+    from wpe.training.checkpoint import load_world_model
+
+    wm = load_world_model(mw_run)
+    ds = open_dataset(_data(mw_run))
+    episodes = [ds.load(i) for i in ds.episode_ids("train") + ds.episode_ids("test")]  # two reach scenes
+    cfg = FidelityConfig(context=2, frames=3, ddim_steps=2, precision="fp32")
+    report = fidelity(wm, episodes, cfg)
+    ref = swap_reference(wm, episodes, report)
+    assert ref["pairs"] == 2 and ref["replay_state_error"] == 0.0
+    assert ref["recording_vs_render/mse"] < 5e-3  # the recordings are lossy video of the same renders
+    assert ref["swap_effect/moving_mse"] > 1e-4  # the other scene's actions move the arm elsewhere
+    assert ref["perfect_model/action_sensitivity"] > 1.0
+    # An episode "swapped" with itself replays its own frames exactly.
+    own = simulated_swaps(wm, episodes, [(0, 0)], cfg)
+    assert np.array_equal(own["swapped"], own["own"][:, cfg.context:])
+    # A recording the simulator does not reproduce (here: the wrong seed) is refused by name.
+    wrong = [episodes[0].__class__(**{**vars(episodes[0]), "seed": episodes[0].seed + 1}), episodes[1]]
+    with pytest.raises(SwapReferenceError, match=f"does not reproduce episode {episodes[0].episode_id}"):
+        swap_reference(wm, wrong, report)

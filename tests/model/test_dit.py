@@ -47,6 +47,22 @@ def test_actions_reach_the_output():
     assert (v - v_other).abs().mean() > 1e-3
 
 
+def test_a_withheld_action_does_not_reach_its_frame():
+    torch.manual_seed(0)
+    model = DiT(TINY).eval()
+    randomize_zero_init(model)
+    x, t, a = inputs(TINY)
+    other = a.clone()
+    other[:, -1] += 1.0  # only the last frame's action differs
+    keep = torch.ones(a.shape[:2], dtype=torch.bool)
+    keep[:, -1] = False
+    with torch.no_grad():
+        torch.testing.assert_close(model(x, t, a, keep), model(x, t, other, keep))
+        assert (model(x, t, a) - model(x, t, other))[:, -1].abs().mean() > 1e-3
+        # withholding changes only that frame and later ones (causal in time)
+        torch.testing.assert_close(model(x, t, a, keep)[:, :-1], model(x, t, a)[:, :-1])
+
+
 def test_temporal_attention_with_cached_kv_matches_full_pass():
     torch.manual_seed(0)
     attn = Attention(dim=64, num_heads=4).eval()

@@ -17,14 +17,16 @@ def _model(max_frames: int = 8) -> DiT:
     return model.eval()
 
 
-@pytest.mark.parametrize(("context", "horizon", "lag"), [(4, 1, 1), (3, 4, 1), (2, 3, 0)])
-def test_cached_and_uncached_sampling_agree(context, horizon, lag):
+@pytest.mark.parametrize(("context", "horizon", "lag", "guidance"),
+                         [(4, 1, 1, 1.0), (3, 4, 1, 1.0), (2, 3, 0, 1.0), (4, 1, 1, 2.5), (3, 4, 1, 2.5), (2, 3, 0, 0.5)])
+def test_cached_and_uncached_sampling_agree(context, horizon, lag, guidance):
     model, diffusion = _model(), Diffusion()
     ctx = torch.randn(2, 3, 4, 8, 8)
     actions = torch.randn(2, 3 + 7, 3)
     out = {}
     for cache in (True, False):
-        sampler = WindowSampler(model, diffusion, SamplerConfig(context=context, horizon=horizon, lag=lag, use_cache=cache))
+        sampler = WindowSampler(model, diffusion, SamplerConfig(context=context, horizon=horizon, lag=lag, use_cache=cache,
+                                                                action_guidance=guidance))
         out[cache] = sampler.generate(ctx, actions, generator=torch.Generator().manual_seed(1))
     assert out[True].shape == (2, 7, 4, 8, 8)
     assert out[True].abs().mean() > 0.1
@@ -38,6 +40,50 @@ def test_actions_change_the_generated_frames():
     a = sampler.generate(ctx, actions, generator=torch.Generator().manual_seed(0))
     b = sampler.generate(ctx, actions.flip(1), generator=torch.Generator().manual_seed(0))
     assert (a - b).abs().mean() > 1e-3
+
+
+@pytest.mark.parametrize("cache", [True, False])
+def test_action_guidance_sets_how_much_the_new_actions_matter(cache):
+    """w = 0 is the action-free prediction (the block's new actions are ignored; the context's
+    still count), w = 1 the plain conditional one, and w > 1 moves further from w = 0 than it.
+    One block of 2 frames: in later blocks the earlier new frames are context, actions and all."""
+    model, diffusion = _model(), Diffusion()
+    ctx, ctx_a, new_a = torch.randn(2, 3, 4, 8, 8), torch.randn(2, 3, 3), torch.randn(2, 2, 3)
+
+    def run(w, new_actions, context_actions=ctx_a):
+        sampler = WindowSampler(model, diffusion, SamplerConfig(context=3, horizon=2, use_cache=cache, action_guidance=w))
+        return sampler.generate(ctx, torch.cat([context_actions, new_actions], 1), generator=torch.Generator().manual_seed(3))
+
+    free = run(0.0, new_a)
+    torch.testing.assert_close(run(0.0, -new_a), free, rtol=0, atol=1e-5)
+    assert (run(0.0, new_a, -ctx_a) - free).abs().mean() > 1e-3
+    plain = WindowSampler(model, diffusion, SamplerConfig(context=3, horizon=2, use_cache=cache))
+    torch.testing.assert_close(run(1.0, new_a), plain.generate(ctx, torch.cat([ctx_a, new_a], 1),
+                                                               generator=torch.Generator().manual_seed(3)))
+    assert (run(3.0, new_a) - free).abs().mean() > (run(1.0, new_a) - free).abs().mean()
+
+
+def test_action_guidance_with_the_rolling_cache_is_exact_for_a_one_layer_model():
+    torch.manual_seed(2)
+    model = DiT(DiTConfig(in_channels=4, latent_size=8, patch_size=2, dim=32, depth=1, num_heads=2, action_dim=3,
+                          max_frames=8))
+    for p in model.parameters():
+        torch.nn.init.normal_(p, std=0.2)
+    model.eval()
+    g = torch.Generator().manual_seed(4)
+    ctx, ctx_a = torch.randn(2, 2, 4, 8, 8, generator=g), torch.randn(2, 2, 3, generator=g)
+    acts = [torch.randn(2, n, 3, generator=g) for n in (1, 2, 1, 3, 1)]
+    out = {}
+    for rolling in (True, False):
+        sampler = WindowSampler(model, Diffusion(), SamplerConfig(context=3, rolling_cache=rolling, action_guidance=2.0))
+        r = Rollouts(sampler, 2)
+        _start(r, ctx, ctx_a, seeds=(5, 6))
+        for a in acts:
+            r.advance({i: a[i] for i in range(2)})
+        out[rolling] = torch.stack([r.latents(i) for i in range(2)])
+    torch.testing.assert_close(out[True], out[False], rtol=0, atol=1e-4)
+    with pytest.raises(ValueError, match="action_guidance must be >= 0"):
+        SamplerConfig(action_guidance=-1)
 
 
 def test_window_longer_than_training_is_refused():

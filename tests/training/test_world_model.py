@@ -54,10 +54,11 @@ def test_train_writes_a_loadable_run(grid_data, identity_codec, tmp_path):
         load_world_model(shipped, weights="model")
 
 
-def test_resume_continues_exactly(grid_data, identity_codec, tmp_path):
+@pytest.mark.parametrize("dropout", [0.0, 0.3])
+def test_resume_continues_exactly(grid_data, identity_codec, tmp_path, dropout):
     straight, resumed = tmp_path / "straight", tmp_path / "resumed"
-    train(grid_data, identity_codec, straight, _cfg(steps=4), cache_dir=None, progress=False)
-    train(grid_data, identity_codec, resumed, _cfg(steps=2), cache_dir=None, progress=False)
+    train(grid_data, identity_codec, straight, _cfg(steps=4, action_dropout=dropout), cache_dir=None, progress=False)
+    train(grid_data, identity_codec, resumed, _cfg(steps=2, action_dropout=dropout), cache_dir=None, progress=False)
     train(grid_data, identity_codec, resumed, _cfg(steps=4), resume=True, cache_dir=None, progress=False)
     a, b = _weights(straight), _weights(resumed)
     assert a.keys() == b.keys()
@@ -132,3 +133,20 @@ def test_fine_tune_starts_from_another_run_on_several_datasets(grid_data, identi
     with pytest.raises(WpeError, match="do not fit the model"):
         train(grid_data, identity_codec, tmp_path / "bad", _cfg(clip_length=3, init_from=str(base)),
               cache_dir=None, progress=False)
+
+
+def test_action_guidance_needs_a_model_trained_with_action_dropout(grid_data, identity_codec, tmp_path):
+    from wpe.rollout.sampler import SamplerConfig, WindowSampler
+
+    plain, dropped = tmp_path / "plain", tmp_path / "dropped"
+    train(grid_data, identity_codec, plain, _cfg(steps=2, val_every=100), cache_dir=None, progress=False)
+    train(grid_data, identity_codec, dropped, _cfg(steps=2, val_every=100, action_dropout=0.2), cache_dir=None,
+          progress=False)
+    guided = SamplerConfig(context=2, horizon=1, action_guidance=2.0)
+    assert json.loads((dropped / "config.json").read_text())["train"]["action_dropout"] == 0.2
+    assert WindowSampler.for_world_model(load_world_model(dropped), guided).guided
+    WindowSampler.for_world_model(load_world_model(plain), SamplerConfig(context=2, horizon=1))  # w = 1 always works
+    with pytest.raises(ValueError, match="action_guidance 2.0 needs a world model trained with action dropout"):
+        WindowSampler.for_world_model(load_world_model(plain), guided)
+    with pytest.raises(TrainingError, match=r"action_dropout must be in \[0, 1\), got 1"):
+        _cfg(action_dropout=1)

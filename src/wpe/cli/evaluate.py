@@ -44,6 +44,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     w.add_argument("--precision", choices=["bf16", "fp32"], default=d.precision)
     w.add_argument("--rolling-cache", action="store_true",
                    help="keep context keys/values across blocks: fewer frame passes, approximate")
+    w.add_argument("--action-guidance", type=float, default=d.action_guidance, metavar="W",
+                   help="classifier-free guidance on the actions, w > 1 follows them more (needs a model trained with --action-dropout; 2 passes per step)")
     w.add_argument("--weights", choices=["ema", "model"], default=d.weights)
     w.add_argument("--device", help="torch device (default cpu; cuda:LOCAL_RANK under torchrun)")
     e.set_defaults(func=run_evaluate)
@@ -101,7 +103,7 @@ def run_evaluate(args: argparse.Namespace) -> int:
         shard=args.shard or _torchrun_shard(), retry_errors=args.retry_errors, save_videos=not args.no_videos, record=args.record,
         resolution=args.resolution, camera=args.camera, fovy=args.fovy, frame_skip=args.frame_skip,
         context=args.context, horizon=args.horizon, ddim_steps=args.ddim_steps, precision=args.precision,
-        rolling_cache=args.rolling_cache, weights=args.weights, device=_device(args.device),
+        rolling_cache=args.rolling_cache, action_guidance=args.action_guidance, weights=args.weights, device=_device(args.device),
     )
     summary = evaluate(cfg, args.store)
     print(summary.table())

@@ -32,6 +32,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--horizon", type=int, default=1, help="frames generated per block")
     p.add_argument("--rolling-cache", action="store_true",
                    help="keep context keys/values across blocks (faster, approximate): measure what it costs")
+    p.add_argument("--action-guidance", type=float, default=1.0, metavar="W",
+                   help="classifier-free guidance on the actions, w > 1 follows them more (needs a model trained with --action-dropout; 2 passes per step)")
+    p.add_argument("--sim-reference", action="store_true",
+                   help="Meta-World data: replay the swapped actions in the simulator, for what a perfect or a "
+                        "fully action-following model would score (wpe.evaluation.swap_reference)")
     p.add_argument("--videos", type=int, default=4, help="write true | generated | difference videos of N episodes")
     p.add_argument("--lpips", action="store_true",
                    help="also LPIPS (AlexNet), from local weights in $TORCH_HOME/hub/checkpoints "
@@ -151,7 +156,8 @@ def run_fidelity(args: argparse.Namespace) -> int:
     from wpe.io import write_json
 
     cfg = FidelityConfig(context=args.context, frames=args.frames, horizon=args.horizon, ddim_steps=args.ddim_steps,
-                         precision=args.precision, rolling_cache=args.rolling_cache, lpips=args.lpips)
+                         precision=args.precision, rolling_cache=args.rolling_cache,
+                         action_guidance=args.action_guidance, lpips=args.lpips)
     wm = _load(args)
     out = Path(args.out) if args.out else Path(args.run) / "fidelity"
     episodes = heldout_episodes(wm, args.data, args.split, args.episodes_per_task, frames_needed(cfg, wm.frame_skip),
@@ -161,10 +167,16 @@ def run_fidelity(args: argparse.Namespace) -> int:
     result = {**_run_info(args, wm), "data": str(args.data), "split": args.split, "masks_dir": args.masks_dir,
               "config": asdict(cfg), **report.to_json(), "codec_floor": codec_floor(wm, report.true),
               "seconds": time.perf_counter() - start}
+    if args.sim_reference:
+        from wpe.evaluation.swap_reference import swap_reference
+
+        result["swap_reference"] = swap_reference(wm, episodes, report)
     write_json(out / "fidelity.json", result)
     plot_error_vs_time(result["per_frame"], out / "error_vs_time.png")
     videos = report.write_videos(out / "videos", args.videos, fps=float(wm.config["data"]["fps"]) / wm.frame_skip)
     print(format_table(result["summary"]))
+    for key, value in result.get("swap_reference", {}).items():
+        print(f"swap reference {key}: {value:.4g}")
     print(f"wrote {out / 'fidelity.json'}, {out / 'error_vs_time.png'} and {len(videos)} videos in {out / 'videos'}")
     return 0
 

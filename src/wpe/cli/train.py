@@ -39,6 +39,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--ema-decay", type=float, default=0.999)
     p.add_argument("--precision", choices=["bf16", "fp32"], default="bf16")
     p.add_argument("--context-prob", type=float, default=0.5, help="share of clips with a near-clean context prefix")
+    p.add_argument("--action-dropout", type=float, default=0.0,
+                   help="probability of withholding a frame's action (enables --action-guidance when sampling)")
     p.add_argument("--val-every", type=int, default=500)
     p.add_argument("--ckpt-every", type=int, default=250)
     p.add_argument("--seed", type=int, default=0)
@@ -78,7 +80,8 @@ def run_train(args: argparse.Namespace) -> int:
         preset=args.preset, steps=args.steps, batch_size=args.batch_size, clip_length=args.clip_length,
         frame_skip=args.frame_skip, lr=args.lr, weight_decay=args.weight_decay, betas=tuple(args.betas),
         warmup_steps=args.warmup_steps, grad_clip=args.grad_clip, ema_decay=args.ema_decay,
-        precision=args.precision, context_prob=args.context_prob, val_every=args.val_every,
+        precision=args.precision, context_prob=args.context_prob,
+        action_dropout=args.action_dropout, val_every=args.val_every,
         ckpt_every=args.ckpt_every, seed=args.seed, model_overrides=json.loads(args.model), init_from=args.init_from,
     )
     if not (args.codec or args.resume or args.init_from):

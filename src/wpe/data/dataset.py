@@ -67,6 +67,10 @@ class Dataset(abc.ABC):
     def __init__(self, path: str | Path):
         self.path = Path(path)
 
+    def locate(self, episode_id: str) -> tuple[Dataset, str]:
+        """The part holding ``episode_id`` and the episode's id there."""
+        return self, episode_id
+
     @property
     @abc.abstractmethod
     def info(self) -> DatasetInfo: ...
@@ -185,11 +189,15 @@ class ConcatDataset(Dataset):
     def records(self) -> list[EpisodeRecord]:
         return [replace(r, episode_id=f"{i}:{r.episode_id}") for i, p in enumerate(self.parts) for r in p.records()]
 
-    def load(self, episode_id: str) -> Episode:
+    def locate(self, episode_id: str) -> tuple[Dataset, str]:
         index, _, inner = episode_id.partition(":")
         if not index.isdigit() or int(index) >= len(self.parts):
             raise DatasetError(self.path, f"episode id {episode_id!r} names no part of this concatenation")
-        return self.parts[int(index)].load(inner)
+        return self.parts[int(index)], inner
+
+    def load(self, episode_id: str) -> Episode:
+        part, inner = self.locate(episode_id)
+        return part.load(inner)
 
 
 def _pool_stats(parts: Sequence[Dataset]) -> dict[str, list[float]]:

@@ -71,6 +71,7 @@ class EvalConfig:
     ddim_steps: int = 10
     precision: str = "bf16"
     rolling_cache: bool = False  # keep context k/v across blocks: faster, approximate (wpe.rollout.sampler)
+    action_guidance: float = 1.0  # > 1: frames follow the actions more (a model trained with action dropout)
     weights: str = "ema"
     device: str | None = None
     history: int = 8  # most recent frames handed to the policy
@@ -204,7 +205,8 @@ class Evaluator:
         info = {"instruction": np.concatenate([i["instruction"] for _, i in starts])}
         c = self.cfg
         env = WorldModelEnv(self._wm, len(seeds), max_steps=c.max_steps, context=c.context, horizon=c.horizon,
-                            ddim_steps=c.ddim_steps, precision=c.precision, rolling_cache=c.rolling_cache)
+                            ddim_steps=c.ddim_steps, precision=c.precision, rolling_cache=c.rolling_cache,
+                            action_guidance=c.action_guidance)
         obs, info = env.reset(seed=seeds, options={"frames": obs, "instruction": info["instruction"]})
         return env, obs, info
 
@@ -337,8 +339,11 @@ class Evaluator:
         else:
             out.update(context=c.context, horizon=c.horizon, ddim_steps=c.ddim_steps, precision=c.precision,
                        weights=c.weights, world_model_step=self._wm.step)
-            if c.rolling_cache:  # only when on, so stores written before the option existed still resume
+            # Only when on, so stores written before these options existed still resume.
+            if c.rolling_cache:
                 out["rolling_cache"] = True
+            if c.action_guidance != 1.0:
+                out["action_guidance"] = c.action_guidance
         return out
 
     def run(self) -> Summary:

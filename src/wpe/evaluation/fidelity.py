@@ -39,6 +39,7 @@ class FidelityConfig:
     ddim_steps: int = 10
     precision: str = "bf16"
     rolling_cache: bool = False  # keep context k/v across blocks (approximate; wpe.rollout.sampler)
+    action_guidance: float = 1.0  # > 1 follows the actions more (needs a model trained with action dropout)
     moving_threshold: float = 0.1  # max-channel |true - last context| in [0, 1] that counts as moving
     batch: int = 16
     seed: int = 0
@@ -74,12 +75,19 @@ def episode_view(wm: WorldModel, ep: Episode, cfg: FidelityConfig) -> EpisodeVie
     return EpisodeView(ep, ep.frames[idx], None if ep.masks is None else ep.masks[idx], acts)
 
 
+def _sampler(wm: WorldModel, cfg: FidelityConfig) -> WindowSampler:
+    try:
+        return WindowSampler.for_world_model(wm, SamplerConfig(
+            context=cfg.context, horizon=cfg.horizon, ddim_steps=cfg.ddim_steps, precision=cfg.precision,
+            rolling_cache=cfg.rolling_cache, action_guidance=cfg.action_guidance))
+    except ValueError as exc:
+        raise FidelityError(str(exc)) from None
+
+
 @torch.no_grad()
 def generate(wm: WorldModel, context: np.ndarray, actions: np.ndarray, cfg: FidelityConfig) -> np.ndarray:
     """uint8 context (B, c, H, W, 3) and actions (B, c + n, k*A) -> uint8 generated (B, n, H, W, 3)."""
-    sampler = WindowSampler(wm.model, wm.diffusion, SamplerConfig(
-        context=cfg.context, horizon=cfg.horizon, ddim_steps=cfg.ddim_steps, precision=cfg.precision,
-        rolling_cache=cfg.rolling_cache))
+    sampler = _sampler(wm, cfg)
     device = next(wm.model.parameters()).device
     g = torch.Generator(device=device).manual_seed(cfg.seed)
     out = []
@@ -192,7 +200,7 @@ def jsonable(obj: Any) -> Any:
     return obj
 
 
-def _swap_partners(episodes: list[Episode]) -> list[int | None]:
+def swap_partners(episodes: list[Episode]) -> list[int | None]:
     """For each episode, the next episode of the same task (cyclically); None if it is alone."""
     partners: list[int | None] = []
     for i, ep in enumerate(episodes):
@@ -210,6 +218,7 @@ def fidelity(wm: WorldModel, episodes: list[Episode], cfg: FidelityConfig, swap:
     if cfg.context + cfg.horizon > window:
         raise FidelityError(f"context {cfg.context} + horizon {cfg.horizon} exceeds the model's trained window of "
                             f"{window} frames (config.json: model.max_frames)")
+    _sampler(wm, cfg)  # refuse bad sampling settings before loading anything
     perceptual = None
     if cfg.lpips:  # before generating, so missing weights fail at once
         from wpe.evaluation.lpips import LPIPS
@@ -235,7 +244,7 @@ def fidelity(wm: WorldModel, episodes: list[Episode], cfg: FidelityConfig, swap:
                                perceptual),
         generated=gen, true=true,
     )
-    partners = _swap_partners([v.episode for v in views]) if swap else []
+    partners = swap_partners([v.episode for v in views]) if swap else []
     paired = [i for i, j in enumerate(partners) if j is not None]
     if paired:  # only episodes with a same-task partner: swapping with itself would change nothing
         swapped = actions[paired].copy()
@@ -251,15 +260,16 @@ def fidelity(wm: WorldModel, episodes: list[Episode], cfg: FidelityConfig, swap:
 
 
 @torch.no_grad()
+def reconstruct(wm: WorldModel, frames: np.ndarray, batch: int = 16) -> np.ndarray:
+    """uint8 frames (B, T, H, W, 3) through the run's codec, encode -> decode."""
+    device = next(wm.model.parameters()).device
+    return np.concatenate([wm.codec.decode(wm.codec.encode(torch.from_numpy(frames[i : i + batch]).to(device))).cpu().numpy()
+                           for i in range(0, len(frames), batch)])
+
+
 def codec_floor(wm: WorldModel, frames: np.ndarray, batch: int = 16) -> dict[str, float]:
     """MSE and PSNR of uint8 frames (B, T, H, W, 3) through encode -> decode: the best any rollout can do."""
-    device = next(wm.model.parameters()).device
-    sq = []
-    for i in range(0, len(frames), batch):
-        x = torch.from_numpy(frames[i : i + batch]).to(device)
-        rec = wm.codec.decode(wm.codec.encode(x)).cpu().numpy()
-        sq.append((((rec.astype(np.float32) - frames[i : i + batch]) / 255) ** 2).reshape(-1))
-    mse = float(np.concatenate(sq).mean())
+    mse = float((((reconstruct(wm, frames, batch).astype(np.float32) - frames) / 255) ** 2).mean())
     return {"mse": mse, "psnr": float(10 * np.log10(1.0 / max(mse, 1e-10)))}
 
 

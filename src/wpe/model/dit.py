@@ -252,17 +252,26 @@ class DiT(nn.Module):
             nn.init.zeros_(layer.weight)
             nn.init.zeros_(layer.bias)
 
-    def condition(self, t: Tensor, actions: Tensor) -> Tensor:
-        """Per-frame conditioning (B, T, D): timestep MLP plus the embedding of the action."""
-        return self.timestep_mlp(timestep_embedding(t, self.frequency_dim)) + self.action_embed(actions)
+    def condition(self, t: Tensor, actions: Tensor, action_mask: Tensor | None = None) -> Tensor:
+        """Per-frame conditioning (B, T, D): timestep MLP plus the embedding of the action.
 
-    def forward(self, x: Tensor, t: Tensor, actions: Tensor) -> Tensor:
-        return self.forward_with_cache(x, t, actions)[0]
+        ``action_mask`` (B, T) bool, False where a frame's action is withheld: its embedding is
+        zero, the "no action" input that action dropout trains and action guidance contrasts with.
+        """
+        a = self.action_embed(actions)
+        if action_mask is not None:
+            a = a * action_mask[..., None].to(a.dtype)
+        return self.timestep_mlp(timestep_embedding(t, self.frequency_dim)) + a
+
+    def forward(self, x: Tensor, t: Tensor, actions: Tensor, action_mask: Tensor | None = None) -> Tensor:
+        return self.forward_with_cache(x, t, actions, action_mask=action_mask)[0]
 
     def forward_with_cache(
-        self, x: Tensor, t: Tensor, actions: Tensor, past_kv: list[KV] | None = None
+        self, x: Tensor, t: Tensor, actions: Tensor, past_kv: list[KV] | None = None,
+        action_mask: Tensor | None = None,
     ) -> tuple[Tensor, list[KV]]:
-        """v-prediction for T new frames that follow the P frames cached in ``past_kv``.
+        """v-prediction for T new frames that follow the P frames cached in ``past_kv``
+        (``action_mask``: see `condition`).
 
         ``past_kv`` (one entry per temporal block, as returned by an earlier call) lets the new
         frames attend to earlier frames without recomputing them; the new frames get temporal
@@ -276,7 +285,7 @@ class DiT(nn.Module):
         gh, gw = height // p, width // p
         tokens = self.patch_embed(x.reshape(b * frames, ch, height, width))  # (B*T, D, gh, gw)
         tokens = tokens.flatten(2).transpose(1, 2).reshape(b, frames, gh * gw, -1)
-        c = self.condition(t, actions)
+        c = self.condition(t, actions, action_mask)
 
         head_dim = self.config.head_dim
         spatial_angles = rope_2d(gh, gw, head_dim, x.device)

@@ -59,6 +59,7 @@ class WorldModelEnv(RolloutVectorEnv):
         stabilization_t: int = 14,
         use_cache: bool = True,
         rolling_cache: bool = False,
+        action_guidance: float = 1.0,
         precision: str = "fp32",
         compile: bool = False,
         device: str | torch.device | None = None,
@@ -83,10 +84,10 @@ class WorldModelEnv(RolloutVectorEnv):
         max_frames = world_model.model.config.max_frames
         context = min(4, max_frames - 1) if context is None else context
         try:
-            self.sampler = WindowSampler(world_model.model, world_model.diffusion, SamplerConfig(
+            self.sampler = WindowSampler.for_world_model(world_model, SamplerConfig(
                 context=context, horizon=horizon or 1, ddim_steps=ddim_steps, lag=lag,
                 stabilization_t=stabilization_t, use_cache=use_cache, rolling_cache=rolling_cache,
-                precision=precision, compile=compile))
+                action_guidance=action_guidance, precision=precision, compile=compile))
         except ValueError as exc:
             raise RolloutError(self.name, None, str(exc)) from None
         self.horizon = horizon

@@ -25,6 +25,11 @@ that have since left the window; rotary embeddings see only position differences
 keys are stored unrotated and re-rotated to their place in each new window. Its fidelity cost
 against the exact cache is measured in benchmarks/rollout.py.
 
+``action_guidance`` w (classifier-free guidance on actions, for a model trained with action
+dropout) runs each pass twice, once with the block's new actions and once with them withheld,
+and steps along v_free + w (v_actions - v_free): w > 1 makes the frames follow their actions more
+than the plain model does. The context keeps its actions in both passes, so both share its k/v.
+
 `Rollouts` advances B independent rollouts together (each with its own history length, episode
 step, noise generator and done state): per block the rollouts that still need frames are
 gathered (index-selected) into one batch per (context length, block length, rolling-cache
@@ -39,12 +44,16 @@ from __future__ import annotations
 import contextlib
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import torch
 from torch import Tensor
 
 from wpe.model.diffusion import CLEAN, Diffusion, ddim_sample, ddim_timesteps, rollout_schedule
 from wpe.model.dit import KV, DiT, apply_rope, rope_angles
+
+if TYPE_CHECKING:
+    from wpe.training.checkpoint import WorldModel
 
 PRECISIONS = ("fp32", "bf16")
 
@@ -60,6 +69,9 @@ class SamplerConfig:
     rolling_cache: bool = False  # keep context k/v across blocks (approximate, see the module doc); needs use_cache
     precision: str = "fp32"  # "bf16": bf16 autocast around the network (CPU and CUDA)
     compile: bool = False  # torch.compile the network (see benchmarks/rollout.py for whether it pays)
+    # Action guidance w: v = v(no new actions) + w * (v(actions) - v(no new actions)); 1 = off.
+    # Needs a model trained with action dropout; costs a second pass per step.
+    action_guidance: float = 1.0
 
     def __post_init__(self) -> None:
         if self.context < 1 or self.horizon < 1 or self.ddim_steps < 1 or self.lag < 0:
@@ -69,6 +81,8 @@ class SamplerConfig:
             )
         if self.rolling_cache and not self.use_cache:
             raise ValueError("rolling_cache needs use_cache")
+        if self.action_guidance < 0:
+            raise ValueError(f"action_guidance must be >= 0 (1 = off), got {self.action_guidance}")
         if self.precision not in PRECISIONS:
             raise ValueError(f"precision must be one of {PRECISIONS}, got {self.precision!r}")
 
@@ -87,6 +101,16 @@ class WindowSampler:
         if config.compile:
             # Shapes change with the batch (rollouts finish) and the past length: compile dynamically.
             self._net = torch.compile(model.forward_with_cache, dynamic=True)
+
+    @classmethod
+    def for_world_model(cls, wm: WorldModel, config: SamplerConfig) -> WindowSampler:
+        """The sampler of a loaded run, refusing guidance for a network that never learned to
+        predict without actions (action guidance would contrast it with an input it never saw)."""
+        dropout = float(wm.config.get("train", {}).get("action_dropout", 0.0))
+        if config.action_guidance != 1.0 and not dropout:
+            raise ValueError(f"action_guidance {config.action_guidance} needs a world model trained with action "
+                             "dropout (wpe train --action-dropout); this one was not (use 1)")
+        return cls(wm.model, wm.diffusion, config)
 
     @property
     def max_frames(self) -> int:
@@ -122,16 +146,39 @@ class WindowSampler:
                 all_actions = torch.cat([context_actions, actions], dim=1)
 
                 def model_fn(x: Tensor, t: Tensor) -> Tensor:
-                    return self._net_counted(x, t, all_actions)[0]
+                    return self._guided_net(x, t, all_actions, None, context.shape[1])[0]
 
                 x = torch.cat([context, noise], dim=1)
                 return ddim_sample(model_fn, self.diffusion, x, schedule, cfg.stabilization_t)[:, c:], None
             return self._cached_block(context, context_actions, actions, noise, schedule[:, context.shape[1]:],
                                       past_kv)
 
-    def _net_counted(self, x: Tensor, t: Tensor, actions: Tensor, past_kv: list | None = None):
+    def _net_counted(self, x: Tensor, t: Tensor, actions: Tensor, past_kv: list | None = None,
+                     action_mask: Tensor | None = None):
         self.frame_passes += x.shape[0] * x.shape[1]
-        return self._net(x, t, actions, past_kv)
+        return self._net(x, t, actions, past_kv, action_mask)
+
+    @property
+    def guided(self) -> bool:
+        return self.config.action_guidance != 1.0
+
+    def _guided_net(self, x: Tensor, t: Tensor, actions: Tensor, past_kv: list[KV] | None,
+                    context: int) -> tuple[Tensor, list[KV]]:
+        """v for x (B, T) whose first ``context`` frames are context, with action guidance.
+
+        Guided, the batch runs twice in one pass: as given, and with the new frames' actions
+        withheld (the context keeps its actions, so both halves share the context's k/v). The
+        returned k/v then hold both halves (2B rows per token, the conditional half first), as
+        ``past_kv`` must.
+        """
+        if not self.guided:
+            return self._net_counted(x, t, actions, past_kv)
+        b, n = x.shape[:2]
+        mask = torch.ones(2 * b, n, dtype=torch.bool, device=x.device)
+        mask[b:, context:] = False
+        out, kv = self._net_counted(torch.cat([x, x]), torch.cat([t, t]), torch.cat([actions, actions]), past_kv, mask)
+        cond, free = out[:b], out[b:]
+        return free + self.config.action_guidance * (cond - free), kv
 
     def _cached_block(self, context: Tensor, context_actions: Tensor, actions: Tensor, x: Tensor,
                       schedule: Tensor, past_kv: list[KV] | None) -> tuple[Tensor, list[KV]]:
@@ -159,6 +206,8 @@ class WindowSampler:
         x_ctx = diffusion.q_sample(context, t_ctx, torch.zeros_like(context))
         context_kv: list[KV] | None = None
         cached = 0  # new frames whose k/v are in past_kv
+        if self.guided and past_kv is not None:  # both halves of the guided batch see the same context
+            past_kv = [(torch.cat([k, k]), torch.cat([v, v])) for k, v in past_kv]
         for step in range(len(schedule) - 1):
             t, t_next = schedule[step], schedule[step + 1]
             changing = torch.nonzero(t != t_next).flatten().tolist()
@@ -171,11 +220,13 @@ class WindowSampler:
             t_in = torch.where(clean_dev, torch.full_like(t_dev, stab), t_dev).expand(b, n)
             x_in = torch.where(clean_dev.view(1, n, 1, 1, 1), diffusion.q_sample(x, t_in, torch.zeros_like(x)), x)
             xs, ts, acts = x_in[:, lo:hi], t_in[:, lo:hi], actions[:, lo:hi]
-            if context_kv is None:  # the first pass also computes the context's k/v
+            first = context_kv is None  # the first pass also computes the context's k/v
+            if first:
                 xs, ts, acts = torch.cat([x_ctx, xs], 1), torch.cat([t_ctx, ts], 1), torch.cat([context_actions, acts], 1)
-            out, kv = self._net_counted(xs, ts, acts, past_kv)
-            if context_kv is None:
-                context_kv = [(k[:, :, p:c], v[:, :, p:c]) for k, v in kv]
+            out, kv = self._guided_net(xs, ts, acts, past_kv, context.shape[1] if first else 0)
+            if first:
+                rows = kv[0][0].shape[0] // 2 if self.guided else kv[0][0].shape[0]  # the conditional half
+                context_kv = [(k[:rows, :, p:c], v[:rows, :, p:c]) for k, v in kv]
             v = out[:, -(hi - lo):].to(x.dtype)
             xw, tw = x_in[:, lo:hi], t_in[:, lo:hi]
             x0 = diffusion.x0_from_v(xw, tw, v)

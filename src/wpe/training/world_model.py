@@ -67,6 +67,9 @@ class TrainConfig:
     precision: str = "bf16"  # or "fp32"
     context_prob: float = 0.5
     context_max_t: int = 50  # near-clean context frames get timesteps in [0, context_max_t)
+    # Each frame's action is withheld (zero embedding) with this probability, so the model also
+    # learns action-free predictions and sampling can use action guidance (SamplerConfig).
+    action_dropout: float = 0.0
     train_split: str = "train"
     train_fraction: float = 1.0  # train on this share of each task's training episodes (data-size studies)
     val_split: str = "test"
@@ -87,6 +90,8 @@ class TrainConfig:
             raise TrainingError(f"precision must be 'bf16' or 'fp32', got {self.precision!r}")
         if self.frame_skip < 1:
             raise TrainingError(f"frame_skip must be >= 1, got {self.frame_skip}")
+        if not 0 <= self.action_dropout < 1:
+            raise TrainingError(f"action_dropout must be in [0, 1), got {self.action_dropout}")
         if not 0 < self.train_fraction <= 1:
             raise TrainingError(f"train_fraction must be in (0, 1], got {self.train_fraction}")
         if self.clip_length is not None and self.clip_length < 2:
@@ -334,10 +339,13 @@ def train(data: str | Path | Sequence[str | Path], codec_dir: str | Path, run: s
             x0, actions = x0.to(device), actions.to(device)
             t, mask = _timesteps(cfg, x0.shape[0], x0.shape[1], diffusion.num_timesteps, g)
             noise = torch.randn(x0.shape, generator=g).to(device)
+            keep = None  # drawn only when used, so runs without dropout keep their random stream
+            if cfg.action_dropout:
+                keep = (torch.rand(x0.shape[:2], generator=g) >= cfg.action_dropout).to(device)
             for group in opt.param_groups:
                 group["lr"] = _lr(cfg, step)
             with autocast:
-                loss = diffusion.training_loss(lambda x, tt: net(x, tt, actions), x0, t.to(device), noise,
+                loss = diffusion.training_loss(lambda x, tt: net(x, tt, actions, keep), x0, t.to(device), noise,
                                                mask=mask.to(device))
             opt.zero_grad(set_to_none=True)
             loss.backward()

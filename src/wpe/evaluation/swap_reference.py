@@ -1,0 +1,124 @@
+"""What swapping actions does in the real simulator: the yardstick for `fidelity`'s action sensitivity.
+
+`fidelity` rolls each held-out episode out under a same-task partner's actions and divides the
+moving-region MSE (against the episode's true frames) by the MSE under its own actions. How
+large that ratio can get depends on how different the partner's actions make the future in
+reality, which the world model's data cannot show. Here the same swaps are replayed in
+Meta-World from each episode's seed: its own recorded actions up to the last context frame,
+then the partner's, rendered with the world model's camera and frame skip. That gives
+
+- the swap's true effect: the moving-region MSE of the simulator's swapped frames against the
+  true frames (the same pixels `fidelity` scores);
+- the sensitivity of a perfect model: those frames through the run's codec against the codec's
+  own reconstruction error (the codec is every rollout's floor);
+- the sensitivity a model with the measured error E would have if it followed the swap as
+  reality does, assuming its error adds to the swap's effect: 1 + effect / E.
+
+A replay check guards the premise: the simulator's last context frame, reached with the
+episode's own actions, must be the recorded one (same seed, same frames).
+"""
+
+from __future__ import annotations
+
+from collections import defaultdict
+from collections.abc import Sequence
+
+import numpy as np
+
+from wpe.data.episode import Episode
+from wpe.errors import WpeError
+from wpe.evaluation.fidelity import FidelityConfig, FidelityReport, frame_metrics, reconstruct, swap_partners
+from wpe.sim.vector import MetaWorldVectorEnv
+from wpe.training.checkpoint import WorldModel
+
+REPLAY_TOLERANCE = 1e-5  # max |state difference|: the replay must be the recording's trajectory
+
+
+class SwapReferenceError(WpeError, ValueError):
+    """The swaps cannot be replayed in the simulator."""
+
+
+def simulated_swaps(wm: WorldModel, episodes: Sequence[Episode], pairs: Sequence[tuple[int, int]],
+                    cfg: FidelityConfig) -> dict[str, np.ndarray]:
+    """Each pair (i, j) replayed in the simulator from episode i's seed, at world-model frame rate:
+    "own" frames (P, c + n, H, W, 3) and masks under episode i's actions throughout, "swapped"
+    frames (P, n, ...) under partner j's actions after the context, and "state_error" (P,): the
+    largest state difference from the recording at the last context frame."""
+    k, c, n, s = wm.frame_skip, cfg.context, cfg.frames, cfg.start
+    switch, end = (s + c - 1) * k, (s + c - 1 + n) * k  # raw steps: the partner takes over; the last
+    h, w = episodes[0].frames.shape[1:3]
+    out = {"own": np.zeros((len(pairs), c + n, h, w, 3), np.uint8), "own_masks": np.zeros((len(pairs), c + n, h, w), np.uint8),
+           "swapped": np.zeros((len(pairs), n, h, w, 3), np.uint8), "state_error": np.zeros(len(pairs))}
+    by_task: dict[str, list[int]] = defaultdict(list)
+    for row, (i, _) in enumerate(pairs):
+        if not (episodes[i].source or "").startswith("metaworld"):
+            raise SwapReferenceError(f"episode {episodes[i].episode_id} was not collected in Meta-World (source "
+                                     f"{episodes[i].source!r}): only Meta-World episodes can be replayed")
+        if episodes[i].seed is None or episodes[i].states is None:
+            raise SwapReferenceError(f"episode {episodes[i].episode_id} has no seed or states: it cannot be replayed")
+        by_task[episodes[i].task].append(row)
+    for task, rows in by_task.items():
+        env = MetaWorldVectorEnv.from_world_model(wm, 2 * len(rows), task, masks=True, max_steps=end)
+        try:  # envs 2r: episode i's own actions; 2r + 1: the partner's after the context
+            env.reset(seed=[int(episodes[pairs[r][0]].seed) for r in rows for _ in range(2)])
+            raw = []
+            for r in rows:
+                own, partner = episodes[pairs[r][0]].actions, episodes[pairs[r][1]].actions
+                raw += [own[:end], np.concatenate([own[:switch], partner[switch:end]])]
+            raw = np.stack(raw)
+            for f in range(end // k):
+                *_, info = env.step(raw[:, f * k : (f + 1) * k])
+                if (f + 1) * k == switch:
+                    recorded = np.stack([episodes[pairs[r][0]].states[switch] for r in rows])
+                    out["state_error"][rows] = np.abs(info["state"][0::2] - recorded).max(axis=-1)
+            for env_row, r in enumerate(rows):
+                own_video = env.video(2 * env_row)
+                out["own"][r] = own_video[s : s + c + n]
+                out["own_masks"][r] = env.masks(2 * env_row)[s : s + c + n]
+                out["swapped"][r] = env.video(2 * env_row + 1)[s + c : s + c + n]
+        finally:
+            env.close()
+    return out
+
+
+def swap_reference(wm: WorldModel, episodes: Sequence[Episode], report: FidelityReport) -> dict:
+    """The simulator's view of ``report``'s swaps (``episodes``: those `fidelity` scored, in its order)."""
+    cfg = report.config
+    by_id = {e.episode_id: e for e in episodes}
+    eps = [by_id[eid] for eid in report.episodes]
+    partners = swap_partners(eps)
+    pairs = [(i, partners[i]) for i in report.paired]
+    if not pairs:
+        raise SwapReferenceError("no swapped pairs in the report (fidelity ran without swaps, or no task has two episodes)")
+    sim = simulated_swaps(wm, eps, pairs, cfg)
+    if sim["state_error"].max() > REPLAY_TOLERANCE:
+        worst = int(sim["state_error"].argmax())
+        raise SwapReferenceError(f"the simulator does not reproduce episode {eps[pairs[worst][0]].episode_id} from its "
+                                 f"seed (state differs by {sim['state_error'].max():.2e} at the last context frame): "
+                                 "another task setup or simulator version than the recording's?")
+    c, rows = cfg.context, [i for i, _ in pairs]
+    own, own_masks = sim["own"][:, c:], sim["own_masks"][:, c:]
+
+    def moving(pred: np.ndarray, true: np.ndarray, last: np.ndarray, masks: np.ndarray | None) -> float:
+        return float(np.nanmean(frame_metrics(pred, true, last, masks, cfg.moving_threshold)["moving_mse"]))
+
+    # Scored as `fidelity` scores the model: against the recorded frames, in their moving region.
+    recorded = report.true[rows]
+    rec_last = np.stack([eps[i].frames[(cfg.start + c - 1) * wm.frame_skip] for i in rows])
+    rec_masks = None if any(eps[i].masks is None for i in rows) else own_masks
+    perfect = moving(reconstruct(wm, own), recorded, rec_last, rec_masks)
+    perfect_swapped = moving(reconstruct(wm, sim["swapped"]), recorded, rec_last, rec_masks)
+    # The swap itself, render against render (the recordings are lossy video).
+    effect = moving(sim["swapped"], own, sim["own"][:, c - 1], own_masks)
+    model_error = float(np.nanmean(report.model["moving_mse"][rows]))
+    return {
+        "pairs": len(pairs),
+        "replay_state_error": float(sim["state_error"].max()),
+        "recording_vs_render/mse": float((((own.astype(np.float32) - recorded) / 255) ** 2).mean()),
+        "swap_effect/moving_mse": effect,
+        "perfect_model/moving_mse": perfect,
+        "perfect_model/swapped_moving_mse": perfect_swapped,
+        "perfect_model/action_sensitivity": perfect_swapped / perfect if perfect > 0 else float("nan"),
+        "model/moving_mse": model_error,
+        "following_model/action_sensitivity": 1 + effect / model_error if model_error > 0 else float("nan"),
+    }
