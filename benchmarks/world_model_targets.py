@@ -22,7 +22,7 @@ import numpy as np
 
 from wpe.evaluation.fidelity import FidelityConfig, codec_floor, fidelity, frames_needed, plot_error_vs_time
 from wpe.evaluation.heldout import heldout_episodes
-from wpe.evaluation.swap_reference import swap_reference
+from wpe.evaluation.swap_reference import check_replayable, simulate_report, swap_reference
 from wpe.io import write_json
 from wpe.training.checkpoint import load_world_model
 
@@ -49,6 +49,9 @@ def main() -> None:
     wm = load_world_model(args.run, weights=args.weights)
     base = FidelityConfig(context=args.context, frames=args.frames, precision=args.precision)
     episodes = heldout_episodes(wm, args.data, args.split, args.episodes_per_task, frames_needed(base, wm.frame_skip))
+    if args.sim_reference:
+        check_replayable(episodes)
+    simulated = None  # the simulator's replay of the swaps: the same for every scale
     result = {"run": str(args.run), "step": wm.step, "weights": args.weights, "data": str(args.data), "guidance": []}
     out = Path(args.out)
     for w in args.action_guidance:  # same episodes and noise seed for every scale
@@ -59,7 +62,8 @@ def main() -> None:
         summary, per_frame = scores["summary"], scores["per_frame"]
         model_mse, base_mse = np.array(per_frame["model/mse"]), np.array(per_frame["baseline/mse"])
         result["episodes"] = report.episodes
-        result.setdefault("codec_floor", codec_floor(wm, report.true))
+        if "codec_floor" not in result:
+            result["codec_floor"] = codec_floor(wm, report.true)
         result["guidance"].append({
             "action_guidance": w,
             "summary": summary,
@@ -74,7 +78,9 @@ def main() -> None:
             "seconds": seconds,
         })
         if args.sim_reference:
-            result["guidance"][-1]["swap_reference"] = swap_reference(wm, episodes, report)
+            if simulated is None:
+                simulated = simulate_report(wm, episodes, report)
+            result["guidance"][-1]["swap_reference"] = swap_reference(wm, episodes, report, simulated)
         write_json(out, result)  # after each scale, so a stopped run keeps what it measured
         suffix = "" if len(args.action_guidance) == 1 else f"_w{w:g}"
         plot_error_vs_time(per_frame, out.with_name(out.stem + suffix + ".png"))

@@ -183,9 +183,10 @@ def test_sweep_compares_each_direction_with_the_simulator(mw_run, tmp_path, caps
 
 
 def test_swap_reference_replays_the_swaps_in_the_simulator(mw_run):
-    from wpe.evaluation.fidelity import FidelityConfig, fidelity
-    from wpe.evaluation.swap_reference import SwapReferenceError, simulated_swaps, swap_reference
+    from wpe.evaluation.fidelity import FidelityConfig, episode_view, fidelity
+    from wpe.evaluation.swap_reference import SwapReferenceError, simulated_swaps, swap_reference, swapped_actions
     from wpe.training.checkpoint import load_world_model
+    from wpe.training.clips import frame_actions
 
     wm = load_world_model(mw_run)
     ds = open_dataset(_data(mw_run))
@@ -197,10 +198,27 @@ def test_swap_reference_replays_the_swaps_in_the_simulator(mw_run):
     assert ref["recording_vs_render/mse"] < 5e-3  # the recordings are lossy video of the same renders
     assert ref["swap_effect/moving_mse"] > 1e-4  # the other scene's actions move the arm elsewhere
     assert ref["perfect_model/action_sensitivity"] > 1.0
-    # An episode "swapped" with itself replays its own frames exactly.
-    own = simulated_swaps(wm, episodes, [(0, 0)], cfg)
-    assert np.array_equal(own["swapped"], own["own"][:, cfg.context:])
+    assert report.partners == [1, 0]
+    # The replayed actions are the per-step form of the frame actions fidelity gives the model:
+    # the episode's own for the context frames, the partner's after.
+    raw = swapped_actions(episodes[0], episodes[1], cfg, wm.frame_skip)
+    raw = np.concatenate([raw, raw[-1:]])  # frame_actions reads a frame's actions from before it
+    idx = np.arange(cfg.context + cfg.frames) * wm.frame_skip
+    replayed = frame_actions(wm.normalizer(raw), wm.frame_skip)[idx]
+    own_view, partner_view = episode_view(wm, episodes[0], cfg), episode_view(wm, episodes[1], cfg)
+    np.testing.assert_allclose(replayed[: cfg.context], own_view.actions[: cfg.context], atol=1e-6)
+    np.testing.assert_allclose(replayed[cfg.context :], partner_view.actions[cfg.context :], atol=1e-6)
+    # An episode "swapped" with itself replays its own frames exactly; with another, the frames
+    # part only after the context.
+    own = simulated_swaps(wm, episodes, [(0, 0), (0, 1)], cfg)
+    assert np.array_equal(own["swapped"][0], own["own"][0, cfg.context:])
+    assert (own["swapped"][1] != own["own"][1, cfg.context:]).any()
+    # The state check also covers a one-frame context (the switch at the reset).
+    assert simulated_swaps(wm, episodes, [(0, 1)], FidelityConfig(context=1, frames=3))["state_error"][0] == 0
     # A recording the simulator does not reproduce (here: the wrong seed) is refused by name.
     wrong = [episodes[0].__class__(**{**vars(episodes[0]), "seed": episodes[0].seed + 1}), episodes[1]]
     with pytest.raises(SwapReferenceError, match=f"does not reproduce episode {episodes[0].episode_id}"):
         swap_reference(wm, wrong, report)
+    for c in (1, 2):  # also when the switch is the reset itself
+        bad = simulated_swaps(wm, wrong, [(0, 1)], FidelityConfig(context=c, frames=3))["state_error"][0]
+        assert bad > 1e-3

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import os
+import shutil
+
 import torch
 
 from wpe.data import open_dataset
@@ -47,3 +50,27 @@ def test_subsets_and_concatenations_reuse_each_datasets_cache(grid_data, identit
     fresh, _ = encode_episodes(ds, ids, codec, identity_codec, None, progress=False)
     for a, b in zip(again, fresh):
         assert torch.equal(a, b)
+
+
+def test_each_dataset_of_a_concatenation_has_its_own_cache_and_new_data_a_new_key(grid_data, identity_codec, tmp_path):
+    other = tmp_path / "other"
+    shutil.copytree(grid_data, other)
+    cache = tmp_path / "cache"
+    a, b = open_dataset(grid_data), open_dataset(other)
+    ids = a.episode_ids()[:2]
+    codec = CountingCodec(load_codec(identity_codec))
+    both = ConcatDataset([a, b])
+    latents, _ = encode_episodes(both, [f"0:{ids[0]}", f"1:{ids[1]}"], codec, identity_codec, cache, progress=False)
+    assert len(list(cache.glob("*.safetensors"))) == 2
+    # Each part's file holds that part's episode: read alone, neither is encoded again.
+    codec.frames = 0
+    alone_a, _ = encode_episodes(a, ids[:1], codec, identity_codec, cache, progress=False)
+    alone_b, _ = encode_episodes(b, ids[1:], codec, identity_codec, cache, progress=False)
+    assert codec.frames == 0
+    assert torch.equal(alone_a[0], latents[0]) and torch.equal(alone_b[0], latents[1])
+    # A re-collected dataset (a file rewritten) gets a new key: its episodes are encoded afresh.
+    episode_file = next(p for p in sorted(other.rglob("*")) if p.is_file() and p.suffix == ".npz")
+    episode_file.write_bytes(episode_file.read_bytes())
+    os.utime(episode_file, ns=(1, 1))
+    encode_episodes(open_dataset(other), ids[1:], codec, identity_codec, cache, progress=False)
+    assert codec.frames > 0 and len(list(cache.glob("*.safetensors"))) == 3

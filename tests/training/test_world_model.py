@@ -135,6 +135,24 @@ def test_fine_tune_starts_from_another_run_on_several_datasets(grid_data, identi
               cache_dir=None, progress=False)
 
 
+def test_action_dropout_withholds_that_share_of_frame_actions(grid_data, identity_codec, tmp_path, monkeypatch):
+    from wpe.model.dit import DiT
+
+    kept: list[torch.Tensor] = []
+    forward = DiT.forward
+
+    def recording(self, x, t, actions, action_mask=None):
+        if self.training:
+            kept.append(torch.ones(x.shape[:2], dtype=torch.bool) if action_mask is None else action_mask.cpu())
+        return forward(self, x, t, actions, action_mask)
+
+    monkeypatch.setattr(DiT, "forward", recording)
+    train(grid_data, identity_codec, tmp_path / "run", _cfg(steps=30, batch_size=4, val_every=100, action_dropout=0.4),
+          cache_dir=None, progress=False)
+    share = 1 - torch.cat(kept).float().mean().item()
+    assert len(kept) == 30 and 0.25 < share < 0.55  # 480 frames drawn at p = 0.4
+
+
 def test_action_guidance_needs_a_model_trained_with_action_dropout(grid_data, identity_codec, tmp_path):
     from wpe.rollout.sampler import SamplerConfig, WindowSampler
 

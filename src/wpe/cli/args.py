@@ -20,3 +20,10 @@ def comma_list(cast: Callable[[str], Any] = str) -> Callable[[str], tuple]:
                                              f"got '{text}'") from None
 
     return parse
+
+
+def add_action_guidance(parser: argparse.ArgumentParser | argparse._ArgumentGroup, default: float = 1.0) -> None:
+    """``--action-guidance W``, the same flag wherever world-model frames are sampled."""
+    parser.add_argument("--action-guidance", type=float, default=default, metavar="W",
+                        help="classifier-free guidance on the actions, w > 1 follows them more (needs a model "
+                             "trained with --action-dropout; 2 network passes per step)")

@@ -8,7 +8,7 @@ import os
 from pathlib import Path
 from typing import Any
 
-from wpe.cli.args import comma_list
+from wpe.cli.args import add_action_guidance, comma_list
 from wpe.evaluation.evaluate import SIM_REWARD, EvalConfig
 
 
@@ -44,8 +44,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     w.add_argument("--precision", choices=["bf16", "fp32"], default=d.precision)
     w.add_argument("--rolling-cache", action="store_true",
                    help="keep context keys/values across blocks: fewer frame passes, approximate")
-    w.add_argument("--action-guidance", type=float, default=d.action_guidance, metavar="W",
-                   help="classifier-free guidance on the actions, w > 1 follows them more (needs a model trained with --action-dropout; 2 passes per step)")
+    add_action_guidance(w, d.action_guidance)
     w.add_argument("--weights", choices=["ema", "model"], default=d.weights)
     w.add_argument("--device", help="torch device (default cpu; cuda:LOCAL_RANK under torchrun)")
     e.set_defaults(func=run_evaluate)

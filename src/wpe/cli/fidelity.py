@@ -9,7 +9,7 @@ import time
 from dataclasses import asdict
 from pathlib import Path
 
-from wpe.cli.args import comma_list
+from wpe.cli.args import add_action_guidance, comma_list
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -32,8 +32,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--horizon", type=int, default=1, help="frames generated per block")
     p.add_argument("--rolling-cache", action="store_true",
                    help="keep context keys/values across blocks (faster, approximate): measure what it costs")
-    p.add_argument("--action-guidance", type=float, default=1.0, metavar="W",
-                   help="classifier-free guidance on the actions, w > 1 follows them more (needs a model trained with --action-dropout; 2 passes per step)")
+    add_action_guidance(p)
     p.add_argument("--sim-reference", action="store_true",
                    help="Meta-World data: replay the swapped actions in the simulator, for what a perfect or a "
                         "fully action-following model would score (wpe.evaluation.swap_reference)")
@@ -162,6 +161,10 @@ def run_fidelity(args: argparse.Namespace) -> int:
     out = Path(args.out) if args.out else Path(args.run) / "fidelity"
     episodes = heldout_episodes(wm, args.data, args.split, args.episodes_per_task, frames_needed(cfg, wm.frame_skip),
                                 args.masks_dir)
+    if args.sim_reference:
+        from wpe.evaluation.swap_reference import check_replayable
+
+        check_replayable(episodes)
     start = time.perf_counter()
     report = fidelity(wm, episodes, cfg)
     result = {**_run_info(args, wm), "data": str(args.data), "split": args.split, "masks_dir": args.masks_dir,

@@ -141,6 +141,7 @@ class FidelityReport:
     generated: np.ndarray | None = None  # uint8 (B, T, H, W, 3)
     true: np.ndarray | None = None
     paired: list[int] = field(default_factory=list)  # episodes with a same-task partner; rows of `swapped`
+    partners: list[int] = field(default_factory=list)  # whose actions each of them was rolled out under
 
     def per_frame(self, which: str, metric: str) -> np.ndarray:
         return _nanmean(getattr(self, which)[metric], axis=0)
@@ -200,7 +201,7 @@ def jsonable(obj: Any) -> Any:
     return obj
 
 
-def swap_partners(episodes: list[Episode]) -> list[int | None]:
+def _swap_partners(episodes: list[Episode]) -> list[int | None]:
     """For each episode, the next episode of the same task (cyclically); None if it is alone."""
     partners: list[int | None] = []
     for i, ep in enumerate(episodes):
@@ -244,7 +245,7 @@ def fidelity(wm: WorldModel, episodes: list[Episode], cfg: FidelityConfig, swap:
                                perceptual),
         generated=gen, true=true,
     )
-    partners = swap_partners([v.episode for v in views]) if swap else []
+    partners = _swap_partners([v.episode for v in views]) if swap else []
     paired = [i for i, j in enumerate(partners) if j is not None]
     if paired:  # only episodes with a same-task partner: swapping with itself would change nothing
         swapped = actions[paired].copy()
@@ -252,7 +253,7 @@ def fidelity(wm: WorldModel, episodes: list[Episode], cfg: FidelityConfig, swap:
         sub = None if tm is None else tm[paired]
         report.swapped = frame_metrics(generate(wm, frames[paired, :c], swapped, cfg), true[paired], last[paired], sub,
                                        cfg.moving_threshold, perceptual)
-        report.paired = paired
+        report.paired, report.partners = paired, [partners[i] for i in paired]
     return report
 
 

@@ -14,8 +14,9 @@ then the partner's, rendered with the world model's camera and frame skip. That 
 - the sensitivity a model with the measured error E would have if it followed the swap as
   reality does, assuming its error adds to the swap's effect: 1 + effect / E.
 
-A replay check guards the premise: the simulator's last context frame, reached with the
-episode's own actions, must be the recorded one (same seed, same frames).
+A replay check guards the premise: the simulator's state at the last context frame, reached
+with the episode's own actions, must be the recorded one (same seed, same trajectory; the
+frames differ slightly, the recordings being lossy video).
 """
 
 from __future__ import annotations
@@ -27,7 +28,7 @@ import numpy as np
 
 from wpe.data.episode import Episode
 from wpe.errors import WpeError
-from wpe.evaluation.fidelity import FidelityConfig, FidelityReport, frame_metrics, reconstruct, swap_partners
+from wpe.evaluation.fidelity import FidelityConfig, FidelityReport, frame_metrics, reconstruct
 from wpe.sim.vector import MetaWorldVectorEnv
 from wpe.training.checkpoint import WorldModel
 
@@ -38,6 +39,19 @@ class SwapReferenceError(WpeError, ValueError):
     """The swaps cannot be replayed in the simulator."""
 
 
+def _steps(cfg: FidelityConfig, frame_skip: int) -> tuple[int, int]:
+    """Raw steps: where the partner's actions take over (the last context frame), and the end."""
+    switch = (cfg.start + cfg.context - 1) * frame_skip
+    return switch, switch + cfg.frames * frame_skip
+
+
+def swapped_actions(own: Episode, partner: Episode, cfg: FidelityConfig, frame_skip: int) -> np.ndarray:
+    """Raw actions (end, A) of a swap: ``own``'s up to the last context frame, then ``partner``'s,
+    the per-step form of the frame actions `fidelity` gives the model."""
+    switch, end = _steps(cfg, frame_skip)
+    return np.concatenate([own.actions[:switch], partner.actions[switch:end]])
+
+
 def simulated_swaps(wm: WorldModel, episodes: Sequence[Episode], pairs: Sequence[tuple[int, int]],
                     cfg: FidelityConfig) -> dict[str, np.ndarray]:
     """Each pair (i, j) replayed in the simulator from episode i's seed, at world-model frame rate:
@@ -45,31 +59,25 @@ def simulated_swaps(wm: WorldModel, episodes: Sequence[Episode], pairs: Sequence
     frames (P, n, ...) under partner j's actions after the context, and "state_error" (P,): the
     largest state difference from the recording at the last context frame."""
     k, c, n, s = wm.frame_skip, cfg.context, cfg.frames, cfg.start
-    switch, end = (s + c - 1) * k, (s + c - 1 + n) * k  # raw steps: the partner takes over; the last
+    switch, end = _steps(cfg, k)
     h, w = episodes[0].frames.shape[1:3]
     out = {"own": np.zeros((len(pairs), c + n, h, w, 3), np.uint8), "own_masks": np.zeros((len(pairs), c + n, h, w), np.uint8),
            "swapped": np.zeros((len(pairs), n, h, w, 3), np.uint8), "state_error": np.zeros(len(pairs))}
+    check_replayable([episodes[i] for i, _ in pairs])
     by_task: dict[str, list[int]] = defaultdict(list)
     for row, (i, _) in enumerate(pairs):
-        if not (episodes[i].source or "").startswith("metaworld"):
-            raise SwapReferenceError(f"episode {episodes[i].episode_id} was not collected in Meta-World (source "
-                                     f"{episodes[i].source!r}): only Meta-World episodes can be replayed")
-        if episodes[i].seed is None or episodes[i].states is None:
-            raise SwapReferenceError(f"episode {episodes[i].episode_id} has no seed or states: it cannot be replayed")
         by_task[episodes[i].task].append(row)
     for task, rows in by_task.items():
         env = MetaWorldVectorEnv.from_world_model(wm, 2 * len(rows), task, masks=True, max_steps=end)
         try:  # envs 2r: episode i's own actions; 2r + 1: the partner's after the context
-            env.reset(seed=[int(episodes[pairs[r][0]].seed) for r in rows for _ in range(2)])
-            raw = []
-            for r in rows:
-                own, partner = episodes[pairs[r][0]].actions, episodes[pairs[r][1]].actions
-                raw += [own[:end], np.concatenate([own[:switch], partner[switch:end]])]
-            raw = np.stack(raw)
-            for f in range(end // k):
-                *_, info = env.step(raw[:, f * k : (f + 1) * k])
-                if (f + 1) * k == switch:
-                    recorded = np.stack([episodes[pairs[r][0]].states[switch] for r in rows])
+            _, info = env.reset(seed=[int(episodes[pairs[r][0]].seed) for r in rows for _ in range(2)])
+            raw = np.stack([a for r in rows for a in (episodes[pairs[r][0]].actions[:end],
+                                                       swapped_actions(episodes[pairs[r][0]], episodes[pairs[r][1]], cfg, k))])
+            recorded = np.stack([episodes[pairs[r][0]].states[switch] for r in rows])
+            for f in range(end // k + 1):  # f = 0: the reset
+                if f:
+                    *_, info = env.step(raw[:, (f - 1) * k : f * k])
+                if f * k == switch:
                     out["state_error"][rows] = np.abs(info["state"][0::2] - recorded).max(axis=-1)
             for env_row, r in enumerate(rows):
                 own_video = env.video(2 * env_row)
@@ -81,16 +89,39 @@ def simulated_swaps(wm: WorldModel, episodes: Sequence[Episode], pairs: Sequence
     return out
 
 
-def swap_reference(wm: WorldModel, episodes: Sequence[Episode], report: FidelityReport) -> dict:
-    """The simulator's view of ``report``'s swaps (``episodes``: those `fidelity` scored, in its order)."""
-    cfg = report.config
+def check_replayable(episodes: Sequence[Episode]) -> None:
+    """Refuse, before any work, episodes the simulator cannot replay."""
+    for ep in episodes:
+        if not (ep.source or "").startswith("metaworld"):
+            raise SwapReferenceError(f"episode {ep.episode_id} was not collected in Meta-World (source "
+                                     f"{ep.source!r}): only Meta-World episodes can be replayed")
+        if ep.seed is None or ep.states is None:
+            raise SwapReferenceError(f"episode {ep.episode_id} has no seed or states: it cannot be replayed")
+
+
+def _report_pairs(episodes: Sequence[Episode], report: FidelityReport) -> tuple[list[Episode], list[tuple[int, int]]]:
+    """``report``'s episodes in its order (from ``episodes``, those `fidelity` scored) and its swap pairs."""
     by_id = {e.episode_id: e for e in episodes}
-    eps = [by_id[eid] for eid in report.episodes]
-    partners = swap_partners(eps)
-    pairs = [(i, partners[i]) for i in report.paired]
+    pairs = list(zip(report.paired, report.partners))
     if not pairs:
         raise SwapReferenceError("no swapped pairs in the report (fidelity ran without swaps, or no task has two episodes)")
-    sim = simulated_swaps(wm, eps, pairs, cfg)
+    return [by_id[eid] for eid in report.episodes], pairs
+
+
+def simulate_report(wm: WorldModel, episodes: Sequence[Episode], report: FidelityReport) -> dict[str, np.ndarray]:
+    """`simulated_swaps` of ``report``'s pairs."""
+    eps, pairs = _report_pairs(episodes, report)
+    return simulated_swaps(wm, eps, pairs, report.config)
+
+
+def swap_reference(wm: WorldModel, episodes: Sequence[Episode], report: FidelityReport,
+                   simulated: dict[str, np.ndarray] | None = None) -> dict:
+    """The simulator's view of ``report``'s swaps (``episodes``: those `fidelity` scored).
+    ``simulated``: `simulate_report` of a report with the same pairs (it does not depend on the
+    model: pass it to score several models or guidance scales on one replay)."""
+    cfg = report.config
+    eps, pairs = _report_pairs(episodes, report)
+    sim = simulated_swaps(wm, eps, pairs, cfg) if simulated is None else simulated
     if sim["state_error"].max() > REPLAY_TOLERANCE:
         worst = int(sim["state_error"].argmax())
         raise SwapReferenceError(f"the simulator does not reproduce episode {eps[pairs[worst][0]].episode_id} from its "
@@ -109,7 +140,7 @@ def swap_reference(wm: WorldModel, episodes: Sequence[Episode], report: Fidelity
     perfect = moving(reconstruct(wm, own), recorded, rec_last, rec_masks)
     perfect_swapped = moving(reconstruct(wm, sim["swapped"]), recorded, rec_last, rec_masks)
     # The swap itself, render against render (the recordings are lossy video).
-    effect = moving(sim["swapped"], own, sim["own"][:, c - 1], own_masks)
+    effect = moving(sim["swapped"], own, sim["own"][:, c - 1], rec_masks)
     model_error = float(np.nanmean(report.model["moving_mse"][rows]))
     return {
         "pairs": len(pairs),

@@ -81,7 +81,7 @@ class SamplerConfig:
             )
         if self.rolling_cache and not self.use_cache:
             raise ValueError("rolling_cache needs use_cache")
-        if self.action_guidance < 0:
+        if not self.action_guidance >= 0:  # NaN too
             raise ValueError(f"action_guidance must be >= 0 (1 = off), got {self.action_guidance}")
         if self.precision not in PRECISIONS:
             raise ValueError(f"precision must be one of {PRECISIONS}, got {self.precision!r}")
@@ -169,7 +169,9 @@ class WindowSampler:
         Guided, the batch runs twice in one pass: as given, and with the new frames' actions
         withheld (the context keeps its actions, so both halves share the context's k/v). The
         returned k/v then hold both halves (2B rows per token, the conditional half first), as
-        ``past_kv`` must.
+        ``past_kv`` must. (The first pass thus computes the context twice; the two copies agree.)
+        The action-free half withholds all of the block's new actions at once, a pattern per-frame
+        action dropout trains with probability p^h: guidance suits h = 1 best.
         """
         if not self.guided:
             return self._net_counted(x, t, actions, past_kv)
@@ -177,7 +179,7 @@ class WindowSampler:
         mask = torch.ones(2 * b, n, dtype=torch.bool, device=x.device)
         mask[b:, context:] = False
         out, kv = self._net_counted(torch.cat([x, x]), torch.cat([t, t]), torch.cat([actions, actions]), past_kv, mask)
-        cond, free = out[:b], out[b:]
+        cond, free = out[:b].float(), out[b:].float()  # combined in fp32: under bf16 the difference is small
         return free + self.config.action_guidance * (cond - free), kv
 
     def _cached_block(self, context: Tensor, context_actions: Tensor, actions: Tensor, x: Tensor,

@@ -55,6 +55,9 @@ def encode_episodes(
     pass ``cache_dir=None`` to always re-encode. Encoding runs on the codec's device.
     """
     device = next(iter(codec.parameters()), torch.empty(0)).device
+    # One key per dataset, computed before anything is read (keys hash every file's stat).
+    paths = {} if cache_dir is None else {
+        id(part): Path(cache_dir) / f"{_cache_key(part, Path(codec_dir))}.safetensors" for part in dataset.parts}
     files: dict[Path, dict[str, Tensor]] = {}  # cache file -> its episodes (inner ids)
     fresh: set[Path] = set()
     latents, actions = [], []
@@ -62,9 +65,8 @@ def encode_episodes(
         ep = dataset.load(eid)
         actions.append(ep.actions)
         part, inner = dataset.locate(eid)
-        path = None
-        if cache_dir is not None:
-            path = Path(cache_dir) / f"{_cache_key(part, Path(codec_dir))}.safetensors"
+        path = paths.get(id(part))
+        if path is not None:
             if path not in files:
                 files[path] = load_file(str(path)) if path.is_file() else {}
             z = files[path].get(inner)
@@ -81,7 +83,9 @@ def encode_episodes(
         if path is not None:
             files[path][inner] = z.contiguous()
             fresh.add(path)
-    for path in fresh:  # every episode the file held, and the new ones
+    # Every episode the file held, and the new ones. Two processes adding to one file at once:
+    # the last write wins and the other's new episodes are encoded again next time (no corruption).
+    for path in fresh:
         with atomic_path(path, suffix=".safetensors") as tmp:
             save_file(files[path], str(tmp))
     return latents, actions
