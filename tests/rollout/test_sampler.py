@@ -7,9 +7,9 @@ from wpe.model.presets import DiTConfig
 from wpe.rollout.sampler import Rollouts, SamplerConfig, WindowSampler, reference_block
 
 
-def _model(max_frames: int = 8) -> DiT:
-    torch.manual_seed(0)
-    model = DiT(DiTConfig(in_channels=4, latent_size=8, patch_size=2, dim=32, depth=2, num_heads=2, action_dim=3,
+def _model(max_frames: int = 8, depth: int = 2, seed: int = 0) -> DiT:
+    torch.manual_seed(seed)
+    model = DiT(DiTConfig(in_channels=4, latent_size=8, patch_size=2, dim=32, depth=depth, num_heads=2, action_dim=3,
                           max_frames=max_frames))
     # Random, non-zero weights everywhere (zero-initialised layers would make any sampler agree).
     for p in model.parameters():
@@ -64,12 +64,7 @@ def test_action_guidance_sets_how_much_the_new_actions_matter(cache):
 
 
 def test_action_guidance_with_the_rolling_cache_is_exact_for_a_one_layer_model():
-    torch.manual_seed(2)
-    model = DiT(DiTConfig(in_channels=4, latent_size=8, patch_size=2, dim=32, depth=1, num_heads=2, action_dim=3,
-                          max_frames=8))
-    for p in model.parameters():
-        torch.nn.init.normal_(p, std=0.2)
-    model.eval()
+    model = _model(depth=1, seed=2)
     g = torch.Generator().manual_seed(4)
     ctx, ctx_a = torch.randn(2, 2, 4, 8, 8, generator=g), torch.randn(2, 2, 3, generator=g)
     acts = [torch.randn(2, n, 3, generator=g) for n in (1, 2, 1, 3, 1)]
@@ -210,12 +205,7 @@ def test_rotating_keys_out_of_and_into_a_window_round_trips():
 def test_rolling_cache_is_exact_for_a_one_layer_model_however_the_window_slides():
     """With one layer a frame's temporal k/v depend on that frame alone, so kept k/v are exact:
     any bookkeeping or rotation error shows. Mixed history lengths, chunks, h >= c and a reset."""
-    torch.manual_seed(1)
-    model = DiT(DiTConfig(in_channels=4, latent_size=8, patch_size=2, dim=32, depth=1, num_heads=2, action_dim=3,
-                          max_frames=8))
-    for p in model.parameters():
-        torch.nn.init.normal_(p, std=0.2)
-    model.eval()
+    model = _model(depth=1, seed=1)
     g = torch.Generator().manual_seed(9)
     starts = [torch.randn(n, 4, 8, 8, generator=g) for n in (1, 3, 5)]
     plan = [({0: 1, 1: 2, 2: 1}, None), ({0: 3, 1: 1}, 2), ({0: 1, 1: 1, 2: 4}, None), ("reset", None),
