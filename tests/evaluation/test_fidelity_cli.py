@@ -198,6 +198,7 @@ def test_swap_reference_replays_the_swaps_in_the_simulator(mw_run):
     assert ref["recording_vs_render/mse"] < 5e-3  # the recordings are lossy video of the same renders
     assert ref["swap_effect/moving_mse"] > 1e-4  # the other scene's actions move the arm elsewhere
     assert ref["perfect_model/action_sensitivity"] > 1.0
+    assert len(ref["per_frame"]["swap_effect"]) == len(ref["per_frame"]["model_response"]) == cfg.frames
     assert report.partners == [1, 0]
     # The replayed actions are the per-step form of the frame actions fidelity gives the model:
     # the episode's own for the context frames, the partner's after.

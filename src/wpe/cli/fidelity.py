@@ -179,7 +179,8 @@ def run_fidelity(args: argparse.Namespace) -> int:
     videos = report.write_videos(out / "videos", args.videos, fps=float(wm.config["data"]["fps"]) / wm.frame_skip)
     print(format_table(result["summary"]))
     for key, value in result.get("swap_reference", {}).items():
-        print(f"swap reference {key}: {value:.4g}")
+        if key != "per_frame":
+            print(f"swap reference {key}: {value:.4g}")
     print(f"wrote {out / 'fidelity.json'}, {out / 'error_vs_time.png'} and {len(videos)} videos in {out / 'videos'}")
     return 0
 

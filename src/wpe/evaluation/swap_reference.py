@@ -28,7 +28,7 @@ import numpy as np
 
 from wpe.data.episode import Episode
 from wpe.errors import WpeError
-from wpe.evaluation.fidelity import FidelityConfig, FidelityReport, frame_metrics, reconstruct
+from wpe.evaluation.fidelity import FidelityConfig, FidelityReport, frame_metrics, jsonable, reconstruct
 from wpe.sim.vector import MetaWorldVectorEnv
 from wpe.training.checkpoint import WorldModel
 
@@ -140,8 +140,13 @@ def swap_reference(wm: WorldModel, episodes: Sequence[Episode], report: Fidelity
     perfect = moving(reconstruct(wm, own), recorded, rec_last, rec_masks)
     perfect_swapped = moving(reconstruct(wm, sim["swapped"]), recorded, rec_last, rec_masks)
     # The swap itself, render against render (the recordings are lossy video).
-    effect = moving(sim["swapped"], own, sim["own"][:, c - 1], rec_masks)
+    effect_per_frame = frame_metrics(sim["swapped"], own, sim["own"][:, c - 1], rec_masks,
+                                     cfg.moving_threshold)["moving_mse"]
+    effect = float(np.nanmean(effect_per_frame))
     model_error = float(np.nanmean(report.model["moving_mse"][rows]))
+    # Per generated frame: the swap's true effect beside how far the model's swapped rollouts
+    # move from its own error (its response, if errors add).
+    response = report.swapped["moving_mse"] - report.model["moving_mse"][rows]
     return {
         "pairs": len(pairs),
         "replay_state_error": float(sim["state_error"].max()),
@@ -152,4 +157,6 @@ def swap_reference(wm: WorldModel, episodes: Sequence[Episode], report: Fidelity
         "perfect_model/action_sensitivity": perfect_swapped / perfect if perfect > 0 else float("nan"),
         "model/moving_mse": model_error,
         "following_model/action_sensitivity": 1 + effect / model_error if model_error > 0 else float("nan"),
+        "per_frame": jsonable({"swap_effect": np.nanmean(effect_per_frame, axis=0).tolist(),
+                               "model_response": np.nanmean(response, axis=0).tolist()}),
     }
