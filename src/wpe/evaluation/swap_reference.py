@@ -7,8 +7,8 @@ reality, which the world model's data cannot show. Here the same swaps are repla
 Meta-World from each episode's seed: its own recorded actions up to the last context frame,
 then the partner's, rendered with the world model's camera and frame skip. That gives
 
-- the swap's true effect: the moving-region MSE of the simulator's swapped frames against the
-  true frames (the same pixels `fidelity` scores);
+- the swap's true effect: the moving-region MSE (the pixels `fidelity` scores) of the
+  simulator's swapped frames against its replay of the episode's own actions;
 - the sensitivity of a perfect model: those frames through the run's codec against the codec's
   own reconstruction error (the codec is every rollout's floor);
 - the sensitivity a model with the measured error E would have if it followed the swap as
@@ -55,20 +55,20 @@ def swapped_actions(own: Episode, partner: Episode, cfg: FidelityConfig, frame_s
 def simulated_swaps(wm: WorldModel, episodes: Sequence[Episode], pairs: Sequence[tuple[int, int]],
                     cfg: FidelityConfig) -> dict[str, np.ndarray]:
     """Each pair (i, j) replayed in the simulator from episode i's seed, at world-model frame rate:
-    "own" frames (P, c + n, H, W, 3) and masks under episode i's actions throughout, "swapped"
+    "own" frames (P, c + n, H, W, 3) under episode i's actions throughout, "swapped"
     frames (P, n, ...) under partner j's actions after the context, and "state_error" (P,): the
     largest state difference from the recording at the last context frame."""
     k, c, n, s = wm.frame_skip, cfg.context, cfg.frames, cfg.start
     switch, end = _steps(cfg, k)
     h, w = episodes[0].frames.shape[1:3]
-    out = {"own": np.zeros((len(pairs), c + n, h, w, 3), np.uint8), "own_masks": np.zeros((len(pairs), c + n, h, w), np.uint8),
+    out = {"own": np.zeros((len(pairs), c + n, h, w, 3), np.uint8),
            "swapped": np.zeros((len(pairs), n, h, w, 3), np.uint8), "state_error": np.zeros(len(pairs))}
     check_replayable([episodes[i] for i, _ in pairs])
     by_task: dict[str, list[int]] = defaultdict(list)
     for row, (i, _) in enumerate(pairs):
         by_task[episodes[i].task].append(row)
     for task, rows in by_task.items():
-        env = MetaWorldVectorEnv.from_world_model(wm, 2 * len(rows), task, masks=True, max_steps=end)
+        env = MetaWorldVectorEnv.from_world_model(wm, 2 * len(rows), task, max_steps=end)
         try:  # envs 2r: episode i's own actions; 2r + 1: the partner's after the context
             _, info = env.reset(seed=[int(episodes[pairs[r][0]].seed) for r in rows for _ in range(2)])
             raw = np.stack([a for r in rows for a in (episodes[pairs[r][0]].actions[:end],
@@ -82,7 +82,6 @@ def simulated_swaps(wm: WorldModel, episodes: Sequence[Episode], pairs: Sequence
             for env_row, r in enumerate(rows):
                 own_video = env.video(2 * env_row)
                 out["own"][r] = own_video[s : s + c + n]
-                out["own_masks"][r] = env.masks(2 * env_row)[s : s + c + n]
                 out["swapped"][r] = env.video(2 * env_row + 1)[s + c : s + c + n]
         finally:
             env.close()
@@ -127,16 +126,17 @@ def swap_reference(wm: WorldModel, episodes: Sequence[Episode], report: Fidelity
         raise SwapReferenceError(f"the simulator does not reproduce episode {eps[pairs[worst][0]].episode_id} from its "
                                  f"seed (state differs by {sim['state_error'].max():.2e} at the last context frame): "
                                  "another task setup or simulator version than the recording's?")
-    c, rows = cfg.context, [i for i, _ in pairs]
-    own, own_masks = sim["own"][:, c:], sim["own_masks"][:, c:]
+    c, k, rows = cfg.context, wm.frame_skip, [i for i, _ in pairs]
+    own = sim["own"][:, c:]
 
     def moving(pred: np.ndarray, true: np.ndarray, last: np.ndarray, masks: np.ndarray | None) -> float:
         return float(np.nanmean(frame_metrics(pred, true, last, masks, cfg.moving_threshold)["moving_mse"]))
 
     # Scored as `fidelity` scores the model: against the recorded frames, in their moving region.
     recorded = report.true[rows]
-    rec_last = np.stack([eps[i].frames[(cfg.start + c - 1) * wm.frame_skip] for i in rows])
-    rec_masks = None if any(eps[i].masks is None for i in rows) else own_masks
+    rec_last = np.stack([eps[i].frames[(cfg.start + c - 1) * k] for i in rows])
+    idx = (cfg.start + c + np.arange(cfg.frames)) * k
+    rec_masks = None if any(eps[i].masks is None for i in rows) else np.stack([eps[i].masks[idx] for i in rows])
     perfect = moving(reconstruct(wm, own), recorded, rec_last, rec_masks)
     perfect_swapped = moving(reconstruct(wm, sim["swapped"]), recorded, rec_last, rec_masks)
     # The swap itself, render against render (the recordings are lossy video).
