@@ -161,8 +161,8 @@ def run_fidelity(args: argparse.Namespace) -> int:
     out = Path(args.out) if args.out else Path(args.run) / "fidelity"
     episodes = heldout_episodes(wm, args.data, args.split, args.episodes_per_task, frames_needed(cfg, wm.frame_skip),
                                 args.masks_dir)
-    if args.sim_reference:
-        from wpe.evaluation.swap_reference import check_replayable
+    if args.sim_reference:  # (imports the simulator)
+        from wpe.evaluation.swap_reference import check_replayable, swap_reference
 
         check_replayable(episodes)
     start = time.perf_counter()
@@ -171,8 +171,6 @@ def run_fidelity(args: argparse.Namespace) -> int:
               "config": asdict(cfg), **report.to_json(), "codec_floor": codec_floor(wm, report.true),
               "seconds": time.perf_counter() - start}
     if args.sim_reference:
-        from wpe.evaluation.swap_reference import swap_reference
-
         result["swap_reference"] = swap_reference(wm, episodes, report)
     write_json(out / "fidelity.json", result)
     plot_error_vs_time(result["per_frame"], out / "error_vs_time.png")

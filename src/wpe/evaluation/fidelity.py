@@ -85,9 +85,9 @@ def _sampler(wm: WorldModel, cfg: FidelityConfig) -> WindowSampler:
 
 
 @torch.no_grad()
-def generate(wm: WorldModel, context: np.ndarray, actions: np.ndarray, cfg: FidelityConfig) -> np.ndarray:
+def generate(wm: WorldModel, sampler: WindowSampler, context: np.ndarray, actions: np.ndarray,
+             cfg: FidelityConfig) -> np.ndarray:
     """uint8 context (B, c, H, W, 3) and actions (B, c + n, k*A) -> uint8 generated (B, n, H, W, 3)."""
-    sampler = _sampler(wm, cfg)
     device = next(wm.model.parameters()).device
     g = torch.Generator(device=device).manual_seed(cfg.seed)
     out = []
@@ -219,7 +219,7 @@ def fidelity(wm: WorldModel, episodes: list[Episode], cfg: FidelityConfig, swap:
     if cfg.context + cfg.horizon > window:
         raise FidelityError(f"context {cfg.context} + horizon {cfg.horizon} exceeds the model's trained window of "
                             f"{window} frames (config.json: model.max_frames)")
-    _sampler(wm, cfg)  # refuse bad sampling settings before loading anything
+    sampler = _sampler(wm, cfg)  # before loading anything, so bad sampling settings fail at once
     perceptual = None
     if cfg.lpips:  # before generating, so missing weights fail at once
         from wpe.evaluation.lpips import LPIPS
@@ -237,7 +237,7 @@ def fidelity(wm: WorldModel, episodes: list[Episode], cfg: FidelityConfig, swap:
     actions = np.stack([v.actions for v in views])
     true, last = frames[:, c:], frames[:, c - 1]
     tm = None if masks is None else masks[:, c:]
-    gen = generate(wm, frames[:, :c], actions, cfg)
+    gen = generate(wm, sampler, frames[:, :c], actions, cfg)
     report = FidelityReport(
         cfg, [v.episode.episode_id for v in views],
         model=frame_metrics(gen, true, last, tm, cfg.moving_threshold, perceptual),
@@ -251,7 +251,7 @@ def fidelity(wm: WorldModel, episodes: list[Episode], cfg: FidelityConfig, swap:
         swapped = actions[paired].copy()
         swapped[:, c:] = actions[[partners[i] for i in paired], c:]
         sub = None if tm is None else tm[paired]
-        report.swapped = frame_metrics(generate(wm, frames[paired, :c], swapped, cfg), true[paired], last[paired], sub,
+        report.swapped = frame_metrics(generate(wm, sampler, frames[paired, :c], swapped, cfg), true[paired], last[paired], sub,
                                        cfg.moving_threshold, perceptual)
         report.paired, report.partners = paired, [partners[i] for i in paired]
     return report

@@ -129,19 +129,19 @@ def swap_reference(wm: WorldModel, episodes: Sequence[Episode], report: Fidelity
     c, k, rows = cfg.context, wm.frame_skip, [i for i, _ in pairs]
     own = sim["own"][:, c:]
 
-    def moving(pred: np.ndarray, true: np.ndarray, last: np.ndarray, masks: np.ndarray | None) -> float:
-        return float(np.nanmean(frame_metrics(pred, true, last, masks, cfg.moving_threshold)["moving_mse"]))
+    def moving(pred: np.ndarray, true: np.ndarray, last: np.ndarray, masks: np.ndarray | None) -> np.ndarray:
+        """Moving-region MSE (P, n), as `fidelity` computes it."""
+        return frame_metrics(pred, true, last, masks, cfg.moving_threshold)["moving_mse"]
 
     # Scored as `fidelity` scores the model: against the recorded frames, in their moving region.
     recorded = report.true[rows]
     rec_last = np.stack([eps[i].frames[(cfg.start + c - 1) * k] for i in rows])
     idx = (cfg.start + c + np.arange(cfg.frames)) * k
     rec_masks = None if any(eps[i].masks is None for i in rows) else np.stack([eps[i].masks[idx] for i in rows])
-    perfect = moving(reconstruct(wm, own), recorded, rec_last, rec_masks)
-    perfect_swapped = moving(reconstruct(wm, sim["swapped"]), recorded, rec_last, rec_masks)
+    perfect = float(np.nanmean(moving(reconstruct(wm, own), recorded, rec_last, rec_masks)))
+    perfect_swapped = float(np.nanmean(moving(reconstruct(wm, sim["swapped"]), recorded, rec_last, rec_masks)))
     # The swap itself, render against render (the recordings are lossy video).
-    effect_per_frame = frame_metrics(sim["swapped"], own, sim["own"][:, c - 1], rec_masks,
-                                     cfg.moving_threshold)["moving_mse"]
+    effect_per_frame = moving(sim["swapped"], own, sim["own"][:, c - 1], rec_masks)
     effect = float(np.nanmean(effect_per_frame))
     model_error = float(np.nanmean(report.model["moving_mse"][rows]))
     # Per generated frame: the swap's true effect beside how far the model's swapped rollouts
