@@ -184,7 +184,8 @@ def test_sweep_compares_each_direction_with_the_simulator(mw_run, tmp_path, caps
 
 def test_swap_reference_replays_the_swaps_in_the_simulator(mw_run):
     from wpe.evaluation.fidelity import FidelityConfig, episode_view, fidelity
-    from wpe.evaluation.swap_reference import SwapReferenceError, simulated_swaps, swap_reference, swapped_actions
+    from wpe.evaluation.swap_reference import (MAX_BLUR, SwapReferenceError, simulated_swaps, swap_reference,
+                                               swapped_actions)
     from wpe.training.checkpoint import load_world_model
     from wpe.training.clips import frame_actions
 
@@ -198,7 +199,17 @@ def test_swap_reference_replays_the_swaps_in_the_simulator(mw_run):
     assert ref["recording_vs_render/mse"] < 5e-3  # the recordings are lossy video of the same renders
     assert ref["swap_effect/moving_mse"] > 1e-4  # the other scene's actions move the arm elsewhere
     assert ref["perfect_model/action_sensitivity"] > 1.0
-    assert len(ref["per_frame"]["swap_effect"]) == len(ref["per_frame"]["model_response"]) == cfg.frames
+    assert all(len(v) == cfg.frames for v in ref["per_frame"].values())
+    assert ref["model/divergence"] >= 0 and ref["blurred_following_model/divergence"] >= 0
+    sigma = ref["blurred_following_model/blur_sigma"]
+    assert 0 <= sigma <= MAX_BLUR
+    if 0 < sigma < MAX_BLUR:  # blurred to the model's error
+        assert ref["blurred_following_model/moving_mse"] == pytest.approx(ref["model/moving_mse"], rel=0.02)
+    curve = ref["blur_curve"]
+    assert [row["moving_mse"] for row in curve] == sorted(row["moving_mse"] for row in curve)  # more blur, more error
+    assert 0 < ref["blurred_following_model/blur_sigma_at_target"] < MAX_BLUR  # the perfect model is above 2x
+    shares = [v for k, v in ref.items() if k.startswith("nearer_swap/")]
+    assert len(shares) == 4 and all(0 <= v <= 1 for v in shares)
     assert report.partners == [1, 0]
     # The replayed actions are the per-step form of the frame actions fidelity gives the model:
     # the episode's own for the context frames, the partner's after.
@@ -223,3 +234,20 @@ def test_swap_reference_replays_the_swaps_in_the_simulator(mw_run):
     for c in (1, 2):  # also when the switch is the reset itself
         bad = simulated_swaps(wm, wrong, [(0, 1)], FidelityConfig(context=c, frames=3))["state_error"][0]
         assert bad > 1e-3
+
+
+def test_first_sigma_finds_the_blur_that_gives_an_error(mw_run):
+    from wpe.evaluation.fidelity import region_mse
+    from wpe.evaluation.swap_reference import MAX_BLUR, _blur, _first_sigma
+
+    ds = open_dataset(_data(mw_run))
+    frames = ds.load(ds.episode_ids("train")[0]).frames[None, :8]  # real rendered frames
+    region = np.ones(frames.shape[:-1], bool)
+
+    def error(sigma: float) -> float:
+        return float(np.nanmean(region_mse(_blur(frames, sigma), frames, region)))
+
+    assert error(2.0) > error(1.0) > 0
+    assert _first_sigma(error, error(2.0)) == pytest.approx(2.0, abs=0.05)
+    assert _first_sigma(error, 0.0) == 0.0  # already that far: no blur
+    assert _first_sigma(error, 1.0) == MAX_BLUR  # no blur is that far off

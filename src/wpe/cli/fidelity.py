@@ -177,7 +177,7 @@ def run_fidelity(args: argparse.Namespace) -> int:
     videos = report.write_videos(out / "videos", args.videos, fps=float(wm.config["data"]["fps"]) / wm.frame_skip)
     print(format_table(result["summary"]))
     for key, value in result.get("swap_reference", {}).items():
-        if key != "per_frame":
+        if isinstance(value, (int, float)):  # the per-frame lists and the blur curve are in the JSON
             print(f"swap reference {key}: {value:.4g}")
     print(f"wrote {out / 'fidelity.json'}, {out / 'error_vs_time.png'} and {len(videos)} videos in {out / 'videos'}")
     return 0

@@ -106,16 +106,31 @@ def _masked_mse(err: np.ndarray, mask: np.ndarray) -> np.ndarray:
         return np.where(n > 0, (err * mask).sum(axis=(-1, -2)) / n, np.nan)
 
 
+def _squared_error(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """uint8 (..., H, W, 3) pair -> squared error in [0, 1] units averaged over channels (..., H, W)."""
+    return ((a.astype(np.float32) / 255 - b.astype(np.float32) / 255) ** 2).mean(-1)
+
+
+def moving_region(true: np.ndarray, last: np.ndarray, masks: np.ndarray | None, threshold: float) -> np.ndarray:
+    """bool (B, T, H, W): where uint8 ``true`` (B, T, H, W, 3) differs from the last context
+    frame ``last`` (B, H, W, 3) by more than ``threshold`` in some channel, plus the robot arm."""
+    moving = np.abs(true.astype(np.int16) - last[:, None].astype(np.int16)).max(-1) > threshold * 255
+    return moving | (masks == MASK_ROBOT) if masks is not None else moving
+
+
+def region_mse(a: np.ndarray, b: np.ndarray, region: np.ndarray) -> np.ndarray:
+    """MSE (B, T) between uint8 frame sets (B, T, H, W, 3) inside ``region``; NaN where it is empty."""
+    return _masked_mse(_squared_error(a, b), region)
+
+
 def frame_metrics(pred: np.ndarray, true: np.ndarray, last: np.ndarray, masks: np.ndarray | None,
                   moving_threshold: float, lpips: Callable | None = None) -> dict[str, np.ndarray]:
     """Per-episode, per-frame metrics (B, T) of uint8 predictions against the truth; ``lpips``
     maps two (N, 3, H, W) batches in [0, 1] to (N,) distances."""
     p, t = pred.astype(np.float32) / 255, true.astype(np.float32) / 255
-    err = ((p - t) ** 2).mean(-1)
+    err = _squared_error(pred, true)
     mse = err.mean(axis=(-1, -2))
-    moving = (np.abs(t - last[:, None].astype(np.float32) / 255).max(-1) > moving_threshold)
-    if masks is not None:
-        moving |= masks == MASK_ROBOT
+    moving = moving_region(true, last, masks, moving_threshold)
     out = {"mse": mse, "psnr": 10 * np.log10(1.0 / np.maximum(mse, 1e-10)), "moving_mse": _masked_mse(err, moving)}
     b, n = mse.shape
     xs = torch.from_numpy(p.reshape(b * n, *p.shape[2:])).permute(0, 3, 1, 2)
@@ -140,6 +155,7 @@ class FidelityReport:
     swapped: dict[str, np.ndarray] = field(default_factory=dict)  # under another episode's actions
     generated: np.ndarray | None = None  # uint8 (B, T, H, W, 3)
     true: np.ndarray | None = None
+    swapped_generated: np.ndarray | None = None  # uint8 (P, T, H, W, 3), rows of `paired`
     paired: list[int] = field(default_factory=list)  # episodes with a same-task partner; rows of `swapped`
     partners: list[int] = field(default_factory=list)  # whose actions each of them was rolled out under
 
@@ -251,8 +267,9 @@ def fidelity(wm: WorldModel, episodes: list[Episode], cfg: FidelityConfig, swap:
         swapped = actions[paired].copy()
         swapped[:, c:] = actions[[partners[i] for i in paired], c:]
         sub = None if tm is None else tm[paired]
-        report.swapped = frame_metrics(generate(wm, sampler, frames[paired, :c], swapped, cfg), true[paired], last[paired], sub,
-                                       cfg.moving_threshold, perceptual)
+        report.swapped_generated = generate(wm, sampler, frames[paired, :c], swapped, cfg)
+        report.swapped = frame_metrics(report.swapped_generated, true[paired], last[paired], sub, cfg.moving_threshold,
+                                       perceptual)
         report.paired, report.partners = paired, [partners[i] for i in paired]
     return report
 

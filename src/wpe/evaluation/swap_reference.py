@@ -12,7 +12,18 @@ then the partner's, rendered with the world model's camera and frame skip. That 
 - the sensitivity of a perfect model: those frames through the run's codec against the codec's
   own reconstruction error (the codec is every rollout's floor);
 - the sensitivity a model with the measured error E would have if it followed the swap as
-  reality does, assuming its error adds to the swap's effect: 1 + effect / E.
+  reality does, assuming its error adds to the swap's effect: 1 + effect / E;
+- the same for error of the kind a briefly trained diffusion model makes, blur: the perfect
+  model's frames, each blurred until its error is the model's at that frame, under the true
+  and the swapped actions. A blurred arm moved elsewhere costs less than a sharp one, so the
+  additive estimate is the optimistic one. Also the largest blur, and so error, at which such
+  a model still reaches a target sensitivity;
+- the model's divergence: how far its swapped rollouts move from its own (frame against frame,
+  in the moving region), beside the simulator's (the swap's effect) and the blurred following
+  model's. It separates "ignores the actions" from "follows them, blurred";
+- which reality each rollout frame is nearer, the episode's or the swap's: the share of the
+  model's swapped frames nearer the swap's reality (a model that ignores its actions stays
+  near the episode's), beside the same for its own rollouts and the blurred following model.
 
 A replay check guards the premise: the simulator's state at the last context frame, reached
 with the episode's own actions, must be the recorded one (same seed, same trajectory; the
@@ -22,17 +33,20 @@ frames differ slightly, the recordings being lossy video).
 from __future__ import annotations
 
 from collections import defaultdict
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import numpy as np
+from scipy.ndimage import gaussian_filter
 
 from wpe.data.episode import Episode
 from wpe.errors import WpeError
-from wpe.evaluation.fidelity import FidelityConfig, FidelityReport, frame_metrics, jsonable, reconstruct
+from wpe.evaluation.fidelity import FidelityConfig, FidelityReport, jsonable, moving_region, reconstruct, region_mse
 from wpe.sim.vector import MetaWorldVectorEnv
 from wpe.training.checkpoint import WorldModel
 
 REPLAY_TOLERANCE = 1e-5  # max |state difference|: the replay must be the recording's trajectory
+MAX_BLUR = 16.0  # largest Gaussian sigma (pixels) the blurred following model searches
+BLUR_CURVE = (0.5, 1.0, 1.5, 2.0, 3.0, 4.0)  # sigmas at which the blurred following model is tabled
 
 
 class SwapReferenceError(WpeError, ValueError):
@@ -114,10 +128,11 @@ def simulate_report(wm: WorldModel, episodes: Sequence[Episode], report: Fidelit
 
 
 def swap_reference(wm: WorldModel, episodes: Sequence[Episode], report: FidelityReport,
-                   simulated: dict[str, np.ndarray] | None = None) -> dict:
+                   simulated: dict[str, np.ndarray] | None = None, target_sensitivity: float = 2.0) -> dict:
     """The simulator's view of ``report``'s swaps (``episodes``: those `fidelity` scored).
     ``simulated``: `simulate_report` of a report with the same pairs (it does not depend on the
-    model: pass it to score several models or guidance scales on one replay)."""
+    model: pass it to score several models or guidance scales on one replay). ``target_sensitivity``:
+    the sensitivity for which the blur a following model may have is searched."""
     cfg = report.config
     eps, pairs = _report_pairs(episodes, report)
     sim = simulated_swaps(wm, eps, pairs, cfg) if simulated is None else simulated
@@ -128,24 +143,34 @@ def swap_reference(wm: WorldModel, episodes: Sequence[Episode], report: Fidelity
                                  "another task setup or simulator version than the recording's?")
     c, k, rows = cfg.context, wm.frame_skip, [i for i, _ in pairs]
     own = sim["own"][:, c:]
-
-    def moving(pred: np.ndarray, true: np.ndarray, last: np.ndarray, masks: np.ndarray | None) -> np.ndarray:
-        """Moving-region MSE (P, n), as `fidelity` computes it."""
-        return frame_metrics(pred, true, last, masks, cfg.moving_threshold)["moving_mse"]
-
-    # Scored as `fidelity` scores the model: against the recorded frames, in their moving region.
+    # Errors are scored as `fidelity` scores the model: against the recordings, in their moving region.
     recorded = report.true[rows]
     rec_last = np.stack([eps[i].frames[(cfg.start + c - 1) * k] for i in rows])
     idx = (cfg.start + c + np.arange(cfg.frames)) * k
     rec_masks = None if any(eps[i].masks is None for i in rows) else np.stack([eps[i].masks[idx] for i in rows])
-    perfect = float(np.nanmean(moving(reconstruct(wm, own), recorded, rec_last, rec_masks)))
-    perfect_swapped = float(np.nanmean(moving(reconstruct(wm, sim["swapped"]), recorded, rec_last, rec_masks)))
-    # The swap itself, render against render (the recordings are lossy video).
-    effect_per_frame = moving(sim["swapped"], own, sim["own"][:, c - 1], rec_masks)
-    effect = float(np.nanmean(effect_per_frame))
-    model_error = float(np.nanmean(report.model["moving_mse"][rows]))
+    region = moving_region(recorded, rec_last, rec_masks, cfg.moving_threshold)
+    perfect_own, perfect_swapped = reconstruct(wm, own), reconstruct(wm, sim["swapped"])
+    perfect, perfect_sw = _mean(region_mse(perfect_own, recorded, region)), _mean(region_mse(perfect_swapped, recorded, region))
+    effect_per_frame = region_mse(sim["swapped"], own, region)  # render against render: the recordings are lossy
+    effect = _mean(effect_per_frame)
+    model_error = _mean(report.model["moving_mse"][rows])
+    divergence_per_frame = region_mse(report.swapped_generated, report.generated[rows], region)
+    blurred = _blurred_following(perfect_own, perfect_swapped, recorded, region,
+                                 np.nanmean(report.model["moving_mse"][rows], axis=0), target_sensitivity)
+    sigma = np.array(blurred["per_frame"]["blur_sigma"])
+    # Which reality each rollout resembles, the episode's or the swap's (renders both, in the
+    # pixels either moves): a model that ignores its actions stays with the episode's.
+    own_last = sim["own"][:, c - 1]
+    either = (moving_region(own, own_last, rec_masks, cfg.moving_threshold)
+              | moving_region(sim["swapped"], own_last, None, cfg.moving_threshold))
+
+    def nearer_swap(rollouts: np.ndarray) -> np.ndarray:
+        """(P, n) 1.0 where a rollout frame is nearer the swapped reality than the episode's."""
+        return (region_mse(rollouts, sim["swapped"], either) < region_mse(rollouts, own, either)).astype(float)
+
+    model_nearer = nearer_swap(report.swapped_generated)
     # Per generated frame: the swap's true effect beside how far the model's swapped rollouts
-    # move from its own error (its response, if errors add).
+    # move from its own error (its response, if errors add) and from its own frames.
     response = report.swapped["moving_mse"] - report.model["moving_mse"][rows]
     return {
         "pairs": len(pairs),
@@ -153,10 +178,86 @@ def swap_reference(wm: WorldModel, episodes: Sequence[Episode], report: Fidelity
         "recording_vs_render/mse": float((((own.astype(np.float32) - recorded) / 255) ** 2).mean()),
         "swap_effect/moving_mse": effect,
         "perfect_model/moving_mse": perfect,
-        "perfect_model/swapped_moving_mse": perfect_swapped,
-        "perfect_model/action_sensitivity": perfect_swapped / perfect if perfect > 0 else float("nan"),
+        "perfect_model/swapped_moving_mse": perfect_sw,
+        "perfect_model/action_sensitivity": _ratio(perfect_sw, perfect),
         "model/moving_mse": model_error,
-        "following_model/action_sensitivity": 1 + effect / model_error if model_error > 0 else float("nan"),
+        "model/divergence": _mean(divergence_per_frame),
+        "following_model/action_sensitivity": 1 + _ratio(effect, model_error),
+        **{f"blurred_following_model/{key}": v for key, v in blurred.items() if key not in ("per_frame", "curve")},
+        "nearer_swap/model_swapped": _mean(model_nearer),
+        "nearer_swap/model_own": _mean(nearer_swap(report.generated[rows])),
+        "nearer_swap/blurred_following_swapped": _mean(nearer_swap(_blur(perfect_swapped, sigma))),
+        "nearer_swap/blurred_following_own": _mean(nearer_swap(_blur(perfect_own, sigma))),
         "per_frame": jsonable({"swap_effect": np.nanmean(effect_per_frame, axis=0).tolist(),
-                               "model_response": np.nanmean(response, axis=0).tolist()}),
+                               "model_response": np.nanmean(response, axis=0).tolist(),
+                               "model_divergence": np.nanmean(divergence_per_frame, axis=0).tolist(),
+                               "model_swapped_nearer_swap": model_nearer.mean(axis=0).tolist(),
+                               **{f"blurred_following_{key}": v for key, v in blurred["per_frame"].items()}}),
+        "blur_curve": blurred["curve"],
     }
+
+
+def _mean(v: np.ndarray) -> float:
+    return float(np.nanmean(v))
+
+
+def _ratio(a: float, b: float) -> float:
+    return a / b if b > 0 else float("nan")
+
+
+def _blurred_following(own: np.ndarray, swapped: np.ndarray, recorded: np.ndarray, region: np.ndarray,
+                       error_per_frame: np.ndarray, target_sensitivity: float) -> dict:
+    """The perfect model's ``own`` and ``swapped`` frames (P, n, H, W, 3), blurred frame by
+    frame until their error against ``recorded`` in ``region`` is ``error_per_frame`` (n,), the
+    model's; also the one blur for all frames at which the sensitivity falls to
+    ``target_sensitivity``, and a table of sensitivity against blur."""
+    def errors(sigma: float | np.ndarray) -> tuple[float, float]:
+        """Blurred by ``sigma`` (or per frame): the error under the true and the swapped actions."""
+        return (_mean(region_mse(_blur(own, sigma), recorded, region)),
+                _mean(region_mse(_blur(swapped, sigma), recorded, region)))
+
+    sigma = np.array([_first_sigma(lambda s: _mean(region_mse(_blur(own[:, f], s), recorded[:, f], region[:, f])),
+                                   error_per_frame[f]) for f in range(own.shape[1])])
+    error, swapped_error = errors(sigma)
+    divergence = region_mse(_blur(swapped, sigma), _blur(own, sigma), region)
+    sigma_at_target = _first_sigma(lambda s: -_ratio(*errors(s)[::-1]), -target_sensitivity)
+    curve = [dict(zip(("blur_sigma", "moving_mse", "swapped_moving_mse"), (s, *errors(s)))) for s in BLUR_CURVE]
+    return {
+        "blur_sigma": float(sigma.mean()),
+        "moving_mse": error,
+        "swapped_moving_mse": swapped_error,
+        "action_sensitivity": _ratio(swapped_error, error),
+        "divergence": _mean(divergence),
+        "target_sensitivity": target_sensitivity,
+        "blur_sigma_at_target": sigma_at_target,
+        "moving_mse_at_target": errors(sigma_at_target)[0],
+        "per_frame": jsonable({"divergence": np.nanmean(divergence, axis=0).tolist(), "blur_sigma": sigma.tolist()}),
+        "curve": jsonable([{**row, "action_sensitivity": _ratio(row["swapped_moving_mse"], row["moving_mse"])}
+                           for row in curve]),
+    }
+
+
+def _blur(frames: np.ndarray, sigma: float | np.ndarray) -> np.ndarray:
+    """uint8 frames (..., H, W, 3) blurred with a Gaussian of ``sigma`` pixels; an array of
+    sigmas blurs frames (B, T, H, W, 3) frame by frame, sigma[t] for frame t."""
+    if np.ndim(sigma):
+        return np.stack([_blur(frames[:, t], s) for t, s in enumerate(sigma)], axis=1)
+    if sigma <= 0:
+        return frames
+    spatial = (0,) * (frames.ndim - 3) + (sigma, sigma, 0)
+    return np.clip(np.rint(gaussian_filter(frames.astype(np.float32), spatial, mode="nearest")), 0, 255).astype(np.uint8)
+
+
+def _first_sigma(f: Callable[[float], float], target: float, iters: int = 16) -> float:
+    """The smallest blur sigma in [0, MAX_BLUR] at which ``f`` (non-decreasing in sigma: blurring
+    more only loses detail) reaches ``target``, by bisection; 0 if it does unblurred, MAX_BLUR if
+    it never does."""
+    if not np.isfinite(target) or f(0.0) >= target:
+        return 0.0
+    if f(MAX_BLUR) < target:
+        return MAX_BLUR
+    lo, hi = 0.0, MAX_BLUR
+    for _ in range(iters):
+        mid = (lo + hi) / 2
+        lo, hi = (mid, hi) if f(mid) < target else (lo, mid)
+    return hi
