@@ -85,7 +85,7 @@ def main() -> None:
         suffix = "" if len(args.action_guidance) == 1 else f"_w{w:g}"
         plot_error_vs_time(per_frame, out.with_name(out.stem + suffix + ".png"))
         last = result["guidance"][-1]
-        reference = {k: v for k, v in last.get("swap_reference", {}).items() if k != "per_frame"}
+        reference = {k: v for k, v in last.get("swap_reference", {}).items() if isinstance(v, (int, float))}
         print(json.dumps({"action_guidance": w, **last["targets"], **reference,
                           "seconds": round(seconds, 1)}))
     print(json.dumps({"codec_floor": result["codec_floor"]}))

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -183,9 +184,9 @@ def test_sweep_compares_each_direction_with_the_simulator(mw_run, tmp_path, caps
 
 
 def test_swap_reference_replays_the_swaps_in_the_simulator(mw_run):
-    from wpe.evaluation.fidelity import FidelityConfig, episode_view, fidelity
-    from wpe.evaluation.swap_reference import (MAX_BLUR, SwapReferenceError, simulated_swaps, swap_reference,
-                                               swapped_actions)
+    from wpe.evaluation.fidelity import FidelityConfig, episode_view, fidelity, frame_metrics
+    from wpe.evaluation.swap_reference import (MAX_BLUR, SwapReferenceError, _blur, simulate_report, simulated_swaps,
+                                               swap_reference, swapped_actions)
     from wpe.training.checkpoint import load_world_model
     from wpe.training.clips import frame_actions
 
@@ -200,16 +201,30 @@ def test_swap_reference_replays_the_swaps_in_the_simulator(mw_run):
     assert ref["swap_effect/moving_mse"] > 1e-4  # the other scene's actions move the arm elsewhere
     assert ref["perfect_model/action_sensitivity"] > 1.0
     assert all(len(v) == cfg.frames for v in ref["per_frame"].values())
-    assert ref["model/divergence"] >= 0 and ref["blurred_following_model/divergence"] >= 0
-    sigma = ref["blurred_following_model/blur_sigma"]
-    assert 0 <= sigma <= MAX_BLUR
-    if 0 < sigma < MAX_BLUR:  # blurred to the model's error
-        assert ref["blurred_following_model/moving_mse"] == pytest.approx(ref["model/moving_mse"], rel=0.02)
     curve = ref["blur_curve"]
     assert [row["moving_mse"] for row in curve] == sorted(row["moving_mse"] for row in curve)  # more blur, more error
     assert 0 < ref["blurred_following_model/blur_sigma_at_target"] < MAX_BLUR  # the perfect model is above 2x
-    shares = [v for k, v in ref.items() if k.startswith("nearer_swap/")]
-    assert len(shares) == 4 and all(0 <= v <= 1 for v in shares)
+    assert all(0 <= v <= 1 for k, v in ref.items() if k.startswith("nearer_swap/"))
+    # Scored on the simulator's own frames as the model's: its divergence is the swap's effect, its
+    # swapped rollouts are nearer the swap's reality in every frame and its own ones in none.
+    sim = simulate_report(wm, episodes, report)
+    c = cfg.context
+    exact = replace(report, generated=sim["own"][:, c:], swapped_generated=sim["swapped"])
+    ideal = swap_reference(wm, episodes, exact, sim)
+    assert ideal["model/divergence"] == pytest.approx(ideal["swap_effect/moving_mse"])
+    assert ideal["nearer_swap/model_swapped"] == 1.0 and ideal["nearer_swap/model_own"] == 0.0
+    # A "model" that is the simulator blurred by 1.5 px is matched by the blurred following model.
+    k, n = wm.frame_skip, cfg.frames
+    last = np.stack([ep.frames[(c - 1) * k] for ep in episodes])
+    masks = np.stack([ep.masks[(c + np.arange(n)) * k] for ep in episodes])
+    blurry = replace(exact, generated=_blur(sim["own"][:, c:], 1.5), swapped_generated=_blur(sim["swapped"], 1.5))
+    blurry.model = frame_metrics(blurry.generated, report.true, last, masks, cfg.moving_threshold)
+    blurry.swapped = frame_metrics(blurry.swapped_generated, report.true, last, masks, cfg.moving_threshold)
+    matched = swap_reference(wm, episodes, blurry, sim)
+    np.testing.assert_allclose(matched["per_frame"]["blurred_following_blur_sigma"], 1.5, atol=0.1)
+    assert matched["blurred_following_model/moving_mse"] == pytest.approx(matched["model/moving_mse"], rel=0.02)
+    assert matched["blurred_following_model/action_sensitivity"] == pytest.approx(
+        blurry.summary()["action_sensitivity"], rel=0.02)
     assert report.partners == [1, 0]
     # The replayed actions are the per-step form of the frame actions fidelity gives the model:
     # the episode's own for the context frames, the partner's after.
@@ -248,6 +263,25 @@ def test_first_sigma_finds_the_blur_that_gives_an_error(mw_run):
         return float(np.nanmean(region_mse(_blur(frames, sigma), frames, region)))
 
     assert error(2.0) > error(1.0) > 0
+    per_frame = _blur(frames, np.linspace(0, 3, frames.shape[1]))  # one sigma per frame
+    for f, sigma in enumerate(np.linspace(0, 3, frames.shape[1])):
+        assert np.array_equal(per_frame[:, f], _blur(frames[:, f], sigma))
     assert _first_sigma(error, error(2.0)) == pytest.approx(2.0, abs=0.05)
     assert _first_sigma(error, 0.0) == 0.0  # already that far: no blur
     assert _first_sigma(error, 1.0) == MAX_BLUR  # no blur is that far off
+
+
+def test_swapped_rollouts_share_the_sampling_noise_of_their_own(mw_run):
+    """An episode swapped with a copy of itself is rolled out exactly as under its own actions,
+    also when an unpaired episode comes first (the swapped rollouts are not a shifted batch)."""
+    from wpe.evaluation.fidelity import FidelityConfig, fidelity
+    from wpe.training.checkpoint import load_world_model
+
+    wm = load_world_model(mw_run)
+    ds = open_dataset(_data(mw_run))
+    first, second = (ds.load(i) for i in ds.episode_ids("train") + ds.episode_ids("test"))
+    alone = replace(second, task="another-task")
+    twin = replace(first, episode_id=first.episode_id + "-twin")
+    report = fidelity(wm, [alone, first, twin], FidelityConfig(context=2, frames=3, ddim_steps=2, precision="fp32"))
+    assert report.paired == [1, 2] and report.partners == [2, 1]
+    np.testing.assert_array_equal(report.swapped_generated, report.generated[[1, 2]])

@@ -114,7 +114,7 @@ def _squared_error(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 def moving_region(true: np.ndarray, last: np.ndarray, masks: np.ndarray | None, threshold: float) -> np.ndarray:
     """bool (B, T, H, W): where uint8 ``true`` (B, T, H, W, 3) differs from the last context
     frame ``last`` (B, H, W, 3) by more than ``threshold`` in some channel, plus the robot arm."""
-    moving = np.abs(true.astype(np.int16) - last[:, None].astype(np.int16)).max(-1) > threshold * 255
+    moving = np.abs(true.astype(np.float32) / 255 - last[:, None].astype(np.float32) / 255).max(-1) > threshold
     return moving | (masks == MASK_ROBOT) if masks is not None else moving
 
 
@@ -160,19 +160,19 @@ class FidelityReport:
     partners: list[int] = field(default_factory=list)  # whose actions each of them was rolled out under
 
     def per_frame(self, which: str, metric: str) -> np.ndarray:
-        return _nanmean(getattr(self, which)[metric], axis=0)
+        return nanmean(getattr(self, which)[metric], axis=0)
 
     def summary(self) -> dict:
         s: dict = {"episodes": len(self.episodes), "context": self.config.context, "frames": self.config.frames}
         for which in ("model", "baseline", "swapped"):
             for metric, v in getattr(self, which).items():
-                s[f"{which}/{metric}"] = float(_nanmean(v))
+                s[f"{which}/{metric}"] = float(nanmean(v))
         if self.swapped:
             s["swap_pairs"] = len(self.paired)
-            own = float(_nanmean(self.model["moving_mse"][self.paired]))  # the same episodes, true actions
-            s["action_sensitivity"] = _ratio(s["swapped/moving_mse"], own)
-        s["moving_mse_ratio"] = _ratio(s["model/moving_mse"], s["baseline/moving_mse"])
-        s["mse_ratio"] = _ratio(s["model/mse"], s["baseline/mse"])
+            own = float(nanmean(self.model["moving_mse"][self.paired]))  # the same episodes, true actions
+            s["action_sensitivity"] = ratio(s["swapped/moving_mse"], own)
+        s["moving_mse_ratio"] = ratio(s["model/moving_mse"], s["baseline/moving_mse"])
+        s["mse_ratio"] = ratio(s["model/mse"], s["baseline/mse"])
         return s
 
     def to_json(self) -> dict:
@@ -195,14 +195,14 @@ class FidelityReport:
         return paths
 
 
-def _nanmean(v: np.ndarray, axis: int | None = None) -> np.ndarray:
+def nanmean(v: np.ndarray, axis: int | None = None) -> np.ndarray:
     """Mean over the defined values; NaN, without a warning, where none is (no arm in view)."""
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
         return np.nanmean(v, axis=axis)
 
 
-def _ratio(a: float, b: float) -> float:
+def ratio(a: float, b: float) -> float:
     return a / b if b > 0 else float("nan")
 
 
@@ -264,10 +264,12 @@ def fidelity(wm: WorldModel, episodes: list[Episode], cfg: FidelityConfig, swap:
     partners = _swap_partners([v.episode for v in views]) if swap else []
     paired = [i for i, j in enumerate(partners) if j is not None]
     if paired:  # only episodes with a same-task partner: swapping with itself would change nothing
-        swapped = actions[paired].copy()
-        swapped[:, c:] = actions[[partners[i] for i in paired], c:]
+        swapped = actions.copy()
+        swapped[paired, c:] = actions[[partners[i] for i in paired], c:]
         sub = None if tm is None else tm[paired]
-        report.swapped_generated = generate(wm, sampler, frames[paired, :c], swapped, cfg)
+        # All rows, as for the true actions, so each paired row gets the same sampling noise and
+        # its two rollouts differ only by the actions (the unpaired rows repeat their own).
+        report.swapped_generated = generate(wm, sampler, frames[:, :c], swapped, cfg)[paired]
         report.swapped = frame_metrics(report.swapped_generated, true[paired], last[paired], sub, cfg.moving_threshold,
                                        perceptual)
         report.paired, report.partners = paired, [partners[i] for i in paired]

@@ -40,7 +40,8 @@ from scipy.ndimage import gaussian_filter
 
 from wpe.data.episode import Episode
 from wpe.errors import WpeError
-from wpe.evaluation.fidelity import FidelityConfig, FidelityReport, jsonable, moving_region, reconstruct, region_mse
+from wpe.evaluation.fidelity import (FidelityConfig, FidelityReport, jsonable, moving_region, nanmean, ratio,
+                                     reconstruct, region_mse)
 from wpe.sim.vector import MetaWorldVectorEnv
 from wpe.training.checkpoint import WorldModel
 
@@ -155,9 +156,8 @@ def swap_reference(wm: WorldModel, episodes: Sequence[Episode], report: Fidelity
     effect = _mean(effect_per_frame)
     model_error = _mean(report.model["moving_mse"][rows])
     divergence_per_frame = region_mse(report.swapped_generated, report.generated[rows], region)
-    blurred = _blurred_following(perfect_own, perfect_swapped, recorded, region,
-                                 np.nanmean(report.model["moving_mse"][rows], axis=0), target_sensitivity)
-    sigma = np.array(blurred["per_frame"]["blur_sigma"])
+    sigma, blurred = _blurred_following(perfect_own, perfect_swapped, recorded, region,
+                                        nanmean(report.model["moving_mse"][rows], axis=0), target_sensitivity)
     # Which reality each rollout resembles, the episode's or the swap's (renders both, in the
     # pixels either moves): a model that ignores its actions stays with the episode's.
     own_last = sim["own"][:, c - 1]
@@ -165,8 +165,10 @@ def swap_reference(wm: WorldModel, episodes: Sequence[Episode], report: Fidelity
               | moving_region(sim["swapped"], own_last, None, cfg.moving_threshold))
 
     def nearer_swap(rollouts: np.ndarray) -> np.ndarray:
-        """(P, n) 1.0 where a rollout frame is nearer the swapped reality than the episode's."""
-        return (region_mse(rollouts, sim["swapped"], either) < region_mse(rollouts, own, either)).astype(float)
+        """(P, n) 1.0 where a rollout frame is nearer the swapped reality than the episode's; NaN
+        where it is as near both (the realities still agree) or neither moves."""
+        to_swap, to_own = region_mse(rollouts, sim["swapped"], either), region_mse(rollouts, own, either)
+        return np.where(np.isnan(to_swap) | (to_swap == to_own), np.nan, (to_swap < to_own).astype(float))
 
     model_nearer = nearer_swap(report.swapped_generated)
     # Per generated frame: the swap's true effect beside how far the model's swapped rollouts
@@ -179,10 +181,10 @@ def swap_reference(wm: WorldModel, episodes: Sequence[Episode], report: Fidelity
         "swap_effect/moving_mse": effect,
         "perfect_model/moving_mse": perfect,
         "perfect_model/swapped_moving_mse": perfect_sw,
-        "perfect_model/action_sensitivity": _ratio(perfect_sw, perfect),
+        "perfect_model/action_sensitivity": ratio(perfect_sw, perfect),
         "model/moving_mse": model_error,
         "model/divergence": _mean(divergence_per_frame),
-        "following_model/action_sensitivity": 1 + _ratio(effect, model_error),
+        "following_model/action_sensitivity": 1 + ratio(effect, model_error),
         **{f"blurred_following_model/{key}": v for key, v in blurred.items() if key not in ("per_frame", "curve")},
         "nearer_swap/model_swapped": _mean(model_nearer),
         "nearer_swap/model_own": _mean(nearer_swap(report.generated[rows])),
@@ -191,48 +193,53 @@ def swap_reference(wm: WorldModel, episodes: Sequence[Episode], report: Fidelity
         "per_frame": jsonable({"swap_effect": np.nanmean(effect_per_frame, axis=0).tolist(),
                                "model_response": np.nanmean(response, axis=0).tolist(),
                                "model_divergence": np.nanmean(divergence_per_frame, axis=0).tolist(),
-                               "model_swapped_nearer_swap": model_nearer.mean(axis=0).tolist(),
+                               "model_swapped_nearer_swap": nanmean(model_nearer, axis=0).tolist(),
                                **{f"blurred_following_{key}": v for key, v in blurred["per_frame"].items()}}),
         "blur_curve": blurred["curve"],
     }
 
 
 def _mean(v: np.ndarray) -> float:
-    return float(np.nanmean(v))
-
-
-def _ratio(a: float, b: float) -> float:
-    return a / b if b > 0 else float("nan")
+    return float(nanmean(v))
 
 
 def _blurred_following(own: np.ndarray, swapped: np.ndarray, recorded: np.ndarray, region: np.ndarray,
-                       error_per_frame: np.ndarray, target_sensitivity: float) -> dict:
+                       error_per_frame: np.ndarray, target_sensitivity: float) -> tuple[np.ndarray, dict]:
     """The perfect model's ``own`` and ``swapped`` frames (P, n, H, W, 3), blurred frame by
     frame until their error against ``recorded`` in ``region`` is ``error_per_frame`` (n,), the
-    model's; also the one blur for all frames at which the sensitivity falls to
-    ``target_sensitivity``, and a table of sensitivity against blur."""
+    model's: the per-frame sigmas (n,) and the scores. Also the one blur for all frames at
+    which the sensitivity falls to ``target_sensitivity`` (NaN if no blur up to MAX_BLUR does),
+    and a table of sensitivity against blur."""
     def errors(sigma: float | np.ndarray) -> tuple[float, float]:
         """Blurred by ``sigma`` (or per frame): the error under the true and the swapped actions."""
         return (_mean(region_mse(_blur(own, sigma), recorded, region)),
                 _mean(region_mse(_blur(swapped, sigma), recorded, region)))
 
+    def sensitivity(sigma: float) -> float:
+        error, swapped_error = errors(sigma)
+        return ratio(swapped_error, error)
+
+    # Blurring only loses detail, so the error grows with sigma; the sensitivity is assumed to
+    # fall with it (checked: `curve`), so its negation is searched.
     sigma = np.array([_first_sigma(lambda s: _mean(region_mse(_blur(own[:, f], s), recorded[:, f], region[:, f])),
                                    error_per_frame[f]) for f in range(own.shape[1])])
     error, swapped_error = errors(sigma)
     divergence = region_mse(_blur(swapped, sigma), _blur(own, sigma), region)
-    sigma_at_target = _first_sigma(lambda s: -_ratio(*errors(s)[::-1]), -target_sensitivity)
+    at_target = _first_sigma(lambda s: -sensitivity(s), -target_sensitivity)
+    if not sensitivity(at_target) <= target_sensitivity:  # not reached within MAX_BLUR (or undefined)
+        at_target = float("nan")
     curve = [dict(zip(("blur_sigma", "moving_mse", "swapped_moving_mse"), (s, *errors(s)))) for s in BLUR_CURVE]
-    return {
+    return sigma, {
         "blur_sigma": float(sigma.mean()),
         "moving_mse": error,
         "swapped_moving_mse": swapped_error,
-        "action_sensitivity": _ratio(swapped_error, error),
+        "action_sensitivity": ratio(swapped_error, error),
         "divergence": _mean(divergence),
         "target_sensitivity": target_sensitivity,
-        "blur_sigma_at_target": sigma_at_target,
-        "moving_mse_at_target": errors(sigma_at_target)[0],
-        "per_frame": jsonable({"divergence": np.nanmean(divergence, axis=0).tolist(), "blur_sigma": sigma.tolist()}),
-        "curve": jsonable([{**row, "action_sensitivity": _ratio(row["swapped_moving_mse"], row["moving_mse"])}
+        "blur_sigma_at_target": at_target,
+        "moving_mse_at_target": errors(at_target)[0] if np.isfinite(at_target) else float("nan"),
+        "per_frame": jsonable({"divergence": nanmean(divergence, axis=0).tolist(), "blur_sigma": sigma.tolist()}),
+        "curve": jsonable([{**row, "action_sensitivity": ratio(row["swapped_moving_mse"], row["moving_mse"])}
                            for row in curve]),
     }
 
@@ -242,17 +249,20 @@ def _blur(frames: np.ndarray, sigma: float | np.ndarray) -> np.ndarray:
     sigmas blurs frames (B, T, H, W, 3) frame by frame, sigma[t] for frame t."""
     if np.ndim(sigma):
         return np.stack([_blur(frames[:, t], s) for t, s in enumerate(sigma)], axis=1)
-    if sigma <= 0:
+    if not sigma > 0:  # (NaN: a frame whose error is undefined is left as it is)
         return frames
     spatial = (0,) * (frames.ndim - 3) + (sigma, sigma, 0)
     return np.clip(np.rint(gaussian_filter(frames.astype(np.float32), spatial, mode="nearest")), 0, 255).astype(np.uint8)
 
 
 def _first_sigma(f: Callable[[float], float], target: float, iters: int = 16) -> float:
-    """The smallest blur sigma in [0, MAX_BLUR] at which ``f`` (non-decreasing in sigma: blurring
-    more only loses detail) reaches ``target``, by bisection; 0 if it does unblurred, MAX_BLUR if
-    it never does."""
-    if not np.isfinite(target) or f(0.0) >= target:
+    """The smallest blur sigma in [0, MAX_BLUR] at which ``f``, assumed non-decreasing in sigma,
+    reaches ``target``, by bisection: 0 if it does unblurred, MAX_BLUR if it never does, NaN if
+    ``f`` or ``target`` is undefined."""
+    start = f(0.0)
+    if not (np.isfinite(target) and np.isfinite(start)):
+        return float("nan")
+    if start >= target:
         return 0.0
     if f(MAX_BLUR) < target:
         return MAX_BLUR
