@@ -156,8 +156,9 @@ def swap_reference(wm: WorldModel, episodes: Sequence[Episode], report: Fidelity
     effect = _mean(effect_per_frame)
     model_error = _mean(report.model["moving_mse"][rows])
     divergence_per_frame = region_mse(report.swapped_generated, report.generated[rows], region)
-    sigma, blurred = _blurred_following(perfect_own, perfect_swapped, recorded, region,
-                                        nanmean(report.model["moving_mse"][rows], axis=0), target_sensitivity)
+    blur_own, blur_swapped, blurred = _blurred_following(perfect_own, perfect_swapped, recorded, region,
+                                                         nanmean(report.model["moving_mse"][rows], axis=0),
+                                                         target_sensitivity)
     # Which reality each rollout resembles, the episode's or the swap's (renders both, in the
     # pixels either moves): a model that ignores its actions stays with the episode's.
     own_last = sim["own"][:, c - 1]
@@ -188,8 +189,8 @@ def swap_reference(wm: WorldModel, episodes: Sequence[Episode], report: Fidelity
         **{f"blurred_following_model/{key}": v for key, v in blurred.items() if key not in ("per_frame", "curve")},
         "nearer_swap/model_swapped": _mean(model_nearer),
         "nearer_swap/model_own": _mean(nearer_swap(report.generated[rows])),
-        "nearer_swap/blurred_following_swapped": _mean(nearer_swap(_blur(perfect_swapped, sigma))),
-        "nearer_swap/blurred_following_own": _mean(nearer_swap(_blur(perfect_own, sigma))),
+        "nearer_swap/blurred_following_swapped": _mean(nearer_swap(blur_swapped)),
+        "nearer_swap/blurred_following_own": _mean(nearer_swap(blur_own)),
         "per_frame": jsonable({"swap_effect": nanmean(effect_per_frame, axis=0).tolist(),
                                "model_response": nanmean(response, axis=0).tolist(),
                                "model_divergence": nanmean(divergence_per_frame, axis=0).tolist(),
@@ -204,10 +205,10 @@ def _mean(v: np.ndarray) -> float:
 
 
 def _blurred_following(own: np.ndarray, swapped: np.ndarray, recorded: np.ndarray, region: np.ndarray,
-                       error_per_frame: np.ndarray, target_sensitivity: float) -> tuple[np.ndarray, dict]:
+                       error_per_frame: np.ndarray, target_sensitivity: float) -> tuple[np.ndarray, np.ndarray, dict]:
     """The perfect model's ``own`` and ``swapped`` frames (P, n, H, W, 3), blurred frame by
     frame until their error against ``recorded`` in ``region`` is ``error_per_frame`` (n,), the
-    model's: the per-frame sigmas (n,) and the scores. Also the one blur for all frames at
+    model's: those blurred frames and their scores. Also the one blur for all frames at
     which the sensitivity falls to ``target_sensitivity`` (NaN if no blur up to MAX_BLUR does),
     and a table of sensitivity against blur."""
     def errors(sigma: float | np.ndarray) -> tuple[float, float]:
@@ -223,13 +224,16 @@ def _blurred_following(own: np.ndarray, swapped: np.ndarray, recorded: np.ndarra
     # fall with it (checked: `curve`), so its negation is searched.
     sigma = np.array([_first_sigma(lambda s: _mean(region_mse(_blur(own[:, f], s), recorded[:, f], region[:, f])),
                                    error_per_frame[f]) for f in range(own.shape[1])])
-    error, swapped_error = errors(sigma)
-    divergence = region_mse(_blur(swapped, sigma), _blur(own, sigma), region)
+    blur_own, blur_swapped = _blur(own, sigma), _blur(swapped, sigma)
+    error = _mean(region_mse(blur_own, recorded, region))
+    swapped_error = _mean(region_mse(blur_swapped, recorded, region))
+    divergence = region_mse(blur_swapped, blur_own, region)
     at_target = _first_sigma(lambda s: -sensitivity(s), -target_sensitivity)
-    if not sensitivity(at_target) <= target_sensitivity:  # not reached within MAX_BLUR (or undefined)
-        at_target = float("nan")
+    at_error, at_swapped_error = errors(at_target)
+    if not ratio(at_swapped_error, at_error) <= target_sensitivity:  # not reached within MAX_BLUR (or undefined)
+        at_target = at_error = float("nan")
     curve = [dict(zip(("blur_sigma", "moving_mse", "swapped_moving_mse"), (s, *errors(s)))) for s in BLUR_CURVE]
-    return sigma, {
+    return blur_own, blur_swapped, {
         "blur_sigma": float(sigma.mean()),
         "moving_mse": error,
         "swapped_moving_mse": swapped_error,
@@ -237,7 +241,7 @@ def _blurred_following(own: np.ndarray, swapped: np.ndarray, recorded: np.ndarra
         "divergence": _mean(divergence),
         "target_sensitivity": target_sensitivity,
         "blur_sigma_at_target": at_target,
-        "moving_mse_at_target": errors(at_target)[0] if np.isfinite(at_target) else float("nan"),
+        "moving_mse_at_target": at_error,
         "per_frame": jsonable({"divergence": nanmean(divergence, axis=0).tolist(), "blur_sigma": sigma.tolist()}),
         "curve": jsonable([{**row, "action_sensitivity": ratio(row["swapped_moving_mse"], row["moving_mse"])}
                            for row in curve]),
