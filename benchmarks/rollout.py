@@ -4,7 +4,7 @@ sampling vs the naive reference algorithm.
 For each preset, precision, batch B, context c and horizon h, B rollouts with c frames of
 history generate blocks of h frames (`wpe.rollout.sampler.Rollouts`: the exact per-block
 cache, the approximate rolling cache, or no cache), or the naive reference re-denoises the
-whole c + h window every block (`reference_block`). Reported
+whole c + h window every block (`reference_sampler.reference_block`). Reported
 per configuration: generated frames/s, peak memory (CUDA: allocator peak; CPU: peak growth of
 the C heap in use, sampled every 2 ms), achieved FLOP/s and its fraction of this machine's
 measured matmul peak.
@@ -44,17 +44,19 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from reference_sampler import reference_block
 from torch.utils.flop_counter import FlopCounterMode
 
+from wpe.data.actions import ActionNormalizer
 from wpe.io import write_json
 from wpe.model.codecs import ConvAutoencoder
 from wpe.model.diffusion import Diffusion
 from wpe.model.dit import DiT
 from wpe.model.presets import get_preset
+from wpe.model.run import RunConfig, RunData, WorldModel, load_world_model
+from wpe.rollout.config import SamplerConfig
 from wpe.rollout.env import WorldModelEnv
-from wpe.rollout.sampler import Rollouts, SamplerConfig, WindowSampler, reference_block
-from wpe.training.checkpoint import WorldModel, load_world_model
-from wpe.training.clips import ActionNormalizer
+from wpe.rollout.sampler import Rollouts, WindowSampler
 
 ROOT = Path(__file__).resolve().parent
 OUT = ROOT / "results" / "rollout.json"
@@ -298,7 +300,8 @@ def sampler_fidelity(model: DiT, diffusion: Diffusion, codec, device: torch.devi
     acts = torch.randn(2, c + frames, cfg.action_dim, generator=g).to(device)
     out = {}
     for name, changes in (("reference", {}), ("variant", variant)):
-        sampler = WindowSampler(model, diffusion, SamplerConfig(context=c, horizon=1, ddim_steps=steps, **changes))
+        base = SamplerConfig(context=c, horizon=1, ddim_steps=steps, precision="fp32")
+        sampler = WindowSampler(model, diffusion, replace(base, **changes))
         out[name] = sampler.generate(ctx, acts, generator=torch.Generator(device=device).manual_seed(1))
     ref, var = out["reference"], out["variant"]
     err = (var - ref).flatten(2).norm(dim=-1) / ref.flatten(2).norm(dim=-1).clamp(min=1e-8)
@@ -321,20 +324,22 @@ def stand_in_world_model(preset: str, device: torch.device, max_frames: int) -> 
     codec = ConvAutoencoder(downsample=down, latent_channels=cfg.in_channels, base_channels=32)
     model = build_model(preset, max_frames, device)
     a = cfg.action_dim
-    data = {"fps": 80.0, "height": size, "width": size, "action_dim": a, "action_names": [f"a{i}" for i in range(a)],
-            "frame_skip": 1, "action_low": [-1.0] * a, "action_high": [1.0] * a, "camera": ""}
+    data = RunData(height=size, width=size, action_dim=a, frame_skip=1, action_norm=ActionNormalizer((0.0,) * a, (1.0,) * a),
+                   fps=80.0, action_names=tuple(f"a{i}" for i in range(a)), action_low=(-1.0,) * a,
+                   action_high=(1.0,) * a, camera="")
     return WorldModel(model=model, codec=codec.to(device).eval(), diffusion=Diffusion(),
-                      normalizer=ActionNormalizer((0.0,) * a, (1.0,) * a), frame_skip=1, config={"data": data}, step=0)
+                      config=RunConfig(model=model.config, data=data), step=0)
 
 
 def episode_time(wm: WorldModel, b: int, steps: int, c: int, precision: str, ddim_steps: int,
                  rolling_cache: bool = False) -> dict:
     """Wall time of one ``steps``-raw-step episode per rollout in WorldModelEnv, one WM frame per env step."""
-    env = WorldModelEnv(wm, b, max_steps=steps, context=min(c, wm.model.config.max_frames - 1), precision=precision,
-                        ddim_steps=ddim_steps, rolling_cache=rolling_cache)
-    data = wm.config["data"]
+    env = WorldModelEnv(wm, b, max_steps=steps, sampler=SamplerConfig(
+        context=min(c, wm.model.config.max_frames - 1), precision=precision, ddim_steps=ddim_steps,
+        rolling_cache=rolling_cache))
+    data = wm.config.data
     rng = np.random.default_rng(0)
-    first = rng.integers(0, 256, (b, data["height"], data["width"], 3), dtype=np.uint8)
+    first = rng.integers(0, 256, (b, data.height, data.width, 3), dtype=np.uint8)
     low, high = env.action_low, env.action_high
     start = time.perf_counter()
     env.reset(seed=0, options={"frames": first})

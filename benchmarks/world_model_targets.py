@@ -4,7 +4,7 @@ Per frame, against the repeat-last-frame baseline: whole-frame MSE, PSNR, SSIM, 
 MSE (true frame differs from the last context frame, plus the arm mask), and the same rollouts
 under another held-out episode's actions (same task) for action sensitivity. Also the codec
 floor (encode -> decode of the true frames). Writes benchmarks/results/world_model_targets.json
-and a per-frame plot (one per guidance scale, with --action-guidance W ...). The measurement is `wpe fidelity`'s (wpe.evaluation.fidelity and .heldout);
+and a per-frame plot (one per guidance scale, with --action-guidance W ...). The measurement is `wpe fidelity`'s (wpe.studies.fidelity and .heldout);
 this script adds the issue's targets.
 
     python benchmarks/world_model_targets.py --run RUN --data DIR [--episodes-per-task 5]
@@ -20,11 +20,18 @@ from pathlib import Path
 
 import numpy as np
 
-from wpe.evaluation.fidelity import FidelityConfig, codec_floor, fidelity, frames_needed, plot_error_vs_time
-from wpe.evaluation.heldout import heldout_episodes
-from wpe.evaluation.swap_reference import check_replayable, simulate_report, swap_reference
 from wpe.io import write_json
-from wpe.training.checkpoint import load_world_model
+from wpe.model.run import load_world_model
+from wpe.rollout.config import OPEN_LOOP
+from wpe.studies.fidelity import (
+    FidelityConfig,
+    codec_floor,
+    fidelity,
+    frames_needed,
+    plot_error_vs_time,
+)
+from wpe.studies.heldout import heldout_episodes
+from wpe.studies.swap_reference import check_replayable, simulate_report, swap_reference
 
 RESULTS = Path(__file__).parent / "results"
 
@@ -47,7 +54,8 @@ def main() -> None:
     args = p.parse_args()
 
     wm = load_world_model(args.run, weights=args.weights)
-    base = FidelityConfig(context=args.context, frames=args.frames, precision=args.precision)
+    base = FidelityConfig(frames=args.frames, sampler=replace(OPEN_LOOP, context=args.context,
+                                                              precision=args.precision))
     episodes = heldout_episodes(wm, args.data, args.split, args.episodes_per_task, frames_needed(base, wm.frame_skip))
     if args.sim_reference:
         check_replayable(episodes)
@@ -56,7 +64,7 @@ def main() -> None:
     out = Path(args.out)
     for w in args.action_guidance:  # same episodes and noise seed for every scale
         start = time.perf_counter()
-        report = fidelity(wm, episodes, replace(base, action_guidance=w), swap=True)
+        report = fidelity(wm, episodes, replace(base, sampler=replace(base.sampler, action_guidance=w)), swap=True)
         seconds = time.perf_counter() - start
         scores = report.to_json()
         summary, per_frame = scores["summary"], scores["per_frame"]

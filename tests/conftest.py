@@ -27,7 +27,8 @@ def grid_run(tmp_path_factory) -> Path:
     32 px (2-dim actions; dataset at RUN/../grid), identity codec, frame skip 2, window of 6 frames, 2 steps."""
     from wpe.collect import CollectConfig, collect
     from wpe.model.codecs import IdentityCodec
-    from wpe.training.world_model import TrainConfig, train
+    from wpe.training.config import TrainConfig
+    from wpe.training.world_model import train
 
     root = tmp_path_factory.mktemp("rollout")
     data, codec, run = root / "grid", root / "codec", root / "run"

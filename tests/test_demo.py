@@ -7,7 +7,8 @@ import json
 import pytest
 
 from wpe.cli.main import main
-from wpe.suite import SUITE_DIR, Suite, SuiteError
+from wpe.policies.suite import SUITE_DIR, SuiteError
+from wpe.suite import Suite
 
 
 def test_shipped_suite_is_complete_and_small():

@@ -7,7 +7,7 @@ import pytest
 
 from wpe.data.episode import MASK_BACKGROUND, MASK_OBJECT, MASK_ROBOT
 from wpe.policies import GridExpertPolicy, RandomPolicy
-from wpe.sim import GridWorld, GridWorldConfig, square_positions
+from wpe.sim.gridworld import GridWorld, GridWorldConfig, square_positions
 
 
 def rollout(config: GridWorldConfig, seed: int, steps: int = 20):

@@ -7,7 +7,12 @@ import pytest
 
 from wpe.data.episode import MASK_OBJECT, MASK_ROBOT
 from wpe.policies import ExpertPolicy, RandomPolicy
-from wpe.sim import INSTRUCTIONS, MetaWorldConfig, MetaWorldError, MetaWorldSim
+from wpe.sim.metaworld import (
+    INSTRUCTIONS,
+    MetaWorldConfig,
+    MetaWorldError,
+    MetaWorldSim,
+)
 
 
 @pytest.fixture(scope="module")

@@ -214,7 +214,8 @@ def test_cli_reports_bad_input_without_traceback(tmp_path, capsys):
 
 
 def test_concat_dataset_prefixes_ids_and_checks_shapes(tmp_path):
-    from wpe.data.dataset import ConcatDataset, open_datasets
+    from wpe.data.dataset import ConcatDataset
+    from wpe.data.formats import open_datasets
 
     rng = np.random.default_rng(0)
     for name, n in (("a", 2), ("b", 1)):

@@ -16,7 +16,8 @@ from pathlib import Path
 
 from wpe.evaluation.evaluate import SIM_REWARD, EvalConfig, evaluate
 from wpe.evaluation.store import EpisodeKey, EpisodeResult, ResultStore
-from wpe.suite import SUITE_DIR, Suite, SuiteError
+from wpe.policies.suite import SUITE_DIR, SuiteError
+from wpe.suite import Suite
 
 RUN_ID = "demo"
 

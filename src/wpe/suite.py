@@ -1,74 +1,16 @@
-"""The metaworld-5 benchmark suite: its recipe, the shipped artifacts, and `wpe reproduce`.
+"""A benchmark suite directory as `wpe demo` uses it: its tasks, policies and scene seeds, and the
+specs of its world model and success classifier.
 
-Stages (each writes one directory under the work dir and is skipped once complete, so an
-interrupted reproduce resumes; collection, world-model training and evaluation also resume
-inside a stage):
-
-1. ``data``         expert demonstrations with Gaussian action noise, 5 tasks, 64 px
-2. ``codec``        the conv autoencoder (frames <-> 16x16x8 latents)
-3. ``world_model``  the ``cpu`` DiT, frame skip 4
-4. ``policies``     behaviour cloning from pixels; checkpoints of graded training budget
-5. ``reward_data``  the policy family rolled out in Meta-World on scenes 2000+, labelled by the
-                    simulator: the failures a success classifier must learn to recognise, and
-                    what the policies do, which expert data never shows the world model
-6. ``world_model_tuned``  the world model fine-tuned on ``data`` + ``reward_data``
-7. ``reward``       the success classifier, on ``reward_data`` + ``data``
-8. ``truth``        the family's true values in Meta-World on scenes 1000+ (the evaluation scenes)
-9. ``pack``         the shipped directory: exported tuned world model (bf16 EMA weights),
-                    classifier, policies, true outcomes and the first seed's true videos
-
-The suite directory it packs is what `wpe demo` reads.
+The description file and the ``suite:`` policy specs belong to ``wpe.policies.suite``; the recipe
+that builds the shipped suite is ``wpe.reproduce``.
 """
 
 from __future__ import annotations
 
-import json
-import shutil
-from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
-from wpe.errors import WpeError
-from wpe.evaluation.evaluate import SIM_REWARD, EvalConfig, evaluate
-from wpe.evaluation.store import ResultStore
-from wpe.io import write_json
-
-SUITE_DIR = Path(__file__).resolve().parents[2] / "artifacts" / "metaworld-5"
-TASKS = ("reach-v3", "push-v3", "pick-place-v3", "drawer-open-v3", "button-press-v3")
-BC_STEPS = (150, 400, 1000, 3000)
-# name -> spec; "{root}" is the suite directory (or, before packing, the work dir's policies).
-POLICIES = {
-    "bc-0150": "bc:{root}/policies/bc-0150.safetensors",
-    "bc-0400": "bc:{root}/policies/bc-0400.safetensors",
-    "bc-1000": "bc:{root}/policies/bc-1000.safetensors",
-    "bc-3000": "bc:{root}/policies/bc-3000.safetensors",
-    "bc-3000+noise0.3": "noise(0.3):bc:{root}/policies/bc-3000.safetensors",
-    "bc-3000+noise0.6": "noise(0.6):bc:{root}/policies/bc-3000.safetensors",
-    "random": "random:",
-}
-MAX_STEPS = 150
-TRUE_SEED, TRUE_EPISODES = 1000, 8
-REWARD_SEED, REWARD_EPISODES = 2000, 4
-
-
-class SuiteError(WpeError):
-    """The suite directory is missing or incomplete."""
-
-
-def policy_spec(spec: str, name: str, opts: dict) -> str:
-    """The spec a ``suite:NAME[?root=DIR]`` policy stands for. Suite policies are stored under these
-    short names, so results do not depend on where the suite or the working directory is."""
-    from wpe.policies.base import BAD_SPEC, PolicyError
-
-    if set(opts) - {"root"}:
-        raise PolicyError(spec, BAD_SPEC, f"suite policies take only a root= option, got {sorted(opts)}")
-    try:
-        suite = Suite.load(opts.get("root", SUITE_DIR))
-    except SuiteError as exc:
-        raise PolicyError(spec, BAD_SPEC, str(exc)) from None
-    if name not in suite.policies:
-        raise PolicyError(spec, BAD_SPEC, f"unknown suite policy {name!r}; the suite has {list(suite.policies)}")
-    return suite.policies[name].replace("{root}", str(suite.root.resolve()))
+from wpe.policies.suite import SUITE_DIR, SuiteError, read_description
 
 
 @dataclass
@@ -82,12 +24,8 @@ class Suite:
 
     @classmethod
     def load(cls, root: str | Path = SUITE_DIR) -> Suite:
-        root = Path(root)
-        path = root / "suite.json"
-        if not path.is_file():
-            raise SuiteError(f"{path}: no suite description (is the checkout complete, or run `wpe reproduce`?)")
-        d = json.loads(path.read_text())
-        return cls(root, tuple(d["tasks"]), dict(d["policies"]), int(d["seed"]), int(d["true_episodes"]),
+        d = read_description(root)
+        return cls(Path(root), tuple(d["tasks"]), dict(d["policies"]), int(d["seed"]), int(d["true_episodes"]),
                    int(d["max_steps"]))
 
     @property
@@ -109,142 +47,3 @@ class Suite:
             raise SuiteError(f"unknown policies {unknown}; the suite has {list(self.policies)}")
         root = "" if self.root.resolve() == SUITE_DIR.resolve() else f"?root={self.root.resolve()}"
         return {n: f"suite:{n}{root}" for n in names}
-
-
-def family(root: Path) -> dict[str, str]:
-    """The recipe's policies as plain specs over the checkpoints in ``root``/policies."""
-    return {n: s.replace("{root}", str(root.resolve())) for n, s in POLICIES.items()}
-
-
-# --- the recipe ----------------------------------------------------------------------------
-
-
-def _data(work: Path) -> None:
-    from wpe.collect import CollectConfig, collect
-
-    collect(CollectConfig(env="metaworld", tasks=TASKS, noise=(0.0, 0.1, 0.3, 0.5, 1.0), episodes=16,
-                          max_steps=MAX_STEPS, test_fraction=0.25), work / "data")
-
-
-def _codec(work: Path) -> None:
-    from wpe.training.codec import CodecTrainConfig, train_codec
-
-    train_codec(work / "data", work / "codec", CodecTrainConfig(steps=1500, batch_size=32, base_channels=32))
-
-
-def _world_model(work: Path) -> None:
-    from wpe.training.latents import DEFAULT_CACHE
-    from wpe.training.world_model import TrainConfig, train
-
-    run = work / "world_model"
-    cfg = TrainConfig(preset="cpu", frame_skip=4, clip_length=8, batch_size=8, lr=3e-4, warmup_steps=200,
-                      steps=4750, ckpt_every=250, val_every=1000)
-    train(work / "data", work / "codec", run, cfg, resume=(run / "latest.json").is_file(), cache_dir=DEFAULT_CACHE)
-
-
-def _world_model_tuned(work: Path) -> None:
-    from wpe.training.latents import DEFAULT_CACHE
-    from wpe.training.world_model import TrainConfig, train
-
-    run = work / "world_model_tuned"
-    cfg = TrainConfig(frame_skip=4, clip_length=8, batch_size=8, lr=1e-4, warmup_steps=50, steps=1500,
-                      ckpt_every=250, val_every=500, init_from=str(work / "world_model"))
-    train([work / "data", work / "reward_data"], "", run, cfg, resume=(run / "latest.json").is_file(),
-          cache_dir=DEFAULT_CACHE)
-
-
-def _policies(work: Path) -> None:
-    from wpe.policies.bc import BCConfig, train_bc
-
-    out = work / "policies"
-    train_bc(work / "data", out / "train", BCConfig(steps=BC_STEPS[-1], save_at=BC_STEPS[:-1], max_noise=0.1))
-    for step in BC_STEPS:
-        src = out / "train" / ("final" if step == BC_STEPS[-1] else f"step-{step:06d}")
-        for ext in (".safetensors", ".json"):
-            shutil.copyfile(src.with_suffix(ext), out / f"bc-{step:04d}{ext}")
-
-
-def _rollouts(work: Path, name: str, seed: int, episodes: int, record: str | None) -> None:
-    cfg = EvalConfig(policies=tuple(family(work).values()), tasks=TASKS, episodes=episodes, seed=seed,
-                     max_steps=MAX_STEPS, run_id=name, record=record, save_videos=record is None)
-    evaluate(cfg, work / f"{name}.db")
-
-
-def _reward(work: Path) -> None:
-    from wpe.reward.classifier import ClassifierConfig, train_classifier
-
-    train_classifier([work / "reward_data", work / "data"], work / "reward.safetensors",
-                     ClassifierConfig(steps=1500, bf16=True), progress=True)
-
-
-def pack(work: Path, out: Path, truth_store: Path | None = None, truth_run: str = "truth",
-         names: dict[str, str] | None = None) -> Path:
-    """Write the shipped suite directory from a work dir's stage outputs. ``names`` maps the
-    policy specs of the truth store to suite names (default: the specs the recipe used)."""
-    from wpe.training.checkpoint import export_run
-
-    out.mkdir(parents=True, exist_ok=True)
-    export_run(work / "world_model_tuned", out / "world_model", "bf16")
-    shutil.copyfile(work / "reward.safetensors", out / "reward.safetensors")
-    (out / "policies").mkdir(exist_ok=True)
-    for step in BC_STEPS:
-        for ext in (".safetensors", ".json"):
-            shutil.copyfile(work / "policies" / f"bc-{step:04d}{ext}", out / "policies" / f"bc-{step:04d}{ext}")
-    names = names or {spec: name for name, spec in family(work).items()}
-    episodes = []
-    store_path = truth_store or work / "truth.db"
-    with ResultStore(store_path) as store:
-        rows = store.results(run_id=truth_run, env="metaworld", reward=SIM_REWARD, status="ok")
-    for r in rows:
-        if r.key.policy not in names:
-            continue
-        video = None
-        if r.key.seed == TRUE_SEED and r.video:  # the report shows the first scene of every cell
-            video = f"{names[r.key.policy]}/{r.key.task}.mp4"
-            (out / "videos" / video).parent.mkdir(parents=True, exist_ok=True)
-            shutil.copyfile(store_path.parent / r.video, out / "videos" / video)
-        episodes.append({"policy": names[r.key.policy], "task": r.key.task, "seed": r.key.seed,
-                         "index": r.episode_index, "success": r.success, "video": video})
-    want = set(range(TRUE_SEED, TRUE_SEED + TRUE_EPISODES))
-    cells: dict[tuple[str, str], set[int]] = {}
-    for e in episodes:
-        cells.setdefault((e["policy"], e["task"]), set()).add(e["seed"])
-    short = sorted(f"{p}/{t}" for p in POLICIES for t in TASKS if cells.get((p, t)) != want)
-    if short:  # suite.json promises these scenes for every cell; errored or missing episodes break that
-        raise SuiteError(f"{store_path}: run {truth_run!r} lacks ok episodes of scenes {min(want)}-{max(want)} "
-                         f"for {short[:5]}{' ...' if len(short) > 5 else ''}")
-    write_json(out / "truth.json", {"source": "Meta-World (metaworld 3.1.1), success at any step", "episodes": episodes})
-    write_json(out / "suite.json", {"name": "metaworld-5", "tasks": list(TASKS), "policies": POLICIES,
-                                    "seed": TRUE_SEED, "true_episodes": TRUE_EPISODES, "max_steps": MAX_STEPS})
-    return out
-
-
-STAGES: dict[str, tuple[str, Callable[[Path], None]]] = {
-    "data": ("data.done", _data),
-    "codec": ("codec/codec.json", _codec),
-    "world_model": ("world_model/latest.json", _world_model),
-    "policies": ("policies.done", _policies),
-    "reward_data": ("reward_data.done", lambda w: _rollouts(w, "reward_data", REWARD_SEED, REWARD_EPISODES,
-                                                           str(w / "reward_data"))),
-    "world_model_tuned": ("world_model_tuned/latest.json", _world_model_tuned),
-    "reward": ("reward.safetensors", _reward),
-    "truth": ("truth.done", lambda w: _rollouts(w, "truth", TRUE_SEED, TRUE_EPISODES, None)),
-}
-
-
-def reproduce(work: str | Path, out: str | Path, stages: list[str] | None = None) -> Path | None:
-    """Run the recipe's stages into ``work`` (skipping complete ones; a ``.done`` marker is written
-    only when a stage returns) and, once every stage is complete, pack the suite into ``out``."""
-    work = Path(work)
-    work.mkdir(parents=True, exist_ok=True)
-    for name in [s for s in STAGES if s in (stages or STAGES)]:  # recipe order, whatever the order asked
-        marker, run = STAGES[name]
-        if name.startswith("world_model") or not (work / marker).exists():  # training resumes to its last step
-            print(f"== stage {name}", flush=True)
-            run(work)
-            if marker.endswith(".done"):
-                (work / marker).write_text("ok\n")
-    if not all((work / marker).exists() for marker, _ in STAGES.values()):
-        return None
-    print("== stage pack", flush=True)
-    return pack(work, Path(out))

@@ -20,10 +20,12 @@ from wpe.collect import CollectConfig, collect
 from wpe.data import open_dataset
 from wpe.data.video import read_video
 from wpe.evaluation.evaluate import EvalConfig, EvaluationError, evaluate, rescore
-from wpe.evaluation.store import ResultStore
+from wpe.evaluation.store import ResultStore, StoreError
 from wpe.model.codecs import IdentityCodec
 from wpe.reward.classifier import ClassifierConfig, train_classifier
-from wpe.training.world_model import TrainConfig, train
+from wpe.rollout.config import SamplerConfig
+from wpe.training.config import TrainConfig
+from wpe.training.world_model import train
 
 HERE = Path(__file__).parent
 NOISY = "noise(0.5):random:"
@@ -108,7 +110,7 @@ def test_world_model_rollouts_start_from_the_simulator_frames(mw_run, tmp_path):
     store = tmp_path / "s.db"
     policies = ["eval_policies:brightness", NOISY]
     common = dict(policies=tuple(policies), tasks=("reach-v3", "push-v3"), episodes=2, max_steps=24,
-                  batch_size=3, precision="fp32")
+                  batch_size=3, sampler=SamplerConfig(precision="fp32"))
     true = evaluate(EvalConfig(**common), store, progress=False)
     wm_env = f"worldmodel:{mw_run['run']}"
     reward = f"classifier:{mw_run['classifier']}"
@@ -126,6 +128,18 @@ def test_world_model_rollouts_start_from_the_simulator_frames(mw_run, tmp_path):
         assert np.abs(sim_video[0].astype(int) - wm_video[0]).max() <= 2
     # Re-running a finished evaluation runs nothing.
     assert evaluate(EvalConfig(**common, env=wm_env, reward=reward), store, progress=False).ran == 0
+    # A store written before every sampler setting was recorded resumes (missing ones are at their
+    # defaults); one started with other sampler settings is refused.
+    with sqlite3.connect(store) as db:
+        (value,) = db.execute("SELECT value FROM settings WHERE env = ?", (wm_env,)).fetchone()
+        recorded = json.loads(value)
+        old = {k: recorded[k] for k in ("max_steps", "history", "max_calls", "fovy", "context", "horizon",
+                                        "ddim_steps", "precision", "weights", "world_model_step")}
+        db.execute("UPDATE settings SET value = ? WHERE env = ?", (json.dumps(old), wm_env))
+    assert evaluate(EvalConfig(**common, env=wm_env, reward=reward), store, progress=False).ran == 0
+    other = {**common, "sampler": SamplerConfig(precision="fp32", ddim_steps=3)}
+    with pytest.raises(StoreError, match="ddim_steps"):
+        evaluate(EvalConfig(**other, env=wm_env, reward=reward), store, progress=False)
 
     out = tmp_path / "agreement"
     assert main(["compare", "--store", str(store), "--wpe-env", wm_env, "--wpe-reward", reward,

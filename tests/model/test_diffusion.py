@@ -6,9 +6,11 @@ from wpe.model.diffusion import (
     Diffusion,
     ScheduleConfig,
     ddim_sample,
+    ddim_step,
     ddim_timesteps,
     rollout_schedule,
     sigmoid_alphas_cumprod,
+    stabilize,
 )
 
 
@@ -102,3 +104,29 @@ def test_ddim_with_true_v_recovers_x0_and_keeps_context(lag):
     torch.testing.assert_close(out, x0, rtol=0, atol=1e-8)
     assert len(seen) == schedule.shape[0] - 1
     assert torch.all(seen[0][:, :n_context] == 14)  # context shown at the stabilisation level
+
+
+def test_ddim_step_follows_the_true_v_and_holds_frames_whose_level_stays():
+    d = Diffusion()
+    g = torch.Generator().manual_seed(0)
+    x0, noise = torch.randn(2, 3, 4, 5, 5, generator=g), torch.randn(2, 3, 4, 5, 5, generator=g)
+    t = torch.tensor([[999, 499, CLEAN], [299, 299, 99]])
+    t_next = torch.tensor([[899, 399, CLEAN], [199, 299, CLEAN]])
+    x = d.q_sample(x0, t, noise)
+    out = ddim_step(d, x, t, t_next, d.v_target(x0, t, noise))
+    moved = t != t_next
+    # With the true v, a step lands exactly on the forward process at the next level (same noise).
+    torch.testing.assert_close(out[moved], d.q_sample(x0, t_next, noise)[moved], rtol=0, atol=1e-5)
+    assert torch.equal(out[~moved], x[~moved])  # held bit for bit
+
+
+def test_stabilize_shows_clean_frames_at_the_low_level_without_noise():
+    d = Diffusion()
+    x = torch.randn(1, 3, 2, 4, 4)
+    t = torch.tensor([[CLEAN, 500, CLEAN]])
+    x_in, t_in = stabilize(d, x, t, 14)
+    assert t_in.tolist() == [[14, 500, 14]]
+    alpha, _ = d.coefficients(torch.tensor([[14]]), x)
+    torch.testing.assert_close(x_in[:, [0, 2]], alpha * x[:, [0, 2]], rtol=0, atol=0)
+    assert torch.equal(x_in[:, 1], x[:, 1])
+

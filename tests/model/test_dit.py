@@ -1,7 +1,8 @@
 import torch
 
 from wpe.model.diffusion import Diffusion
-from wpe.model.dit import DiT, Attention, rope_angles
+from wpe.model.dit import Attention, DiT
+from wpe.model.rope import rope_angles
 
 from ._helpers import TINY, inputs, randomize_zero_init
 

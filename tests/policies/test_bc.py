@@ -14,13 +14,21 @@ from safetensors.torch import safe_open, save_file
 from wpe.cli.main import main
 from wpe.collect import CollectConfig, collect
 from wpe.data import Episode, open_dataset
+from wpe.data.actions import ActionNormalizer
 from wpe.data.dataset import DatasetInfo
 from wpe.data.native import NativeWriter
 from wpe.errors import DatasetError, WpeError
-from wpe.policies.base import BAD_SPEC, WRONG_SHAPE, PolicyError, make_policy
-from wpe.policies.bc import BCConfig, BCNet, BCPolicy, load_samples, select_episodes, train_bc
+from wpe.policies.base import BAD_SPEC, WRONG_SHAPE, PolicyError
+from wpe.policies.bc import (
+    BCConfig,
+    BCNet,
+    BCPolicy,
+    load_samples,
+    select_episodes,
+    train_bc,
+)
+from wpe.policies.factory import make_policy
 from wpe.sim.vector import MetaWorldVectorEnv
-from wpe.training.clips import ActionNormalizer
 
 # 2 tasks x noise {0, 0.5} x 2 scenes of 25 frames; scene 1 is the test split.
 MW = dict(env="metaworld", tasks=("reach-v3", "push-v3"), noise=(0.0, 0.5), episodes=2, max_steps=24, workers=1,

@@ -17,11 +17,11 @@ from wpe.policies.base import (
     WRONG_SHAPE,
     Policy,
     PolicyError,
-    make_policy,
-    scrub_spec,
     validate_actions,
 )
+from wpe.policies.factory import make_policy
 from wpe.policies.wrappers import ChunkBroker, ChunkConfig, NoiseConfig, NoisyPolicy
+from wpe.secrets import scrub_spec
 
 FRAMES = np.zeros((1, 4, 4, 3), np.uint8)
 

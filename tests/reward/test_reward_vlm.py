@@ -11,10 +11,20 @@ from pathlib import Path
 import numpy as np
 import pytest
 from PIL import Image
-from reward_helpers import GREEN, RED, FakeVLM, colour_video, episode, is_mostly_green, run_cli, write_dataset
+from reward_helpers import (
+    GREEN,
+    RED,
+    FakeVLM,
+    colour_video,
+    episode,
+    is_mostly_green,
+    run_cli,
+    write_dataset,
+)
 
 from wpe.data import Episode
-from wpe.reward import RewardError, make_reward
+from wpe.reward import RewardError
+from wpe.reward.factory import make_reward
 from wpe.reward.vlm import OPENAI_URL, VLMConfig, VLMReward, frame_indices, parse_answer
 
 FAST = {"backoff_s": 0.01, "max_backoff_s": 0.02, "timeout_s": 5.0}

@@ -5,8 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from wpe.training.checkpoint import WorldModel, load_world_model
-
+from wpe.model.run import WorldModel, load_world_model
 
 
 def randomise(wm: WorldModel, std: float = 0.2, seed: int = 0) -> WorldModel:

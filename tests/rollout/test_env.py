@@ -9,18 +9,20 @@ from gymnasium import spaces
 from gymnasium.vector import AutoresetMode, VectorEnv
 
 from wpe.data import open_dataset
+from wpe.model.run import read_config
 from wpe.rollout import WORLD_MODEL_ENV_ID
 from wpe.rollout.base import RolloutError
+from wpe.rollout.config import SamplerConfig
 from wpe.rollout.env import WorldModelEnv
-from wpe.training.checkpoint import read_config
 
 
 def _frames(b: int, seed: int = 0) -> np.ndarray:
     return np.random.default_rng(seed).integers(0, 256, (b, 32, 32, 3), dtype=np.uint8)
 
 
-def _env(wm, b: int = 3, **kw) -> WorldModelEnv:
-    return WorldModelEnv(wm, b, **{"max_steps": 8, "ddim_steps": 3, **kw})
+def _env(wm, b: int = 3, max_steps: int = 8, **sampling) -> WorldModelEnv:
+    return WorldModelEnv(wm, b, max_steps=max_steps, sampler=SamplerConfig(**{"ddim_steps": 3, "precision": "fp32",
+                                                                              **sampling}))
 
 
 def test_vector_env_api(grid_wm):
@@ -31,7 +33,7 @@ def test_vector_env_api(grid_wm):
     assert env.observation_space.shape == (3, 32, 32, 3)
     assert env.single_action_space.shape == (2, 2)  # frame skip 2 x 2-dim gridworld actions
     assert env.action_space.shape == (3, 2, 2) and env.action_space.dtype == np.float32
-    low = np.asarray(grid_wm.config["data"]["action_low"], np.float32)
+    low = np.asarray(grid_wm.config.data.action_low, np.float32)
     np.testing.assert_array_equal(env.single_action_space.low[0], low)
 
     obs, info = env.reset(seed=5, options={"frames": _frames(3), "instruction": "go"})
@@ -111,7 +113,7 @@ def test_seeded_rollouts_are_reproducible_and_independent_of_the_batch(random_wm
 
 
 def test_reset_from_dataset_episodes(grid_run, grid_wm):
-    data = open_dataset(read_config(grid_run)["data"]["path"])
+    data = open_dataset(read_config(grid_run).data.path)
     ids = data.episode_ids()[:2]
     env = _env(grid_wm, b=2, context=3)
     obs, info = env.reset(seed=0, options={"episodes": ids, "start": [0, 6]})
@@ -178,7 +180,7 @@ def test_bad_input_names_the_rollout(grid_wm):
 
 
 def test_out_of_range_actions_are_clipped_and_counted(random_wm):
-    high = np.asarray(random_wm.config["data"]["action_high"], np.float32)
+    high = np.asarray(random_wm.config.data.action_high, np.float32)
     env = _env(random_wm, b=2)
     env.reset(seed=0, options={"frames": _frames(2)})
     acts = np.zeros((2, 2, 2), np.float32)
@@ -191,7 +193,7 @@ def test_out_of_range_actions_are_clipped_and_counted(random_wm):
     # clipped actions generate what in-range ones at the bounds do
     at_bounds = np.zeros((2, 2, 2), np.float32)
     at_bounds[0] = high
-    at_bounds[1, 1, 0] = random_wm.config["data"]["action_low"][0]
+    at_bounds[1, 1, 0] = random_wm.config.data.action_low[0]
     other = _env(random_wm, b=2)
     other.reset(seed=0, options={"frames": _frames(2)})
     info = other.step(at_bounds)[4]
@@ -202,7 +204,7 @@ def test_out_of_range_actions_are_clipped_and_counted(random_wm):
 
 def test_make_vec_registration(grid_run):
     env = gymnasium.make_vec(WORLD_MODEL_ENV_ID, num_envs=2, world_model=grid_run, max_episode_steps=4,
-                             ddim_steps=2)
+                             sampler=SamplerConfig(ddim_steps=2))
     assert isinstance(env.unwrapped, WorldModelEnv) and env.num_envs == 2 and env.max_steps == 4
     obs, info = env.reset(seed=0, options={"frames": _frames(2)})
     assert obs.shape == (2, 32, 32, 3)

@@ -6,17 +6,18 @@ import gymnasium
 import numpy as np
 import pytest
 
+from wpe.data.actions import ActionNormalizer
 from wpe.model.codecs import IdentityCodec
 from wpe.model.diffusion import Diffusion
 from wpe.model.dit import DiT
 from wpe.model.presets import DiTConfig
+from wpe.model.run import RunConfig, RunData, WorldModel
 from wpe.rollout import METAWORLD_ENV_ID
 from wpe.rollout.base import RolloutError
+from wpe.rollout.config import SamplerConfig
 from wpe.rollout.env import WorldModelEnv
-from wpe.sim import INSTRUCTIONS
+from wpe.sim.metaworld import INSTRUCTIONS
 from wpe.sim.vector import MetaWorldVectorEnv
-from wpe.training.checkpoint import WorldModel
-from wpe.training.clips import ActionNormalizer
 
 RES, K = 32, 2
 
@@ -25,10 +26,11 @@ def _meta_world_model() -> WorldModel:
     """An untrained pixel-space world model shaped for 32 px Meta-World at frame skip 2."""
     model = DiT(DiTConfig(in_channels=3, latent_size=RES, patch_size=8, dim=32, depth=1, num_heads=2,
                           action_dim=4 * K, max_frames=4)).eval()
-    data = {"fps": 80.0, "height": RES, "width": RES, "action_dim": 4, "action_names": ["dx", "dy", "dz", "gripper"],
-            "frame_skip": K, "action_low": [-1.0] * 4, "action_high": [1.0] * 4, "camera": "corner2"}
+    data = RunData(height=RES, width=RES, action_dim=4, frame_skip=K, action_norm=ActionNormalizer((0.0,) * 4, (0.5,) * 4),
+                   fps=80.0, action_names=("dx", "dy", "dz", "gripper"), action_low=(-1.0,) * 4,
+                   action_high=(1.0,) * 4, camera="corner2")
     return WorldModel(model=model, codec=IdentityCodec(), diffusion=Diffusion(),
-                      normalizer=ActionNormalizer((0.0,) * 4, (0.5,) * 4), frame_skip=K, config={"data": data}, step=0)
+                      config=RunConfig(model=model.config, data=data), step=0)
 
 
 @pytest.fixture(scope="module")
@@ -64,7 +66,7 @@ def test_metaworld_vector_env(sim):
 
 
 def test_both_environments_look_the_same_to_an_evaluation_loop(sim):
-    wm = WorldModelEnv(_meta_world_model(), 2, max_steps=6, ddim_steps=2)
+    wm = WorldModelEnv(_meta_world_model(), 2, max_steps=6, sampler=SamplerConfig(ddim_steps=2))
     assert wm.single_observation_space == sim.single_observation_space
     assert wm.single_action_space.shape == sim.single_action_space.shape
     assert wm.frame_skip == sim.frame_skip and wm.max_frames == sim.max_frames

@@ -1,10 +1,18 @@
+import sys
+from pathlib import Path
+
 import pytest
 import torch
 
 from wpe.model.diffusion import Diffusion
 from wpe.model.dit import DiT
+from wpe.model.kv_cache import KVCache
 from wpe.model.presets import DiTConfig
-from wpe.rollout.sampler import Rollouts, SamplerConfig, WindowSampler, reference_block
+from wpe.rollout.config import SamplerConfig
+from wpe.rollout.sampler import Rollouts, WindowSampler
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "benchmarks"))
+from reference_sampler import reference_block  # noqa: E402  (the benchmark's baseline)
 
 
 def _model(max_frames: int = 8, depth: int = 2, seed: int = 0) -> DiT:
@@ -17,6 +25,11 @@ def _model(max_frames: int = 8, depth: int = 2, seed: int = 0) -> DiT:
     return model.eval()
 
 
+def _cfg(**settings) -> SamplerConfig:
+    """fp32: these tests compare samplers within float rounding."""
+    return SamplerConfig(precision="fp32", **settings)
+
+
 @pytest.mark.parametrize(("context", "horizon", "lag", "guidance"),
                          [(4, 1, 1, 1.0), (3, 4, 1, 1.0), (2, 3, 0, 1.0), (4, 1, 1, 2.5), (3, 4, 1, 2.5), (2, 3, 0, 0.5)])
 def test_cached_and_uncached_sampling_agree(context, horizon, lag, guidance):
@@ -25,7 +38,7 @@ def test_cached_and_uncached_sampling_agree(context, horizon, lag, guidance):
     actions = torch.randn(2, 3 + 7, 3)
     out = {}
     for cache in (True, False):
-        sampler = WindowSampler(model, diffusion, SamplerConfig(context=context, horizon=horizon, lag=lag, use_cache=cache,
+        sampler = WindowSampler(model, diffusion, _cfg(context=context, horizon=horizon, lag=lag, use_cache=cache,
                                                                 action_guidance=guidance))
         out[cache] = sampler.generate(ctx, actions, generator=torch.Generator().manual_seed(1))
     assert out[True].shape == (2, 7, 4, 8, 8)
@@ -35,7 +48,7 @@ def test_cached_and_uncached_sampling_agree(context, horizon, lag, guidance):
 
 def test_actions_change_the_generated_frames():
     model, diffusion = _model(), Diffusion()
-    sampler = WindowSampler(model, diffusion, SamplerConfig(context=2, horizon=2))
+    sampler = WindowSampler(model, diffusion, _cfg(context=2, horizon=2))
     ctx, actions = torch.randn(1, 2, 4, 8, 8), torch.randn(1, 6, 3)
     a = sampler.generate(ctx, actions, generator=torch.Generator().manual_seed(0))
     b = sampler.generate(ctx, actions.flip(1), generator=torch.Generator().manual_seed(0))
@@ -51,13 +64,13 @@ def test_action_guidance_sets_how_much_the_new_actions_matter(cache):
     ctx, ctx_a, new_a = torch.randn(2, 3, 4, 8, 8), torch.randn(2, 3, 3), torch.randn(2, 2, 3)
 
     def run(w, new_actions, context_actions=ctx_a):
-        sampler = WindowSampler(model, diffusion, SamplerConfig(context=3, horizon=2, use_cache=cache, action_guidance=w))
+        sampler = WindowSampler(model, diffusion, _cfg(context=3, horizon=2, use_cache=cache, action_guidance=w))
         return sampler.generate(ctx, torch.cat([context_actions, new_actions], 1), generator=torch.Generator().manual_seed(3))
 
     free = run(0.0, new_a)
     torch.testing.assert_close(run(0.0, -new_a), free, rtol=0, atol=1e-5)
     assert (run(0.0, new_a, -ctx_a) - free).abs().mean() > 1e-3
-    plain = WindowSampler(model, diffusion, SamplerConfig(context=3, horizon=2, use_cache=cache))
+    plain = WindowSampler(model, diffusion, _cfg(context=3, horizon=2, use_cache=cache))
     torch.testing.assert_close(run(1.0, new_a), plain.generate(ctx, torch.cat([ctx_a, new_a], 1),
                                                                generator=torch.Generator().manual_seed(3)))
     assert (run(3.0, new_a) - free).abs().mean() > (run(1.0, new_a) - free).abs().mean()
@@ -70,7 +83,7 @@ def test_action_guidance_with_the_rolling_cache_is_exact_for_a_one_layer_model()
     acts = [torch.randn(2, n, 3, generator=g) for n in (1, 2, 1, 3, 1)]
     out = {}
     for rolling in (True, False):
-        sampler = WindowSampler(model, Diffusion(), SamplerConfig(context=3, rolling_cache=rolling, action_guidance=2.0))
+        sampler = WindowSampler(model, Diffusion(), _cfg(context=3, horizon=1, rolling_cache=rolling, action_guidance=2.0))
         r = Rollouts(sampler, 2)
         _start(r, ctx, ctx_a, seeds=(5, 6))
         for a in acts:
@@ -83,14 +96,14 @@ def test_action_guidance_with_the_rolling_cache_is_exact_for_a_one_layer_model()
 
 def test_window_longer_than_training_is_refused():
     with pytest.raises(ValueError, match="exceeds the model's trained window of 8"):
-        WindowSampler(_model(8), Diffusion(), SamplerConfig(context=6, horizon=3))
+        WindowSampler(_model(8), Diffusion(), _cfg(context=6, horizon=3))
 
 
 # --- batched closed-loop rollouts --------------------------------------------------------------
 
 
 def _rollouts(model, cache: bool, context: int = 3, num: int = 3, lag: int = 1, rolling: bool = False) -> Rollouts:
-    sampler = WindowSampler(model, Diffusion(), SamplerConfig(context=context, horizon=1, lag=lag, use_cache=cache,
+    sampler = WindowSampler(model, Diffusion(), _cfg(context=context, horizon=1, lag=lag, use_cache=cache,
                                                               rolling_cache=rolling))
     return Rollouts(sampler, num)
 
@@ -165,7 +178,7 @@ def test_bf16_autocast_stays_close_to_fp32():
 
 def test_reference_block_denoises_the_whole_window():
     model = _model()
-    sampler = WindowSampler(model, Diffusion(), SamplerConfig(context=2, horizon=2))
+    sampler = WindowSampler(model, Diffusion(), _cfg(context=2, horizon=2))
     calls = []
     original = sampler._net
     sampler._net = lambda x, t, a, *rest: calls.append(x.shape[1]) or original(x, t, a, *rest)
@@ -179,7 +192,7 @@ def test_reference_block_denoises_the_whole_window():
 def test_the_cache_skips_context_finished_and_unstarted_frames(lag, cached, uncached):
     model, passes = _model(), {}
     for cache in (True, False):
-        sampler = WindowSampler(model, Diffusion(), SamplerConfig(context=3, horizon=4, lag=lag, use_cache=cache))
+        sampler = WindowSampler(model, Diffusion(), _cfg(context=3, horizon=4, lag=lag, use_cache=cache))
         sampler.block(torch.randn(2, 3, 4, 8, 8), torch.randn(2, 3, 3), torch.randn(2, 4, 3))
         passes[cache] = sampler.frame_passes
     assert passes == {True: 2 * cached, False: 2 * uncached}
@@ -189,17 +202,17 @@ def test_the_cache_skips_context_finished_and_unstarted_frames(lag, cached, unca
 
 
 def test_rotating_keys_out_of_and_into_a_window_round_trips():
-    from wpe.model.dit import apply_rope, rope_angles
-    from wpe.rollout.sampler import _rotate
+    from wpe.model.rope import apply_rope, rope_angles
 
     k, v = torch.randn(6, 2, 5, 16), torch.randn(6, 2, 5, 16)
-    (plain, _), = _rotate([(k, v)], 3, -1)
+    (plain, _), = KVCache(((k, v),), tokens=3).positioned(3, -1)
     assert (plain - k).abs().max() > 0.1  # a real rotation
-    (k2, v2), = _rotate([(plain, v)], 3, +1)
+    (k2, v2), = KVCache(((plain, v),), tokens=3).positioned(3, +1)
     torch.testing.assert_close(k2, k, rtol=0, atol=1e-5)
     assert v2 is v
     # into a window: what the network's own rotary embedding gives at those positions
-    torch.testing.assert_close(_rotate([(k, v)], 2, +1)[0][0], apply_rope(k, rope_angles(torch.arange(2, 7), 16)))
+    into = KVCache(((k, v),), tokens=3).positioned(2, +1)
+    torch.testing.assert_close(into[0][0], apply_rope(k, rope_angles(torch.arange(2, 7), 16)))
 
 
 def test_rolling_cache_is_exact_for_a_one_layer_model_however_the_window_slides():

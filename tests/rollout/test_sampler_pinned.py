@@ -8,7 +8,8 @@ import torch
 from wpe.model.diffusion import Diffusion
 from wpe.model.dit import DiT
 from wpe.model.presets import DiTConfig
-from wpe.rollout.sampler import SamplerConfig, WindowSampler
+from wpe.rollout.config import SamplerConfig
+from wpe.rollout.sampler import WindowSampler
 
 # (sampler settings, (mean, mean |x|, projection on a fixed random vector), frames through the network)
 PINNED = [

@@ -2,8 +2,9 @@ import numpy as np
 import pytest
 import torch
 
+from wpe.data.actions import ActionNormalizer, frame_actions
 from wpe.errors import WpeError
-from wpe.training.clips import ActionNormalizer, ClipSampler, frame_actions
+from wpe.training.clips import ClipSampler
 
 
 def test_frame_actions_concatenates_the_skipped_steps():

@@ -13,8 +13,16 @@ import torch
 from safetensors.torch import load_file
 
 from wpe.errors import WpeError
-from wpe.training.checkpoint import CheckpointError, export_run, latest_checkpoint, load_world_model
-from wpe.training.world_model import TrainConfig, TrainingError, train
+from wpe.model.run import (
+    CheckpointError,
+    WorldModel,
+    latest_checkpoint,
+    load_world_model,
+)
+from wpe.studies.validation import FidelityValidation
+from wpe.training.checkpoint import export_run
+from wpe.training.config import TrainConfig, TrainingError
+from wpe.training.world_model import train
 
 TINY = {"dim": 32, "depth": 1, "num_heads": 2, "patch_size": 4}
 
@@ -31,7 +39,8 @@ def _weights(run: Path) -> dict[str, torch.Tensor]:
 
 def test_train_writes_a_loadable_run(grid_data, identity_codec, tmp_path):
     run = tmp_path / "run"
-    metrics = train(grid_data, identity_codec, run, _cfg(), cache_dir=tmp_path / "cache", progress=False)
+    metrics = train(grid_data, identity_codec, run, _cfg(), cache_dir=tmp_path / "cache", progress=False,
+                    validate=FidelityValidation(grid_data))
     assert {"train/loss", "val/mse", "val/mse_repeat_last"} <= set(metrics)
     cfg = json.loads((run / "config.json").read_text())
     assert cfg["data"]["frame_skip"] == 2 and cfg["model"]["action_dim"] == 4 and cfg["model"]["max_frames"] == 4
@@ -46,8 +55,9 @@ def test_train_writes_a_loadable_run(grid_data, identity_codec, tmp_path):
     shipped = export_run(run, tmp_path / "shipped", "bf16")
     assert sorted(p.name for p in (shipped / "checkpoints").rglob("*.safetensors")) == ["ema.safetensors"]
     exported = load_world_model(shipped)
-    assert exported.step == 4 and exported.config["model"] == wm.config["model"]
-    assert "path" not in exported.config["data"]  # this machine's paths do not travel
+    assert exported.step == 4 and exported.config.model == wm.config.model
+    assert exported.config.data.path is None and not exported.config.data.paths  # this machine's paths do not travel
+    assert wm.config.data.path is not None
     for (name, a), b in zip(wm.model.state_dict().items(), exported.model.state_dict().values()):
         assert b.dtype == a.dtype and torch.equal(b, a.to(torch.bfloat16).to(a.dtype)), name
     with pytest.raises(CheckpointError, match="no 'model' weights"):
@@ -57,13 +67,45 @@ def test_train_writes_a_loadable_run(grid_data, identity_codec, tmp_path):
 @pytest.mark.parametrize("dropout", [0.0, 0.3])
 def test_resume_continues_exactly(grid_data, identity_codec, tmp_path, dropout):
     straight, resumed = tmp_path / "straight", tmp_path / "resumed"
-    train(grid_data, identity_codec, straight, _cfg(steps=4, action_dropout=dropout), cache_dir=None, progress=False)
-    train(grid_data, identity_codec, resumed, _cfg(steps=2, action_dropout=dropout), cache_dir=None, progress=False)
-    train(grid_data, identity_codec, resumed, _cfg(steps=4), resume=True, cache_dir=None, progress=False)
+    # Validation runs between the steps (here at 2 and 4) and must not disturb them.
+    kw = dict(cache_dir=None, progress=False, validate=FidelityValidation(grid_data))
+    train(grid_data, identity_codec, straight, _cfg(steps=4, val_every=2, action_dropout=dropout), **kw)
+    train(grid_data, identity_codec, resumed, _cfg(steps=2, val_every=2, action_dropout=dropout), **kw)
+    train(grid_data, identity_codec, resumed, _cfg(steps=4, val_every=2), resume=True, **kw)
     a, b = _weights(straight), _weights(resumed)
     assert a.keys() == b.keys()
     for k in a:
         torch.testing.assert_close(a[k], b[k], rtol=0, atol=0, msg=k)
+
+
+class Recording:
+    """A validation that records its calls and returns fixed scores."""
+
+    def __init__(self, scores: dict[str, float]):
+        self.scores, self.calls = scores, []
+
+    def __call__(self, wm: WorldModel, step: int, run: Path) -> dict[str, float]:
+        self.calls.append((step, run, wm.step, wm.model.training, wm.config.train["val_every"]))
+        return self.scores
+
+
+def test_validation_is_injected_and_called_every_val_every_steps_and_at_the_end(grid_data, identity_codec, tmp_path,
+                                                                                 capsys):
+    run = tmp_path / "run"
+    validate = Recording({"val/score": 0.25})
+    metrics = train(grid_data, identity_codec, run, _cfg(steps=5, val_every=2), cache_dir=None, progress=False,
+                    validate=validate)
+    # with the EMA weights (a frozen eval-mode copy) at that step and the run's recipe
+    assert validate.calls == [(s, run, s, False, 2) for s in (2, 4, 5)]
+    assert metrics["val/score"] == 0.25 and "train/loss" in metrics
+    assert capsys.readouterr().out.splitlines().count("step 4: val/score 0.25000") == 1
+    # A resume validates on the same schedule; the recipe in force is the run's own.
+    resumed = Recording({})
+    metrics = train(grid_data, identity_codec, run, _cfg(steps=8, val_every=3), resume=True, cache_dir=None,
+                    progress=False, validate=resumed)
+    assert [c[0] for c in resumed.calls] == [6, 8] and resumed.calls[0][4] == 2
+    assert "val/score" not in metrics and "step 6:" not in capsys.readouterr().out  # nothing scored, nothing logged
+    assert not (run / "samples").exists(), "samples are the validation's to write"
 
 
 def test_non_finite_loss_stops_and_keeps_the_last_good_checkpoint(grid_data, identity_codec, tmp_path):
@@ -154,7 +196,8 @@ def test_action_dropout_withholds_that_share_of_frame_actions(grid_data, identit
 
 
 def test_action_guidance_needs_a_model_trained_with_action_dropout(grid_data, identity_codec, tmp_path):
-    from wpe.rollout.sampler import SamplerConfig, WindowSampler
+    from wpe.rollout.config import SamplerConfig
+    from wpe.rollout.sampler import WindowSampler
 
     plain, dropped = tmp_path / "plain", tmp_path / "dropped"
     train(grid_data, identity_codec, plain, _cfg(steps=2, val_every=100), cache_dir=None, progress=False)

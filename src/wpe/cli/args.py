@@ -3,10 +3,16 @@
 from __future__ import annotations
 
 import argparse
-from collections.abc import Callable
-from typing import Any
+import dataclasses
+import typing
+from collections.abc import Callable, Sequence
+from typing import Any, TypeVar
+
+from wpe.errors import WpeError
+from wpe.rollout.config import SamplerConfig
 
 _NAMES = {int: "integers", float: "numbers", str: "names"}
+T = TypeVar("T")
 
 
 def comma_list(cast: Callable[[str], Any] = str) -> Callable[[str], tuple]:
@@ -22,8 +28,42 @@ def comma_list(cast: Callable[[str], Any] = str) -> Callable[[str], tuple]:
     return parse
 
 
-def add_action_guidance(parser: argparse.ArgumentParser | argparse._ArgumentGroup, default: float = 1.0) -> None:
-    """``--action-guidance W``, the same flag wherever world-model frames are sampled."""
-    parser.add_argument("--action-guidance", type=float, default=default, metavar="W",
-                        help="classifier-free guidance on the actions, w > 1 follows them more (needs a model "
-                             "trained with --action-dropout; 2 network passes per step)")
+SAMPLER = "sampler."  # argparse dest prefix of the SamplerConfig flags
+
+
+def add_sampler_args(parser: argparse.ArgumentParser | argparse._ArgumentGroup, base: SamplerConfig = SamplerConfig(),
+                     exclude: Sequence[str] = ()) -> None:
+    """A flag per `SamplerConfig` field (``--ddim-steps``, ``--rolling-cache/--no-rolling-cache``,
+    ...), defaults from ``base``, help from the field's metadata; `sampler_config` reads them back.
+    ``exclude``: fields the command sets itself (e.g. a study that sweeps the context)."""
+    hints = typing.get_type_hints(SamplerConfig)
+    for f in dataclasses.fields(SamplerConfig):
+        if f.name in exclude:
+            continue
+        default, meta = getattr(base, f.name), f.metadata
+        kind = hints[f.name]
+        extra: dict[str, Any] = {"action": argparse.BooleanOptionalAction} if kind is bool else {
+            "type": next(t for t in (int, float, str) if t is kind or t in typing.get_args(kind)),
+            "metavar": meta.get("metavar", "N")}
+        if "choices" in meta:
+            extra.update(choices=meta["choices"], metavar=None)
+        shown = meta["none"] if default is None else default
+        parser.add_argument("--" + f.name.replace("_", "-"), dest=SAMPLER + f.name, default=default,
+                            help=f"{meta['help']} (default {shown})", **extra)
+
+
+def sampler_config(args: argparse.Namespace, base: SamplerConfig = SamplerConfig()) -> SamplerConfig:
+    """``base`` with the settings of the `add_sampler_args` flags parsed into ``args``."""
+    given = {k[len(SAMPLER):]: v for k, v in vars(args).items() if k.startswith(SAMPLER)}
+    try:
+        return dataclasses.replace(base, **given)
+    except ValueError as exc:  # e.g. --rolling-cache with --no-use-cache
+        raise WpeError(f"sampler settings: {exc}") from None
+
+
+def config_from_args(cls: type[T], args: argparse.Namespace, **given: Any) -> T:
+    """A ``cls`` dataclass from the parsed flags of the same names (``--batch-size`` for
+    ``batch_size``), plus ``given``; fields without a flag keep their defaults."""
+    names = {f.name for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
+    flags = {k: v for k, v in vars(args).items() if k in names and k not in given}
+    return cls(**flags, **given)

@@ -28,7 +28,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from wpe.demo import run_demo
-    from wpe.suite import SUITE_DIR
+    from wpe.policies.suite import SUITE_DIR
 
     run_demo(args.out, args.episodes, args.tasks, list(args.policies) if args.policies else None,
              args.verify_truth, args.batch_size, args.suite or SUITE_DIR)
@@ -36,7 +36,8 @@ def run(args: argparse.Namespace) -> int:
 
 
 def run_reproduce(args: argparse.Namespace) -> int:
-    from wpe.suite import STAGES, SuiteError, reproduce
+    from wpe.policies.suite import SuiteError
+    from wpe.reproduce import STAGES, reproduce
 
     if args.stages and (unknown := sorted(set(args.stages) - set(STAGES))):
         raise SuiteError(f"unknown stages {unknown}; stages are {list(STAGES)}")

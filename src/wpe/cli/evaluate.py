@@ -8,7 +8,7 @@ import os
 from pathlib import Path
 from typing import Any
 
-from wpe.cli.args import add_action_guidance, comma_list
+from wpe.cli.args import add_sampler_args, comma_list, config_from_args, sampler_config
 from wpe.evaluation.evaluate import SIM_REWARD, EvalConfig
 
 
@@ -38,13 +38,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     s.add_argument("--fovy", type=float, default=d.fovy)
     s.add_argument("--frame-skip", type=int, default=d.frame_skip, help="raw steps per observation")
     w = e.add_argument_group("world model")
-    w.add_argument("--context", type=int, help="context frames per block (default min(4, window - 1))")
-    w.add_argument("--horizon", type=int, help="at most this many frames per block (default: the chunk's)")
-    w.add_argument("--ddim-steps", type=int, default=d.ddim_steps)
-    w.add_argument("--precision", choices=["bf16", "fp32"], default=d.precision)
-    w.add_argument("--rolling-cache", action="store_true",
-                   help="keep context keys/values across blocks: fewer frame passes, approximate")
-    add_action_guidance(w, d.action_guidance)
+    add_sampler_args(w, d.sampler)
     w.add_argument("--weights", choices=["ema", "model"], default=d.weights)
     w.add_argument("--device", help="torch device (default cpu; cuda:LOCAL_RANK under torchrun)")
     e.set_defaults(func=run_evaluate)
@@ -96,14 +90,8 @@ def _device(arg: str | None) -> str | None:
 def run_evaluate(args: argparse.Namespace) -> int:
     from wpe.evaluation.evaluate import evaluate
 
-    cfg = EvalConfig(
-        policies=tuple(args.policies), tasks=args.tasks, env=args.env, reward=args.reward, episodes=args.episodes,
-        seed=args.seed, max_steps=args.max_steps, batch_size=args.batch_size, run_id=args.run_id,
-        shard=args.shard or _torchrun_shard(), retry_errors=args.retry_errors, save_videos=not args.no_videos, record=args.record,
-        resolution=args.resolution, camera=args.camera, fovy=args.fovy, frame_skip=args.frame_skip,
-        context=args.context, horizon=args.horizon, ddim_steps=args.ddim_steps, precision=args.precision,
-        rolling_cache=args.rolling_cache, action_guidance=args.action_guidance, weights=args.weights, device=_device(args.device),
-    )
+    cfg = config_from_args(EvalConfig, args, policies=tuple(args.policies), shard=args.shard or _torchrun_shard(),
+                           save_videos=not args.no_videos, sampler=sampler_config(args), device=_device(args.device))
     summary = evaluate(cfg, args.store)
     print(summary.table())
     print(f"ran {summary.ran} episodes in {summary.seconds:.1f} s; errors {summary.errors}"
@@ -122,7 +110,12 @@ def _outcomes(stores: list[str], env: str, reward: str, run_id: str | None) -> d
 
 
 def run_compare(args: argparse.Namespace) -> int:
-    from wpe.evaluation.agreement import agreement, format_table, scatter_plot, write_table
+    from wpe.evaluation.agreement import (
+        agreement,
+        format_table,
+        scatter_plot,
+        write_table,
+    )
     from wpe.io import write_json
 
     wpe = _outcomes(args.stores, args.wpe_env, args.wpe_reward, args.run_id)

@@ -6,18 +6,17 @@ from __future__ import annotations
 import argparse
 import json
 import time
-from dataclasses import asdict
+from dataclasses import asdict, replace
 from pathlib import Path
 
-from wpe.cli.args import add_action_guidance, comma_list
+from wpe.cli.args import add_sampler_args, comma_list, config_from_args, sampler_config
+from wpe.rollout.config import OPEN_LOOP
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     run = argparse.ArgumentParser(add_help=False)
     run.add_argument("--run", required=True, help="world-model run directory")
     run.add_argument("--weights", choices=["ema", "model"], default="ema")
-    run.add_argument("--precision", choices=["bf16", "fp32"], default="bf16")
-    run.add_argument("--ddim-steps", type=int, default=10)
     run.add_argument("--device", default=None, help="torch device (default: cuda if available, else cpu)")
     data = argparse.ArgumentParser(add_help=False)
     data.add_argument("--data", required=True, help="dataset the episodes come from (same resolution and actions)")
@@ -26,20 +25,17 @@ def register(sub: argparse._SubParsersAction) -> None:
     data.add_argument("--masks-dir", help="segmentation masks for real data: one <episode id>.npz per episode "
                                           "holding 'masks', ints (T, H, W): 0 background, 1 robot, 2 object")
 
-    p = sub.add_parser("fidelity", parents=[run, data], help="open-loop rollouts of held-out episodes vs the truth")
-    p.add_argument("--context", type=int, default=4, help="true world-model frames before the generated ones")
+    p = sub.add_parser("fidelity", parents=[run, data], help="open-loop rollouts of held-out episodes vs the truth; "
+                                                            "--context: the true frames each rollout starts from")
     p.add_argument("--frames", type=int, default=32, help="frames generated open-loop")
-    p.add_argument("--horizon", type=int, default=1, help="frames generated per block")
-    p.add_argument("--rolling-cache", action="store_true",
-                   help="keep context keys/values across blocks (faster, approximate): measure what it costs")
-    add_action_guidance(p)
+    add_sampler_args(p.add_argument_group("sampling"), OPEN_LOOP)
     p.add_argument("--sim-reference", action="store_true",
                    help="Meta-World data: replay the swapped actions in the simulator, for what a perfect or a "
-                        "fully action-following model would score (wpe.evaluation.swap_reference)")
+                        "fully action-following model would score (wpe.studies.swap_reference)")
     p.add_argument("--videos", type=int, default=4, help="write true | generated | difference videos of N episodes")
     p.add_argument("--lpips", action="store_true",
                    help="also LPIPS (AlexNet), from local weights in $TORCH_HOME/hub/checkpoints "
-                        "(see wpe.evaluation.lpips)")
+                        "(see wpe.studies.lpips)")
     p.add_argument("--out", help="output directory (default RUN/fidelity)")
     p.set_defaults(func=run_fidelity)
 
@@ -50,9 +46,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     g.add_argument("--split", default="test")
     g.add_argument("--episodes-per-task", type=int, default=None, help="at most this many episodes per task")
     g.add_argument("--batch-size", type=int, default=8)
-    g.add_argument("--precision", choices=["bf16", "fp32"], default="bf16")
-    g.add_argument("--ddim-steps", type=int, default=10)
     g.add_argument("--out", required=True, help="native dataset to write (resumable)")
+    add_sampler_args(g.add_argument_group("sampling"))
     g.set_defaults(func=run_replay)
 
     s = sub.add_parser("study", help="world-model studies: context-horizon grid, action sweeps")
@@ -62,6 +57,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     ch.add_argument("--horizons", type=comma_list(int), default=(1, 2, 4))
     ch.add_argument("--frames", type=int, default=16, help="frames generated open-loop per cell")
     ch.add_argument("--out", required=True, help="output directory")
+    add_sampler_args(ch.add_argument_group("sampling"), OPEN_LOOP, exclude=("context", "horizon"))
     ch.set_defaults(func=run_context_horizon)
     sw = ssub.add_parser("sweep", parents=[run], help="drive each action dim both ways: world model vs Meta-World")
     sw.add_argument("--task", default="reach-v3")
@@ -69,6 +65,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     sw.add_argument("--amplitude", type=float, default=1.0, help="action value of each sweep (raw units)")
     sw.add_argument("--frames", type=int, default=8, help="world-model frames per sweep")
     sw.add_argument("--out", required=True, help="output directory")
+    add_sampler_args(sw.add_argument_group("sampling"))
     sw.set_defaults(func=run_sweep)
     ae = ssub.add_parser("action-encoding", help="gridworld: train a small model per action encoding (linear, "
                                                  "bins, digits) and n squares, score square positions")
@@ -130,18 +127,16 @@ def run_replay(args: argparse.Namespace) -> int:
     from wpe.rollout.replay import replay_dataset
 
     n = replay_dataset(args.run, args.data, args.out, args.split, args.episodes_per_task, args.batch_size,
-                       args.precision, args.ddim_steps)
+                       sampler_config(args))
     print(f"{args.out}: {n} episodes replayed in the world model {args.run}")
     return 0
 
 
 def _load(args: argparse.Namespace):
-    import torch
+    from wpe.model.run import load_world_model
+    from wpe.torch_utils import resolve_device
 
-    from wpe.training.checkpoint import load_world_model
-
-    device = args.device or ("cuda" if torch.cuda.is_available() else "cpu")
-    return load_world_model(args.run, device=device, weights=args.weights)
+    return load_world_model(args.run, device=resolve_device(args.device), weights=args.weights)
 
 
 def _run_info(args: argparse.Namespace, wm) -> dict:
@@ -149,20 +144,24 @@ def _run_info(args: argparse.Namespace, wm) -> dict:
 
 
 def run_fidelity(args: argparse.Namespace) -> int:
-    from wpe.evaluation.fidelity import (FidelityConfig, codec_floor, fidelity, format_table, frames_needed,
-                                         plot_error_vs_time)
-    from wpe.evaluation.heldout import heldout_episodes
     from wpe.io import write_json
+    from wpe.studies.fidelity import (
+        FidelityConfig,
+        codec_floor,
+        fidelity,
+        format_table,
+        frames_needed,
+        plot_error_vs_time,
+    )
+    from wpe.studies.heldout import heldout_episodes
 
-    cfg = FidelityConfig(context=args.context, frames=args.frames, horizon=args.horizon, ddim_steps=args.ddim_steps,
-                         precision=args.precision, rolling_cache=args.rolling_cache,
-                         action_guidance=args.action_guidance, lpips=args.lpips)
+    cfg = FidelityConfig(frames=args.frames, sampler=sampler_config(args, OPEN_LOOP), lpips=args.lpips)
     wm = _load(args)
     out = Path(args.out) if args.out else Path(args.run) / "fidelity"
     episodes = heldout_episodes(wm, args.data, args.split, args.episodes_per_task, frames_needed(cfg, wm.frame_skip),
                                 args.masks_dir)
     if args.sim_reference:  # (imports the simulator)
-        from wpe.evaluation.swap_reference import check_replayable, swap_reference
+        from wpe.studies.swap_reference import check_replayable, swap_reference
 
         check_replayable(episodes)
     start = time.perf_counter()
@@ -174,7 +173,7 @@ def run_fidelity(args: argparse.Namespace) -> int:
         result["swap_reference"] = swap_reference(wm, episodes, report)
     write_json(out / "fidelity.json", result)
     plot_error_vs_time(result["per_frame"], out / "error_vs_time.png")
-    videos = report.write_videos(out / "videos", args.videos, fps=float(wm.config["data"]["fps"]) / wm.frame_skip)
+    videos = report.write_videos(out / "videos", args.videos, fps=float(wm.config.data.fps) / wm.frame_skip)
     print(format_table(result["summary"]))
     for key, value in result.get("swap_reference", {}).items():
         if isinstance(value, (int, float)):  # the per-frame lists and the blur curve are in the JSON
@@ -184,12 +183,18 @@ def run_fidelity(args: argparse.Namespace) -> int:
 
 
 def run_context_horizon(args: argparse.Namespace) -> int:
-    from wpe.evaluation.context_horizon import ContextHorizonConfig, context_horizon, format_table, heatmap
-    from wpe.evaluation.fidelity import FidelityConfig, frames_needed, write_study
-    from wpe.evaluation.heldout import heldout_episodes
+    from wpe.studies.common import write_study
+    from wpe.studies.context_horizon import (
+        ContextHorizonConfig,
+        context_horizon,
+        format_table,
+        heatmap,
+    )
+    from wpe.studies.fidelity import FidelityConfig, frames_needed
+    from wpe.studies.heldout import heldout_episodes
 
     cfg = ContextHorizonConfig(contexts=args.contexts, horizons=args.horizons, base=FidelityConfig(
-        frames=args.frames, ddim_steps=args.ddim_steps, precision=args.precision))
+        frames=args.frames, sampler=sampler_config(args, OPEN_LOOP)))
     wm = _load(args)
     window = wm.model.config.max_frames
     need = frames_needed(cfg.cell_config(cfg.max_context(window), 1, window), wm.frame_skip)
@@ -203,11 +208,10 @@ def run_context_horizon(args: argparse.Namespace) -> int:
 
 
 def run_sweep(args: argparse.Namespace) -> int:
-    from wpe.evaluation.sweep import SweepConfig, contact_sheet, format_table, sweep
     from wpe.io import write_json
+    from wpe.studies.sweep import SweepConfig, contact_sheet, format_table, sweep
 
-    cfg = SweepConfig(task=args.task, seeds=args.seeds, amplitude=args.amplitude, frames=args.frames,
-                      ddim_steps=args.ddim_steps, precision=args.precision)
+    cfg = config_from_args(SweepConfig, args, sampler=sampler_config(args))
     wm = _load(args)
     result, true, gen = sweep(wm, cfg)
     result = {**_run_info(args, wm), **result}
@@ -220,21 +224,17 @@ def run_sweep(args: argparse.Namespace) -> int:
 
 
 def run_action_encoding(args: argparse.Namespace) -> int:
-    import torch
+    from wpe.studies.action_encoding import (
+        ActionEncodingStudyConfig,
+        action_encoding_study,
+        format_table,
+        plot,
+    )
+    from wpe.studies.common import write_study
+    from wpe.torch_utils import resolve_device
 
-    from wpe.evaluation.action_encoding import ActionEncodingStudyConfig, action_encoding_study, format_table, plot
-    from wpe.evaluation.fidelity import write_study
-
-    cfg = ActionEncodingStudyConfig(
-        squares=args.squares, encodings=args.encodings, episodes=args.episodes, max_steps=args.max_steps,
-        noise=args.noise, resolution=args.resolution, workers=args.workers, steps=args.steps,
-        batch_size=args.batch_size, clip_length=args.clip_length, dim=args.dim, depth=args.depth,
-        num_heads=args.num_heads, patch_size=args.patch_size, lr=args.lr, warmup_steps=args.warmup_steps,
-        precision=args.precision, action_bins=args.action_bins, action_range=args.action_range,
-        action_decimals=args.action_decimals, context=args.context, frames=args.frames,
-        ddim_steps=args.ddim_steps, test_episodes=args.test_episodes, seed=args.seed)
-    device = args.device or ("cuda" if torch.cuda.is_available() else "cpu")
-    result = action_encoding_study(cfg, args.out, device=device)
+    cfg = config_from_args(ActionEncodingStudyConfig, args)
+    result = action_encoding_study(cfg, args.out, device=resolve_device(args.device))
     paths = write_study(args.out, "action_encoding", result, format_table(result), plot)
     print(format_table(result))
     print("wrote " + ", ".join(str(p) for p in paths))
@@ -242,11 +242,16 @@ def run_action_encoding(args: argparse.Namespace) -> int:
 
 
 def run_data_size(args: argparse.Namespace) -> int:
-    import torch
-
-    from wpe.evaluation.data_size import DataSizeConfig, data_size_study, format_table, plot
-    from wpe.evaluation.fidelity import FidelityConfig, write_study
-    from wpe.training.world_model import TrainConfig
+    from wpe.studies.common import write_study
+    from wpe.studies.data_size import (
+        DataSizeConfig,
+        data_size_study,
+        format_table,
+        plot,
+    )
+    from wpe.studies.fidelity import FidelityConfig
+    from wpe.torch_utils import resolve_device
+    from wpe.training.config import TrainConfig
 
     cfg = DataSizeConfig(
         fractions=args.fractions,
@@ -254,11 +259,10 @@ def run_data_size(args: argparse.Namespace) -> int:
                           clip_length=args.clip_length, frame_skip=args.frame_skip,
                           precision=args.precision, seed=args.seed, model_overrides=json.loads(args.model),
                           **({"lr": args.lr} if args.lr else {})),
-        fidelity=FidelityConfig(context=args.context, frames=args.frames, ddim_steps=args.ddim_steps,
-                                precision=args.precision),
+        fidelity=FidelityConfig(frames=args.frames, sampler=replace(
+            OPEN_LOOP, context=args.context, ddim_steps=args.ddim_steps, precision=args.precision)),
         episodes_per_task=args.episodes_per_task)
-    device = args.device or ("cuda" if torch.cuda.is_available() else "cpu")
-    result = data_size_study(args.data, args.codec, args.out, cfg, device=device)
+    result = data_size_study(args.data, args.codec, args.out, cfg, device=resolve_device(args.device))
     paths = write_study(args.out, "data_size", result, format_table(result), plot)
     print(format_table(result))
     print("wrote " + ", ".join(str(p) for p in paths))

@@ -6,8 +6,19 @@ import argparse
 import sys
 
 from wpe import __version__
-from wpe.cli import collect, data, demo, evaluate, fidelity, policy, report, reward, train
+from wpe.cli import (
+    collect,
+    data,
+    demo,
+    evaluate,
+    fidelity,
+    policy,
+    report,
+    reward,
+    train,
+)
 from wpe.errors import WpeError
+from wpe.secrets import scrub_spec
 
 COMMANDS = [demo, data, collect, train, reward, evaluate, policy, fidelity, report]
 
@@ -26,8 +37,6 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return int(args.func(args) or 0)
     except WpeError as e:
-        from wpe.policies.base import scrub_spec
-
         print(f"wpe: error: {scrub_spec(str(e))}", file=sys.stderr)  # errors may quote a spec with credentials
         return 2
 

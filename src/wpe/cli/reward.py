@@ -8,8 +8,8 @@ import os
 from pathlib import Path
 from typing import Any
 
-from wpe.reward import make_reward
 from wpe.reward.classifier import ClassifierConfig, train_classifier
+from wpe.reward.factory import make_reward
 from wpe.reward.validate import ALL_SPLITS, format_table, validate_reward
 
 

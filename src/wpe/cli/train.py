@@ -30,7 +30,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--steps", type=int, default=2000, help="total optimisation steps")
     p.add_argument("--batch-size", type=int, default=8)
     p.add_argument("--clip-length", type=int, default=None, help="frames per clip (default: the preset's window)")
-    p.add_argument("--frame-skip", type=int, default=1, help="dataset steps per world-model frame; actions concatenated")
+    p.add_argument("--frame-skip", type=int, default=1,
+                   help="dataset steps per world-model frame; actions concatenated")
     p.add_argument("--lr", type=float, default=8e-5)
     p.add_argument("--weight-decay", type=float, default=0.002)
     p.add_argument("--betas", type=float, nargs=2, default=(0.9, 0.99))
@@ -73,8 +74,10 @@ def run_train_codec(args: argparse.Namespace) -> int:
 
 
 def run_train(args: argparse.Namespace) -> int:
+    from wpe.studies.validation import FidelityValidation
+    from wpe.training.config import TrainConfig, TrainingError
     from wpe.training.latents import DEFAULT_CACHE
-    from wpe.training.world_model import TrainConfig, TrainingError, train
+    from wpe.training.world_model import train
 
     cfg = TrainConfig(
         preset=args.preset, steps=args.steps, batch_size=args.batch_size, clip_length=args.clip_length,
@@ -87,7 +90,7 @@ def run_train(args: argparse.Namespace) -> int:
     if not (args.codec or args.resume or args.init_from):
         raise TrainingError("--codec is needed to start a run (with --resume or --init-from the run's codec is used)")
     metrics = train(args.data, args.codec or "", args.out, cfg, resume=args.resume,
-                    cache_dir=None if args.no_cache else DEFAULT_CACHE)
+                    cache_dir=None if args.no_cache else DEFAULT_CACHE, validate=FidelityValidation(args.data))
     print(json.dumps(metrics, indent=2))
     return 0
 

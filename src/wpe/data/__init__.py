@@ -1,7 +1,8 @@
 """Episodes, datasets and their on-disk formats."""
 
-from wpe.data.dataset import Dataset, DatasetInfo, open_dataset
+from wpe.data.dataset import Dataset, DatasetInfo
 from wpe.data.episode import MASK_BACKGROUND, MASK_OBJECT, MASK_ROBOT, Episode
+from wpe.data.formats import open_dataset
 
 __all__ = [
     "Episode",

@@ -1,4 +1,4 @@
-"""The dataset interface every reader implements, and format detection."""
+"""The dataset interface every reader implements, and `ConcatDataset`, several read as one."""
 
 from __future__ import annotations
 
@@ -133,29 +133,6 @@ class Dataset(abc.ABC):
         }
 
 
-def open_dataset(path: str | Path, camera: str | None = None) -> Dataset:
-    """Open a dataset directory or file, detecting its format.
-
-    ``camera`` picks the video stream of multi-camera formats (LeRobot, HDF5).
-    """
-    from wpe.data import hdf5, lerobot, native
-
-    path = Path(path)
-    if not path.exists():
-        raise DatasetError(path, "dataset path does not exist")
-    if path.is_file() and path.suffix.lower() in (".hdf5", ".h5"):
-        return hdf5.Hdf5Dataset(path, camera=camera)
-    if (path / "meta" / "info.json").is_file():
-        return lerobot.LeRobotDataset(path, camera=camera)
-    if native.looks_native(path):
-        return native.NativeDataset(path)
-    raise DatasetError(
-        path,
-        "unrecognised dataset: expected a native/mp4+npz directory (meta.json or split folders of "
-        "NNN.mp4 + NNN.npz), a LeRobot dataset (meta/info.json), or a robomimic/LIBERO .hdf5 file",
-    )
-
-
 class ConcatDataset(Dataset):
     """Several datasets read as one. Episode ids get the part's index as a prefix (``"1:train/x"``)
     so they stay unique. Every part must share frame size, action dimension, frame rate and
@@ -212,11 +189,3 @@ def _pool_stats(parts: Sequence[Dataset]) -> dict[str, list[float]]:
     return {"mean": pooled.tolist(), "std": std.tolist(),
             "min": np.min([s["min"] for s in stats], 0).tolist(), "max": np.max([s["max"] for s in stats], 0).tolist(),
             "q01": np.min([s["q01"] for s in stats], 0).tolist(), "q99": np.max([s["q99"] for s in stats], 0).tolist()}
-
-
-def open_datasets(paths: str | Path | Sequence[str | Path], camera: str | None = None) -> Dataset:
-    """One dataset, or several read as a `ConcatDataset`."""
-    if isinstance(paths, (str, Path)):
-        return open_dataset(paths, camera)
-    parts = [open_dataset(p, camera) for p in paths]
-    return parts[0] if len(parts) == 1 else ConcatDataset(parts)

@@ -66,7 +66,8 @@ def _load_npz(path: Path) -> dict[str, np.ndarray]:
     except Exception as e:  # zipfile/ValueError/OSError: all mean a damaged file
         raise DatasetError(path, f"corrupt npz: {e}") from e
     if ACTIONS_KEY not in data:
-        raise DatasetError(path, f"missing key '{ACTIONS_KEY}' (float (T, A) actions); keys: {sorted(data)}", ACTIONS_KEY)
+        raise DatasetError(path, f"missing key '{ACTIONS_KEY}' (float (T, A) actions); keys: {sorted(data)}",
+                           ACTIONS_KEY)
     a = data[ACTIONS_KEY]
     if a.ndim != 2 or not np.issubdtype(a.dtype, np.number):
         raise DatasetError(path, f"expected numeric actions of shape (T, A), got {a.dtype} {a.shape}", ACTIONS_KEY)

@@ -257,7 +257,9 @@ def write_table(result: Agreement, path: str | Path) -> None:
 def scatter_plot(result: Agreement, path: str | Path, title: str = "WPE vs true success") -> None:
     """PNG of WPE (y) against true (x) values, one colour per task, grouped-SE error bars,
     and the y = x line that perfect agreement would sit on."""
-    from matplotlib.figure import Figure  # no pyplot: no global state, no display needed
+    from matplotlib.figure import (
+        Figure,  # no pyplot: no global state, no display needed
+    )
 
     fig = Figure(figsize=(5, 5), dpi=120)
     ax = fig.add_subplot()

@@ -18,7 +18,7 @@ import hashlib
 import re
 import time
 from collections.abc import Iterable, Iterator
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -28,8 +28,17 @@ from tqdm import tqdm
 from wpe.data.video import write_video
 from wpe.errors import WpeError
 from wpe.evaluation.stats import SuccessEstimate, success_rate
-from wpe.evaluation.store import EpisodeKey, EpisodeResult, ResultStore, plan_grid, select_shard
-from wpe.policies.base import RAISED, WRONG_SHAPE, Policy, PolicyError, make_policy, scrub_spec, validate_actions
+from wpe.evaluation.store import (
+    EpisodeKey,
+    EpisodeResult,
+    ResultStore,
+    plan_grid,
+    select_shard,
+)
+from wpe.policies.base import RAISED, WRONG_SHAPE, Policy, PolicyError, validate_actions
+from wpe.policies.factory import make_policy
+from wpe.rollout.config import SamplerConfig
+from wpe.secrets import scrub_spec
 
 SIM_REWARD = "sim"  # the simulator's own success flag (success at any step)
 WORLD_MODEL = "worldmodel:"
@@ -65,13 +74,7 @@ class EvalConfig:
     camera: str = "corner2"
     fovy: float = 40.0
     frame_skip: int = 4
-    # World-model sampling.
-    context: int | None = None
-    horizon: int | None = None
-    ddim_steps: int = 10
-    precision: str = "bf16"
-    rolling_cache: bool = False  # keep context k/v across blocks: faster, approximate (wpe.rollout.sampler)
-    action_guidance: float = 1.0  # > 1: frames follow the actions more (a model trained with action dropout)
+    sampler: SamplerConfig = SamplerConfig()  # world-model sampling
     weights: str = "ema"
     device: str | None = None
     history: int = 8  # most recent frames handed to the policy
@@ -146,7 +149,7 @@ class Evaluator:
         self._reward = None
         self._writer = None
         if run := cfg.world_model_run:
-            from wpe.training.checkpoint import load_world_model
+            from wpe.model.run import load_world_model
 
             device = cfg.device or "cpu"
             self._wm = load_world_model(run, device, weights=cfg.weights)
@@ -154,7 +157,7 @@ class Evaluator:
 
         self.action_dim = self._wm.action_dim if self._wm else MetaWorldSim.action_dim
         if cfg.reward != SIM_REWARD:
-            from wpe.reward.base import make_reward
+            from wpe.reward.factory import make_reward
 
             self._reward = make_reward(cfg.reward)
         # Store keys hold specs scrubbed of credentials; policies are built from the raw ones.
@@ -203,10 +206,7 @@ class Evaluator:
         starts = [sim.reset(seed=[s]) for s in seeds]
         obs = np.concatenate([o for o, _ in starts])
         info = {"instruction": np.concatenate([i["instruction"] for _, i in starts])}
-        c = self.cfg
-        env = WorldModelEnv(self._wm, len(seeds), max_steps=c.max_steps, context=c.context, horizon=c.horizon,
-                            ddim_steps=c.ddim_steps, precision=c.precision, rolling_cache=c.rolling_cache,
-                            action_guidance=c.action_guidance)
+        env = WorldModelEnv(self._wm, len(seeds), max_steps=self.cfg.max_steps, sampler=self.cfg.sampler)
         obs, info = env.reset(seed=seeds, options={"frames": obs, "instruction": info["instruction"]})
         return env, obs, info
 
@@ -337,18 +337,14 @@ class Evaluator:
         if self._wm is None:
             out.update(resolution=c.resolution, camera=c.camera, frame_skip=c.frame_skip)
         else:
-            out.update(context=c.context, horizon=c.horizon, ddim_steps=c.ddim_steps, precision=c.precision,
-                       weights=c.weights, world_model_step=self._wm.step)
-            # Only when on, so stores written before these options existed still resume.
-            if c.rolling_cache:
-                out["rolling_cache"] = True
-            if c.action_guidance != 1.0:
-                out["action_guidance"] = c.action_guidance
+            out.update(asdict(c.sampler), weights=c.weights, world_model_step=self._wm.step)
         return out
 
     def run(self) -> Summary:
         start = time.perf_counter()
-        self.store.check_settings(self.cfg.run_id, self.cfg.env, self.cfg.reward, self.settings())
+        # A sampler setting added since a store was written counts as recorded at its default.
+        self.store.check_settings(self.cfg.run_id, self.cfg.env, self.cfg.reward, self.settings(),
+                                  defaults=asdict(SamplerConfig()) if self._wm else {})
         plan = self.plan()
         self.store.plan(plan)
         mine = {key for key, _ in plan}
@@ -420,7 +416,7 @@ def rescore(store_path: str | Path, reward: str, from_reward: str, env: str | No
     """Judge the stored videos of ``from_reward`` episodes with the reward model ``reward`` and
     store the verdicts under it (resumable: judged episodes are skipped). Returns rows added."""
     from wpe.data.video import read_video
-    from wpe.reward.base import make_reward
+    from wpe.reward.factory import make_reward
 
     path = Path(store_path)
     if not path.is_file():

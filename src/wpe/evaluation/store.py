@@ -24,7 +24,7 @@ from pathlib import Path
 from typing import Any
 
 from wpe.errors import WpeError
-from wpe.policies.base import scrub_spec
+from wpe.secrets import scrub_spec
 
 SCHEMA_VERSION = 1
 _KEY = ("run_id", "policy", "task", "seed", "env", "reward")
@@ -165,16 +165,19 @@ class ResultStore:
             self._db.executemany(f"INSERT OR IGNORE INTO plan VALUES ({', '.join('?' * 7)})", rows)
             return self._db.total_changes - before
 
-    def check_settings(self, run_id: str, env: str, reward: str, settings: dict[str, Any]) -> None:
+    def check_settings(self, run_id: str, env: str, reward: str, settings: dict[str, Any],
+                       defaults: dict[str, Any] | None = None) -> None:
         """Record the settings that shape a run's episodes (episode length, sampler, ...), or check
         they match what the run was started with: resuming with other settings would mix two
-        experiments in one cell."""
+        experiments in one cell. A setting in ``defaults`` that the stored record lacks (it was
+        written before the setting existed) counts as recorded at its default."""
+        settings = json.loads(json.dumps(settings))
         value = json.dumps(settings, sort_keys=True)
         with self._db:
             self._db.execute("INSERT OR IGNORE INTO settings VALUES (?, ?, ?, ?)", (run_id, env, reward, value))
         row = self._db.execute("SELECT value FROM settings WHERE run_id = ? AND env = ? AND reward = ?",
                                (run_id, env, reward)).fetchone()
-        old = json.loads(row["value"])
+        old = {**json.loads(json.dumps(defaults or {})), **json.loads(row["value"])}
         if old != settings:
             diff = {k: (old.get(k), settings.get(k)) for k in sorted(set(old) | set(settings)) if old.get(k) != settings.get(k)}
             raise StoreError(f"{self.path}: run {run_id!r} ({env}, {reward}) was started with other settings "

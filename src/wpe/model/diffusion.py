@@ -143,6 +143,28 @@ def rollout_schedule(
     return torch.cat([torch.full((rows, n_context), CLEAN, dtype=torch.long), new], dim=1)
 
 
+def stabilize(diffusion: Diffusion, x: Tensor, t: Tensor, level: int) -> tuple[Tensor, Tensor]:
+    """The network's input (x_in, t_in) for frames x (B, T, ...) at levels t (B, T): CLEAN frames
+    are shown as if at the low noise level ``level`` (scaled by its alpha, no noise added, so
+    sampling stays deterministic), the others as they are. Diffusion forcing's "stabilisation":
+    it keeps the model from trusting its own generated context as if it were ground truth.
+    WorldGym uses level 14."""
+    clean = t == CLEAN
+    t_in = torch.where(clean, torch.full_like(t, level), t)
+    x_in = torch.where(clean.view(*t.shape, *([1] * (x.dim() - t.dim()))), diffusion.q_sample(x, t_in, torch.zeros_like(x)), x)
+    return x_in, t_in
+
+
+def ddim_step(diffusion: Diffusion, x: Tensor, t: Tensor, t_next: Tensor, v: Tensor) -> Tensor:
+    """One deterministic DDIM step (eta 0): frames x (B, T, ...) at levels t (B, T) to levels
+    t_next, given the network's v-prediction for them. A frame whose level does not change is
+    held as it is (a CLEAN context frame, or a pyramid frame that has not started)."""
+    x0 = diffusion.x0_from_v(x, t, v)
+    eps = diffusion.eps_from_v(x, t, v)
+    hold = (t == t_next).view(*t.shape, *([1] * (x.dim() - t.dim())))
+    return torch.where(hold, x, diffusion.q_sample(x0, t_next, eps))
+
+
 @torch.no_grad()
 def ddim_sample(
     model: ModelFn,
@@ -156,10 +178,8 @@ def ddim_sample(
     ``x`` (B, T, C, H, W): context frames clean, frames to generate at the noise level of the
     schedule's first row (pure noise for 999). ``schedule`` (S+1, T) or (S+1, B, T): row i holds
     each frame's timestep before step i. A frame whose timestep does not change from row i to i+1
-    is held as it is. CLEAN frames are shown to the model as if at the low noise level
-    ``stabilization_t`` (scaled by its alpha, no noise added, so sampling stays deterministic):
-    diffusion forcing's "stabilisation", which keeps the model from trusting its own generated
-    context as if it were ground truth. WorldGym uses 14. Returns x after the last row.
+    is held as it is. CLEAN frames are shown to the model stabilised (`stabilize`). Returns x
+    after the last row.
     """
     b, frames = x.shape[:2]
     schedule = schedule.to(x.device)
@@ -168,12 +188,6 @@ def ddim_sample(
     if schedule.shape[1:] != (b, frames):
         raise ValueError(f"schedule rows must be ({b}, {frames}), got {tuple(schedule.shape[1:])}")
     for t, t_next in zip(schedule[:-1], schedule[1:]):
-        clean = t == CLEAN
-        t_in = torch.where(clean, torch.full_like(t, stabilization_t), t)
-        x_in = torch.where(clean.view(b, frames, 1, 1, 1), diffusion.q_sample(x, t_in, torch.zeros_like(x)), x)
-        v = model(x_in, t_in).to(x.dtype)
-        x0 = diffusion.x0_from_v(x_in, t_in, v)
-        eps = diffusion.eps_from_v(x_in, t_in, v)
-        x_next = diffusion.q_sample(x0, t_next, eps)
-        x = torch.where((t == t_next).view(b, frames, 1, 1, 1), x, x_next)
+        x_in, t_in = stabilize(diffusion, x, t, stabilization_t)
+        x = ddim_step(diffusion, x, t, t_next, model(x_in, t_in).to(x.dtype))
     return x

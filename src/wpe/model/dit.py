@@ -12,7 +12,7 @@ characters of each dim's value written out in decimal (`action_embedding`).
 
 Temporal attention is causal, so a frame's keys and values depend only on itself and earlier
 frames: a rollout can compute context frames once, keep their per-layer temporal k/v (`KV`), and
-run only the new frames with `forward_with_cache(..., past_kv=...)`.
+run only the new frames with `forward_with_cache(..., past_kv=...)` (a `KVCache`).
 """
 
 from __future__ import annotations
@@ -23,33 +23,9 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from wpe.model.kv_cache import KV, KVCache
 from wpe.model.presets import DiTConfig
-
-KV = tuple[Tensor, Tensor]  # keys, values: (batch * tokens_per_frame, heads, frames, head_dim)
-
-
-# --- rotary position embeddings --------------------------------------------------------------
-
-
-def rope_angles(positions: Tensor, dim: int, base: float = 10_000.0) -> Tensor:
-    """Angles (L, dim/2) rotating ``dim`` channels for each of the L float ``positions``."""
-    inv_freq = base ** (-torch.arange(0, dim, 2, dtype=torch.float32, device=positions.device) / dim)
-    return positions.float()[:, None] * inv_freq[None, :]
-
-
-def rope_2d(height: int, width: int, head_dim: int, device: torch.device) -> Tensor:
-    """Angles (height*width, head_dim/2): half the channels rotate with the row, half with the column."""
-    rows = torch.arange(height, device=device).repeat_interleave(width)
-    cols = torch.arange(width, device=device).repeat(height)
-    return torch.cat([rope_angles(rows, head_dim // 2), rope_angles(cols, head_dim // 2)], dim=-1)
-
-
-def apply_rope(x: Tensor, angles: Tensor) -> Tensor:
-    """Rotate channel pairs (i, i + d/2) of ``x`` (..., L, d) by ``angles`` (L, d/2)."""
-    cos, sin = angles.cos().to(x.dtype), angles.sin().to(x.dtype)
-    x1, x2 = x.chunk(2, dim=-1)
-    return torch.cat([x1 * cos - x2 * sin, x1 * sin + x2 * cos], dim=-1)
-
+from wpe.model.rope import apply_rope, rope_2d, rope_angles
 
 # --- building blocks -------------------------------------------------------------------------
 
@@ -267,9 +243,9 @@ class DiT(nn.Module):
         return self.forward_with_cache(x, t, actions, action_mask=action_mask)[0]
 
     def forward_with_cache(
-        self, x: Tensor, t: Tensor, actions: Tensor, past_kv: list[KV] | None = None,
+        self, x: Tensor, t: Tensor, actions: Tensor, past_kv: KVCache | None = None,
         action_mask: Tensor | None = None,
-    ) -> tuple[Tensor, list[KV]]:
+    ) -> tuple[Tensor, KVCache]:
         """v-prediction for T new frames that follow the P frames cached in ``past_kv``
         (``action_mask``: see `condition`).
 
@@ -289,7 +265,7 @@ class DiT(nn.Module):
 
         head_dim = self.config.head_dim
         spatial_angles = rope_2d(gh, gw, head_dim, x.device)
-        past = 0 if past_kv is None else past_kv[0][0].shape[2]
+        past = 0 if past_kv is None else past_kv.frames
         temporal_angles = rope_angles(torch.arange(past, past + frames, device=x.device), head_dim)
 
         new_kv: list[KV] = []
@@ -303,4 +279,4 @@ class DiT(nn.Module):
 
         out = self.final_layer(tokens, c)  # (B, T, gh*gw, p*p*C)
         out = out.view(b, frames, gh, gw, ch, p, p).permute(0, 1, 4, 2, 5, 3, 6)
-        return out.reshape(b, frames, ch, height, width), new_kv
+        return out.reshape(b, frames, ch, height, width), KVCache(tuple(new_kv), gh * gw)

@@ -14,7 +14,8 @@ from typing import Any
 
 import numpy as np
 
-from wpe.policies.base import BAD_SPEC, RAISED, Policy, PolicyError, scrub_spec
+from wpe.policies.base import BAD_SPEC, RAISED, Policy, PolicyError
+from wpe.secrets import scrub_spec
 
 
 class PythonPolicy(Policy):

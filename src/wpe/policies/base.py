@@ -1,45 +1,17 @@
-"""The policy interface the evaluators drive, its error type, and the spec-string factory.
+"""The policy interface the evaluators drive, its error type, and the parsing of spec options.
 
 A policy sees the recent frames (newest last), the instruction and optionally the robot
 state, and answers with a chunk of ``k`` actions (``k`` may change from call to call); the
 evaluation loop executes the chunk and asks again.
 
-Spec grammar (``make_policy``)::
-
-    spec     := wrapper ":" spec | base
-    wrapper  := "noise(" SIGMA ["," opt]* ")"        Gaussian action noise, clipped
-              | "chunk(" K ["," opt]* ")"            re-plan every K steps
-    base     := "openpi:" WS_URL ["?" query]         openpi websocket policy server
-              | "http:" HTTP_URL ["?" query]         OpenVLA-style JSON /act server
-              | "replay:" [opt ("," opt)*]           recorded actions from ctx["actions"]
-              | "sweep:" opt ("," opt)*              one action dimension at a time
-              | "random:" [opt ("," opt)*]           uniform actions
-              | "bc:" PATH ["?" query]               image behaviour-cloning checkpoint (wpe train-policy)
-              | "suite:" NAME ["?root=" DIR]         a policy of a benchmark suite by name (wpe.suite)
-              | ["py:"] MODULE.PATH ":" FACTORY ["?" query]   factory(**query)
-    opt      := KEY "=" VALUE
-    query    := KEY "=" VALUE ("&" KEY "=" VALUE)*
-
-The options of each are the fields of its config dataclass: ``NoiseConfig`` and
-``ChunkConfig`` (``wpe.policies.wrappers``), ``OpenPIConfig`` and ``HttpConfig``
-(``wpe.policies.remote``), ``ReplayConfig``, ``SweepConfig`` and ``RandomConfig``
-(``wpe.policies.openloop``) and ``BCPolicyConfig`` (``wpe.policies.bc``); an unknown option
-is refused with the valid list. Values are parsed as int, float, ``true``/``false``/``none``,
-else kept as strings. The scheme names above are reserved; ``py:`` forces an import path
-whose module has one of those names. Options in a URL's ``?query`` configure the client and
-are not sent to the server. Examples::
-
-    noise(0.3,seed=1):chunk(4):openpi:ws://localhost:8000?resize=224x224&timeout=5
-    http:http://gpu-box:8000/act?unnorm_key=bridge_orig
-    sweep:dim=2,amp=0.5,period=20
-    bc:runs/bc/step-000300.safetensors?device=cpu
-    mypkg.policies:make_policy?checkpoint=runs/a&temperature=0.0
+Spec strings (grammar in ``wpe.policies.factory``) configure a policy with options; the helpers
+here parse them into the fields of each policy's config dataclass, for the factory and every
+scheme module alike.
 """
 
 from __future__ import annotations
 
 import abc
-import re
 from typing import Any
 
 import numpy as np
@@ -120,11 +92,7 @@ def validate_actions(actions: Any, action_dim: int | None, policy: str = "policy
     return a
 
 
-# --- spec strings -----------------------------------------------------------------------
-
-_WRAPPER = re.compile(r"^(noise|chunk)\(([^()]*)\):(.+)$", re.S)
-_IMPORT = re.compile(r"^([A-Za-z_][\w.]*):([A-Za-z_]\w*)(?:\?(.*))?$", re.S)
-_SCHEMES = ("openpi", "http", "replay", "sweep", "random", "bc", "suite", "py")
+# --- spec options -----------------------------------------------------------------------
 
 
 def parse_value(text: str) -> Any:
@@ -178,74 +146,3 @@ def configure(cls: type, kwargs: dict[str, Any], spec: str) -> Any:
         return cls(**kwargs)
     except (TypeError, ValueError) as exc:
         raise PolicyError(spec, BAD_SPEC, str(exc)) from None
-
-
-def make_policy(spec: str, **ctx: Any) -> Policy:
-    """Build the policy ``spec`` names (grammar in the module docstring).
-
-    ``ctx`` carries what a spec string cannot: ``action_dim`` (sweep, random, and shape
-    checks of remote replies), ``actions`` (replay: an array (T, A), or a mapping of
-    arrays picked with ``key=``), ``seed`` (default seed of wrappers and open-loop policies).
-    """
-    spec = spec.strip()
-    if m := _WRAPPER.match(spec):
-        from wpe.policies import wrappers
-
-        kind, args, inner = m.groups()
-        return wrappers.build(kind, spec, *parse_options(args, ",", spec), make_policy(inner, **ctx), ctx)
-    scheme, colon, rest = spec.partition(":")
-    if not colon:
-        raise PolicyError(spec, BAD_SPEC, "expected SCHEME:... or MODULE.PATH:FACTORY")
-    if scheme in ("openpi", "http"):
-        from wpe.policies import remote
-
-        url, opts = split_url(rest, spec)
-        return remote.build(scheme, spec, url, opts, ctx)
-    if scheme in ("replay", "sweep", "random"):
-        from wpe.policies import openloop
-
-        args, opts = parse_options(rest, ",", spec)
-        if args:
-            raise PolicyError(spec, BAD_SPEC, f"{scheme} options must be key=value, got {args}")
-        return openloop.build(scheme, spec, opts, ctx)
-    if scheme == "bc":
-        from wpe.policies import bc
-
-        path, opts = split_url(rest, spec)
-        return bc.build(spec, path, opts, ctx)
-    if scheme == "suite":
-        from wpe.suite import policy_spec
-
-        name, opts = split_url(rest, spec)
-        return make_policy(policy_spec(spec, name, opts), **ctx)
-    target = rest if scheme == "py" else spec
-    if m := _IMPORT.match(target):
-        from wpe.policies import adapters
-
-        module, factory, query = m.groups()
-        _, opts = split_url("?" + (query or ""), spec)
-        return adapters.from_import_path(module, factory, opts, spec)
-    raise PolicyError(
-        spec, BAD_SPEC, f"unknown scheme {scheme!r}; expected one of {list(_SCHEMES)} or MODULE.PATH:FACTORY[?k=v]"
-    )
-
-
-# --- secrets ----------------------------------------------------------------------------
-
-_SECRET_NAME = (
-    r"(?:api_?key|access_key|secret_key|private_key|key|\w*token\w*|\w*secret\w*|\w*passw(?:or)?d\w*|auth\w*)"
-)
-_SECRET_OPT = re.compile(rf"(?i)(?<![\w])({_SECRET_NAME})=([^&,()\s]*)")
-_URL_USERINFO = re.compile(r"(?i)(\w+://)[^/@\s]+@")
-_TOKEN_SHAPES = re.compile(r"\b(?:sk-[\w-]{8,}|hf_\w{8,}|gh[pousr]_\w{8,}|xox[abp]-[\w-]{8,})")
-
-
-def scrub_spec(spec: str) -> str:
-    """Spec with credentials masked, for storing or logging: values of key/token/secret/
-    password/auth options, URL user-info and token-shaped words become ``***``.
-
-    Data-key options such as ``unnorm_key`` or ``image_key`` are kept: they change the policy.
-    """
-    out = _SECRET_OPT.sub(lambda m: f"{m.group(1)}=***", spec)
-    out = _URL_USERINFO.sub(lambda m: f"{m.group(1)}***@", out)
-    return _TOKEN_SHAPES.sub("***", out)

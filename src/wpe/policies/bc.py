@@ -39,15 +39,19 @@ import torch.nn.functional as F
 from safetensors import SafetensorError
 from safetensors.torch import safe_open, save_file
 from torch import nn
+from torch.optim.lr_scheduler import LambdaLR
 from tqdm import tqdm
 
 from wpe.data import open_dataset
+from wpe.data.actions import ActionNormalizer
 from wpe.data.dataset import Dataset, EpisodeRecord
 from wpe.errors import DatasetError, WpeError
 from wpe.io import atomic_path, write_json
-from wpe.policies.base import BAD_SPEC, WRONG_SHAPE, Policy, PolicyError, configure, scrub_spec
-from wpe.reward.classifier import _stage, _torch_threads, task_key
-from wpe.training.clips import ActionNormalizer
+from wpe.policies.base import BAD_SPEC, WRONG_SHAPE, Policy, PolicyError, configure
+from wpe.reward.classifier import task_key
+from wpe.secrets import scrub_spec
+from wpe.torch_utils import bf16_autocast, conv_stage, torch_threads
+from wpe.train_loop import TrainLoop
 
 FORMAT = "wpe-bc-policy"
 META_KEY = "wpe_config"
@@ -109,7 +113,7 @@ class BCNet(nn.Module):
         super().__init__()
         w, d = width, 8 * width
         chans = [3 * history, w, 2 * w, 4 * w, 4 * w]
-        stages = [_stage(cin, cout) for cin, cout in zip(chans, chans[1:])]
+        stages = [conv_stage(cin, cout) for cin, cout in zip(chans, chans[1:])]
         # 64 px -> 4x4 after four strided stages; the pooling only acts at other resolutions.
         self.encoder = nn.Sequential(*stages, nn.AdaptiveAvgPool2d(4), nn.Flatten(), nn.Linear(64 * w, d), nn.SiLU())
         self.task = nn.Embedding(n_tasks, d)
@@ -248,18 +252,22 @@ def train_bc(data: str | Path, out: str | Path, cfg: BCConfig | None = None, pro
     (``final``); return their configs, each with the held-out action MSE on ``test`` (None
     without a test split), in normalised units."""
     cfg = cfg or BCConfig()
-    with _torch_threads(cfg.threads):
+    with torch_threads(cfg.threads):
         return _train(data, Path(out), cfg, progress)
 
 
 def _mse(net: BCNet, samples: Samples, bf16: bool, batch: int = 256) -> float:
     net.eval()
     total = 0.0
-    with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+    with torch.no_grad(), bf16_autocast(samples.frames.device, enabled=bf16):
         for i in range(0, len(samples), batch):
             frames, tasks, target = samples.get(torch.arange(i, min(i + batch, len(samples))))
             total += F.mse_loss(net(frames, tasks).float(), target, reduction="sum").item()
     return total / (len(samples) * samples.chunk * samples.actions.shape[1])
+
+
+def _lr_factor(cfg: BCConfig, step: int) -> float:
+    return 0.5 * (1 + math.cos(math.pi * step / cfg.steps)) if cfg.schedule == "cosine" else 1.0
 
 
 def _save(out: Path, name: str, net: BCNet, meta: dict[str, Any]) -> None:
@@ -290,11 +298,6 @@ def _train(data: str | Path, out: Path, cfg: BCConfig, progress: bool) -> list[d
     test = load_samples(ds, test_recs, vocab, normalizer, cfg, progress) if test_recs else None
 
     net = BCNet(len(vocab), cfg.history, cfg.chunk, info.action_dim, cfg.width)
-    opt = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
-    cosine = cfg.schedule == "cosine"
-    sched = torch.optim.lr_scheduler.LambdaLR(
-        opt, lambda s: 0.5 * (1 + math.cos(math.pi * s / cfg.steps)) if cosine else 1.0
-    )
     gen = torch.Generator().manual_seed(cfg.seed)
     base = {
         "format": FORMAT,
@@ -313,30 +316,27 @@ def _train(data: str | Path, out: Path, cfg: BCConfig, progress: bool) -> list[d
         "config": {**asdict(cfg), "save_at": list(cfg.save_at)},  # as JSON reads it back
     }
     saved, losses = [], []
-    bar = tqdm(range(1, cfg.steps + 1), desc="train", unit="step", disable=not progress)
-    for step in bar:
-        net.train()
-        frames, tasks, target = train.get(torch.randint(len(train), (cfg.batch_size,), generator=gen))
-        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.bf16):
-            pred = net(random_shift(frames, cfg.shift, gen), tasks)
-        loss = F.mse_loss(pred.float(), target)
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
-        sched.step()
-        losses.append(loss.item())
-        if step % 10 == 0:
-            bar.set_postfix(loss=f"{np.mean(losses[-10:]):.4f}")
-        names = ([f"step-{step:06d}"] if step in cfg.save_at else []) + ([FINAL] if step == cfg.steps else [])
-        if names:
-            meta = {**base, "step": step,
-                    "train_loss": float(np.mean(losses)),  # augmented batches since the previous checkpoint
-                    "test_loss": _mse(net, test, cfg.bf16) if test else None,
-                    "seconds": round(time.time() - t0, 1)}
-            for name in names:
-                saved.append({**meta, "name": name})
-                _save(out, name, net, saved[-1])
-            losses = []
+    with TrainLoop(net, cfg.steps, lr=cfg.lr, weight_decay=cfg.weight_decay, bf16=cfg.bf16, progress=progress,
+                   schedule=lambda opt: LambdaLR(opt, functools.partial(_lr_factor, cfg))) as loop:
+        while not loop.done:
+            frames, tasks, target = train.get(torch.randint(len(train), (cfg.batch_size,), generator=gen))
+            with loop.forward():
+                pred = net(random_shift(frames, cfg.shift, gen), tasks)
+            loss = F.mse_loss(pred.float(), target)
+            loop.update(loss)
+            losses.append(loss.item())
+            if loop.step % 10 == 0:
+                loop.postfix(loss=f"{np.mean(losses[-10:]):.4f}")
+            names = ([f"step-{loop.step:06d}"] if loop.step in cfg.save_at else []) + ([FINAL] if loop.done else [])
+            if names:
+                meta = {**base, "step": loop.step,
+                        "train_loss": float(np.mean(losses)),  # augmented batches since the previous checkpoint
+                        "test_loss": _mse(net, test, cfg.bf16) if test else None,
+                        "seconds": round(time.time() - t0, 1)}
+                for name in names:
+                    saved.append({**meta, "name": name})
+                    _save(out, name, net, saved[-1])
+                losses = []
     return saved
 
 

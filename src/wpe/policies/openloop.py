@@ -11,7 +11,8 @@ from typing import Any
 
 import numpy as np
 
-from wpe.policies.base import BAD_SPEC, EXHAUSTED, Policy, PolicyError, configure, scrub_spec
+from wpe.policies.base import BAD_SPEC, EXHAUSTED, Policy, PolicyError, configure
+from wpe.secrets import scrub_spec
 
 _ENDS = ("error", "hold", "zero")
 _WAVES = ("square", "sine", "const")

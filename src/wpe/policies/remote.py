@@ -41,9 +41,9 @@ from wpe.policies.base import (
     Policy,
     PolicyError,
     configure,
-    scrub_spec,
     validate_actions,
 )
+from wpe.secrets import scrub_spec
 
 # --- encodings --------------------------------------------------------------------------
 

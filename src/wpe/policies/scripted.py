@@ -10,7 +10,7 @@ import warnings
 
 import numpy as np
 
-from wpe.sim import Observation
+from wpe.sim.base import Observation
 from wpe.sim.gridworld import GridWorldConfig
 
 

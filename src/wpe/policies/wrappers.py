@@ -7,7 +7,8 @@ from typing import Any
 
 import numpy as np
 
-from wpe.policies.base import BAD_SPEC, Policy, PolicyError, configure, scrub_spec, validate_actions
+from wpe.policies.base import BAD_SPEC, Policy, PolicyError, configure, validate_actions
+from wpe.secrets import scrub_spec
 
 
 @dataclass

@@ -17,7 +17,13 @@ import numpy as np
 import scipy.stats
 
 from wpe import __version__
-from wpe.evaluation.agreement import METRICS, Agreement, Estimate, agreement, scatter_plot
+from wpe.evaluation.agreement import (
+    METRICS,
+    Agreement,
+    Estimate,
+    agreement,
+    scatter_plot,
+)
 from wpe.evaluation.evaluate import SIM_REWARD
 from wpe.evaluation.stats import GROUP_SIZE
 from wpe.io import write_bytes

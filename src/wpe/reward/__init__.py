@@ -1,5 +1,5 @@
 """Reward models that judge task success from video: a VLM judge, a learned classifier, the oracle."""
 
-from wpe.reward.base import OracleReward, RewardError, RewardModel, Verdict, make_reward
+from wpe.reward.base import OracleReward, RewardError, RewardModel, Verdict
 
-__all__ = ["RewardModel", "Verdict", "RewardError", "OracleReward", "make_reward"]
+__all__ = ["RewardModel", "Verdict", "RewardError", "OracleReward"]

@@ -1,12 +1,7 @@
 """The reward-model interface: a judge that says whether a video shows the task done.
 
-Specs name a reward model on the command line:
-
-    vlm                          GPT-4o at the OpenAI API
-    vlm:MODEL                    another model at the OpenAI API
-    vlm:MODEL@http://host:port/v1  any OpenAI-compatible server (vLLM, SGLang, Ollama)
-    classifier:PATH              a checkpoint written by `wpe train-reward`
-    oracle                       the episode's own success label (a validation baseline)
+Also its error type, the input checks every judge shares, and the oracle judge; spec strings
+that name a judge are parsed by `wpe.reward.factory`.
 """
 
 from __future__ import annotations
@@ -106,45 +101,3 @@ class OracleReward(RewardModel):
             Verdict(ep.success, None if ep.success is None else float(ep.success), {"source": "label"})
             for ep in episodes
         ]
-
-
-def make_reward(spec: str, **options: Any) -> RewardModel:
-    """Build a reward model from a spec (see the module doc); ``options`` go to the VLM config."""
-    kind, _, arg = spec.strip().partition(":")
-    if kind == "oracle" and not arg:
-        _no_options(spec, options)
-        return OracleReward()
-    if kind == "classifier":
-        if not arg:
-            raise RewardError(f"reward spec '{spec}': expected classifier:PATH")
-        _no_options(spec, options)
-        from wpe.reward.classifier import ClassifierReward
-
-        return ClassifierReward.load(arg)
-    if kind == "vlm":
-        from wpe.reward.vlm import VLMConfig, VLMReward
-
-        model, base_url = _split_model_url(arg)
-        cfg: dict[str, Any] = {"model": model} if model else {}
-        if base_url:
-            cfg["base_url"] = base_url
-        try:
-            config = VLMConfig(**cfg, **options)
-        except TypeError as e:
-            raise RewardError(f"reward spec '{spec}': {e}") from e
-        return VLMReward(config)
-    raise RewardError(f"unknown reward spec '{spec}': expected vlm[:MODEL[@URL]], classifier:PATH or oracle")
-
-
-def _split_model_url(arg: str) -> tuple[str, str]:
-    # Model names may hold ':' (Ollama's llava:13b), so the URL is found by its scheme.
-    for scheme in ("@http://", "@https://"):
-        i = arg.find(scheme)
-        if i >= 0:
-            return arg[:i], arg[i + 1 :]
-    return arg, ""
-
-
-def _no_options(spec: str, options: dict[str, Any]) -> None:
-    if options:
-        raise RewardError(f"reward spec '{spec}' takes no options, got {sorted(options)}")

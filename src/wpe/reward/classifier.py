@@ -19,12 +19,11 @@ written together atomically and loading never unpickles.
 
 from __future__ import annotations
 
-import contextlib
 import copy
 import json
 import math
 import time
-from collections.abc import Iterator, Sequence
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -35,12 +34,16 @@ import torch.nn.functional as F
 from safetensors import SafetensorError
 from safetensors.torch import safe_open, save_file
 from torch import nn
+from torch.optim.lr_scheduler import OneCycleLR
 from tqdm import tqdm
 
-from wpe.data.dataset import Dataset, EpisodeRecord, open_datasets
+from wpe.data.dataset import Dataset, EpisodeRecord
+from wpe.data.formats import open_datasets
 from wpe.errors import DatasetError
 from wpe.io import atomic_path
 from wpe.reward.base import RewardError, RewardModel, Verdict, check_text, check_video
+from wpe.torch_utils import bf16_autocast, conv_stage, torch_threads
+from wpe.train_loop import TrainLoop
 
 FORMAT = "wpe-reward-classifier"
 META_KEY = "wpe_config"
@@ -72,17 +75,12 @@ class ClassifierConfig:
             raise RewardError(f"classifier: need 0 < val_fraction < 1, 0 <= max_fpr <= 1, steps >= 1, got {self}")
 
 
-def _stage(cin: int, cout: int, patch: bool = False) -> nn.Module:
-    conv = nn.Conv2d(cin, cout, 4, stride=4) if patch else nn.Conv2d(cin, cout, 3, stride=2, padding=1)
-    return nn.Sequential(conv, nn.GroupNorm(8, cout), nn.SiLU())
-
-
 class VideoClassifier(nn.Module):
     def __init__(self, n_tasks: int, frames: int, resolution: int, width: int):
         super().__init__()
         w, d = width, 4 * width
         # A 4x4 patchify stem then two strided convs: R -> R/16, cheap enough for CPU training.
-        stages = [_stage(6, w, patch=True), _stage(w, 2 * w), _stage(2 * w, 2 * w)]
+        stages = [conv_stage(6, w, patch=True), conv_stage(w, 2 * w), conv_stage(2 * w, 2 * w)]
         self.encoder = nn.Sequential(*stages, nn.Flatten(), nn.Linear(2 * w * (resolution // 16) ** 2, d), nn.SiLU())
         self.pos = nn.Parameter(torch.zeros(frames, d))
         self.task = nn.Embedding(n_tasks, d)
@@ -198,29 +196,19 @@ def _logits(
 ) -> torch.Tensor:
     net.eval()
     out = []
-    with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+    with torch.no_grad(), bf16_autocast(videos.device, enabled=bf16):
         for i in range(0, len(videos), batch):
             out.append(net(videos[i : i + batch], tasks[i : i + batch]).float())
     return torch.cat(out) if out else torch.zeros(0)
 
 
-@contextlib.contextmanager
-def _torch_threads(n: int | None) -> Iterator[None]:
-    old = torch.get_num_threads()
-    if n:
-        torch.set_num_threads(n)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(old)
-
-
 def train_classifier(
-    data: str | Path | Sequence[str | Path], out: str | Path, config: ClassifierConfig | None = None, progress: bool = False
+    data: str | Path | Sequence[str | Path], out: str | Path, config: ClassifierConfig | None = None,
+    progress: bool = False,
 ) -> dict[str, Any]:
     """Train on a labelled dataset, calibrate and pick the threshold on validation, save to ``out``."""
     cfg = config or ClassifierConfig()
-    with _torch_threads(cfg.threads):
+    with torch_threads(cfg.threads):
         return _train(data, out, cfg, progress)
 
 
@@ -236,34 +224,11 @@ def _train(data: str | Path | Sequence[str | Path], out: str | Path, cfg: Classi
     t0 = time.time()
     vocab = {k: i for i, k in enumerate(sorted({task_key(r.task, r.instruction) for r in train} - {""}))}
     instructions = {r.instruction: task_key(r.task, r.instruction) for r in train if r.instruction and r.task}
-    xt, tt, yt = _load_set(ds, train, vocab, cfg, progress)
+    train_set = _load_set(ds, train, vocab, cfg, progress)
     xv, tv, yv = _load_set(ds, val, vocab, cfg, progress)
 
     net = VideoClassifier(len(vocab), cfg.frames, cfg.resolution, cfg.width)
-    opt = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
-    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=cfg.lr, total_steps=cfg.steps, pct_start=0.1)
-    gen = torch.Generator().manual_seed(cfg.seed)
-    best_loss, best_state, best_step = math.inf, copy.deepcopy(net.state_dict()), 0
-    order = torch.randperm(len(xt), generator=gen)
-    pos = 0
-    for step in tqdm(range(1, cfg.steps + 1), desc="train", unit="step", disable=not progress):
-        if pos + cfg.batch_size > len(order):  # a fresh shuffle each epoch
-            order, pos = torch.randperm(len(xt), generator=gen), 0
-        b = order[pos : pos + cfg.batch_size]
-        pos += cfg.batch_size
-        net.train()
-        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.bf16):
-            logits = net(xt[b], tt[b]).float()
-        loss = F.binary_cross_entropy_with_logits(logits, yt[b].float())
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
-        sched.step()
-        if step % cfg.eval_every == 0 or step == cfg.steps:
-            vloss = F.binary_cross_entropy_with_logits(_logits(net, xv, tv, cfg.bf16), yv.float()).item()
-            if vloss < best_loss:
-                best_loss, best_state, best_step = vloss, copy.deepcopy(net.state_dict()), step
-    net.load_state_dict(best_state)
+    best_loss, best_step = _fit(net, train_set, (xv, tv, yv), cfg, progress)
 
     lv, labels = _logits(net, xv, tv, cfg.bf16).numpy().astype(np.float64), yv.numpy()
     temperature = fit_temperature(lv, labels)
@@ -285,13 +250,41 @@ def _train(data: str | Path | Sequence[str | Path], out: str | Path, cfg: Classi
         "max_fpr": cfg.max_fpr,
         "bf16": cfg.bf16,
         "validation": validation,
-        "train": {"data": [str(p.path) for p in ds.parts], "episodes": len(train), "seconds": round(time.time() - t0, 1), **asdict(cfg)},
+        "train": {"data": [str(p.path) for p in ds.parts], "episodes": len(train),
+                  "seconds": round(time.time() - t0, 1), **asdict(cfg)},
     }
     with atomic_path(out, suffix=".safetensors") as tmp:
         save_file(
             {k: v.contiguous() for k, v in net.state_dict().items()}, str(tmp), metadata={META_KEY: json.dumps(meta)}
         )
     return meta
+
+
+def _fit(net: VideoClassifier, train: tuple[torch.Tensor, ...], val: tuple[torch.Tensor, ...], cfg: ClassifierConfig,
+         progress: bool) -> tuple[float, int]:
+    """Train on shuffled epochs of ``train`` (videos, tasks, labels), validating every ``eval_every``
+    steps; leaves ``net`` with the weights of the best validation loss and returns it and its step."""
+    (xt, tt, yt), (xv, tv, yv) = train, val
+    gen = torch.Generator().manual_seed(cfg.seed)
+    best_loss, best_state, best_step = math.inf, copy.deepcopy(net.state_dict()), 0
+    order = torch.randperm(len(xt), generator=gen)
+    pos = 0
+    with TrainLoop(net, cfg.steps, lr=cfg.lr, weight_decay=cfg.weight_decay, bf16=cfg.bf16, progress=progress,
+                   schedule=lambda opt: OneCycleLR(opt, max_lr=cfg.lr, total_steps=cfg.steps, pct_start=0.1)) as loop:
+        while not loop.done:
+            if pos + cfg.batch_size > len(order):  # a fresh shuffle each epoch
+                order, pos = torch.randperm(len(xt), generator=gen), 0
+            b = order[pos : pos + cfg.batch_size]
+            pos += cfg.batch_size
+            with loop.forward():
+                logits = net(xt[b], tt[b]).float()
+            loop.update(F.binary_cross_entropy_with_logits(logits, yt[b].float()))
+            if loop.due(cfg.eval_every):
+                vloss = F.binary_cross_entropy_with_logits(_logits(net, xv, tv, cfg.bf16), yv.float()).item()
+                if vloss < best_loss:
+                    best_loss, best_state, best_step = vloss, copy.deepcopy(net.state_dict()), loop.step
+    net.load_state_dict(best_state)
+    return best_loss, best_step
 
 
 class ClassifierReward(RewardModel):

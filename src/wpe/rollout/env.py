@@ -10,8 +10,8 @@ The interface (raw action units, frame skip, chunks, truncation, info keys, erro
   to start from, default 0; up to ``context`` earlier world-model frames and their recorded
   actions come along). Reset without either is an error. The first observation is the given
   frame itself, not its codec reconstruction, so it equals the simulator's.
-- Each step's raw actions are clipped to the training data's range (``config["data"]
-  ["action_low"/"action_high"]``), normalised with the run's normaliser and concatenated k at
+- Each step's raw actions are clipped to the training data's range (``config.data.action_low``
+  / ``action_high``), normalised with the run's normaliser and concatenated k at
   a time into world-model frame actions; the sliding-window sampler generates the frames with
   the KV cache, one block per chunk where the trained window allows (``horizon`` caps it),
   for all active rollouts in one batch; finished rollouts are left out of the batch.
@@ -36,11 +36,12 @@ from typing import Any
 import numpy as np
 import torch
 
+from wpe.data.actions import frame_actions
 from wpe.errors import DatasetError
+from wpe.model.run import WorldModel, load_world_model
 from wpe.rollout.base import RolloutError, RolloutVectorEnv, per_rollout
-from wpe.rollout.sampler import Rollouts, SamplerConfig, WindowSampler
-from wpe.training.checkpoint import WorldModel, load_world_model
-from wpe.training.clips import frame_actions
+from wpe.rollout.config import SamplerConfig
+from wpe.rollout.sampler import Rollouts, WindowSampler
 
 
 class WorldModelEnv(RolloutVectorEnv):
@@ -52,25 +53,16 @@ class WorldModelEnv(RolloutVectorEnv):
         num_envs: int = 1,
         *,
         max_steps: int = 150,
-        context: int | None = None,
-        horizon: int | None = None,
-        ddim_steps: int = 10,
-        lag: int = 1,
-        stabilization_t: int = 14,
-        use_cache: bool = True,
-        rolling_cache: bool = False,
-        action_guidance: float = 1.0,
-        precision: str = "fp32",
-        compile: bool = False,
+        sampler: SamplerConfig = SamplerConfig(),
         device: str | torch.device | None = None,
         dataset: Any = None,
         instruction: str = "",
         max_episode_steps: int | None = None,
     ):
         """``world_model``: a loaded `WorldModel` or a run directory. ``max_steps`` raw steps per
-        episode (``max_episode_steps``, gymnasium's name, overrides it). ``context``: c frames
-        per block (default min(4, window - 1)); ``horizon``: at most this many frames per block
-        (default: the chunk's, capped by the window). ``dataset``: a `Dataset` or path for
+        episode (``max_episode_steps``, gymnasium's name, overrides it). ``sampler``: how frames
+        are generated (its horizon caps a block; by default a block is the policy's chunk, up to
+        the window). ``dataset``: a `Dataset` or path for
         episode-id resets (default: the run's training data). ``instruction``: the default for
         resets from images."""
         if isinstance(world_model, (str, Path)):
@@ -80,20 +72,13 @@ class WorldModelEnv(RolloutVectorEnv):
             world_model.codec.to(device)
         self.wm = world_model
         self.device = next(world_model.model.parameters()).device
-        data = world_model.config["data"]
-        max_frames = world_model.model.config.max_frames
-        context = min(4, max_frames - 1) if context is None else context
+        data = world_model.config.data
         try:
-            self.sampler = WindowSampler.for_world_model(world_model, SamplerConfig(
-                context=context, horizon=horizon or 1, ddim_steps=ddim_steps, lag=lag,
-                stabilization_t=stabilization_t, use_cache=use_cache, rolling_cache=rolling_cache,
-                action_guidance=action_guidance, precision=precision, compile=compile))
+            self.sampler = WindowSampler.for_world_model(world_model, sampler)
         except ValueError as exc:
             raise RolloutError(self.name, None, str(exc)) from None
-        self.horizon = horizon
-        self._setup(num_envs, int(data["height"]), int(data["width"]), int(data["action_dim"]),
-                    world_model.frame_skip, max_episode_steps or max_steps, data.get("action_low"),
-                    data.get("action_high"), float(data.get("fps") or 10.0))
+        self._setup(num_envs, data.height, data.width, data.action_dim, data.frame_skip,
+                    max_episode_steps or max_steps, data.action_low, data.action_high, float(data.fps or 10.0))
         self.rollouts = Rollouts(self.sampler, self.num_envs)
         self.default_instruction = instruction
         self._dataset = dataset
@@ -106,7 +91,7 @@ class WorldModelEnv(RolloutVectorEnv):
     def dataset(self):
         """The dataset episode-id resets read (opened on first use)."""
         if self._dataset is None:
-            path = self.wm.config["data"].get("path")
+            path = self.wm.config.data.path
             if not path:
                 raise RolloutError(self.name, None, "no dataset for episode-id resets: pass dataset=")
             self._dataset = path
@@ -191,7 +176,7 @@ class WorldModelEnv(RolloutVectorEnv):
 
     def _advance(self, chunks: dict[int, np.ndarray]) -> dict[int, np.ndarray]:
         actions = {i: torch.from_numpy(self._normalise(a)).to(self.device) for i, a in chunks.items()}
-        new = self.rollouts.advance(actions, max_block=self.horizon)
+        new = self.rollouts.advance(actions, max_block=self.sampler.config.horizon)
         for i, z in new.items():
             self._video[i].extend([None] * len(z))
         idx = list(new)

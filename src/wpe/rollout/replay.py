@@ -10,6 +10,7 @@ actions it spans, concatenated (action_dim = k * A), so the dataset is self-cons
 
 from __future__ import annotations
 
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
@@ -20,13 +21,14 @@ from wpe.data.dataset import DatasetInfo
 from wpe.data.episode import Episode
 from wpe.data.native import NativeWriter
 from wpe.errors import DatasetError
+from wpe.model.run import load_world_model
+from wpe.rollout.config import SamplerConfig
 from wpe.rollout.env import WorldModelEnv
-from wpe.training.checkpoint import load_world_model
 
 
 def replay_dataset(run: str | Path, data: str | Path, out: str | Path, split: str = "test",
-                   episodes_per_task: int | None = None, batch_size: int = 8, precision: str = "bf16",
-                   ddim_steps: int = 10, progress: bool = True) -> int:
+                   episodes_per_task: int | None = None, batch_size: int = 8, sampler: SamplerConfig = SamplerConfig(),
+                   progress: bool = True) -> int:
     """Replay the labelled ``split`` episodes of ``data`` in the world model ``run`` into the native
     dataset ``out`` (resumable: replayed episodes are kept). Returns episodes written now."""
     wm = load_world_model(run)
@@ -45,7 +47,7 @@ def replay_dataset(run: str | Path, data: str | Path, out: str | Path, split: st
     info = DatasetInfo(fps=ds.info.fps / k, height=ds.info.height, width=ds.info.width, action_dim=k * ds.info.action_dim,
                        camera=ds.info.camera, source=f"world model {run}")
     writer = NativeWriter(out, info, {"writer": "wpe replay", "run": str(Path(run).resolve()), "data": str(ds.path),
-                                      "split": split, "ddim_steps": ddim_steps, "precision": precision})
+                                      "split": split, "sampler": asdict(sampler)})
     todo = [r for r in recs if not writer.has(r.episode_id)]
     for start in tqdm(range(0, len(todo), batch_size), desc="replay", unit="batch", disable=not progress):
         batch = todo[start : start + batch_size]
@@ -54,7 +56,7 @@ def replay_dataset(run: str | Path, data: str | Path, out: str | Path, split: st
         if steps < k:
             raise DatasetError(ds.path, f"episodes of {min(len(e) for e in episodes)} frames are shorter than one "
                                         f"world-model frame ({k} steps)", "frames")
-        env = WorldModelEnv(wm, len(batch), max_steps=steps, ddim_steps=ddim_steps, precision=precision, dataset=ds)
+        env = WorldModelEnv(wm, len(batch), max_steps=steps, sampler=sampler, dataset=ds)
         env.reset(seed=list(range(len(batch))), options={"episodes": [r.episode_id for r in batch]})
         for t in range(0, steps, k):
             env.step(np.stack([e.actions[t : t + k] for e in episodes]))

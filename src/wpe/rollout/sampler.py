@@ -30,71 +30,47 @@ dropout) runs each pass twice, once with the block's new actions and once with t
 and steps along v_free + w (v_actions - v_free): w > 1 makes the frames follow their actions more
 than the plain model does. The context keeps its actions in both passes, so both share its k/v.
 
+The settings are `wpe.rollout.config.SamplerConfig`, the DDIM step and the stabilisation
+`wpe.model.diffusion`'s, the cache a `wpe.model.kv_cache.KVCache`.
+
 `Rollouts` advances B independent rollouts together (each with its own history length, episode
 step, noise generator and done state): per block the rollouts that still need frames are
 gathered (index-selected) into one batch per (context length, block length, rolling-cache
 frames kept), so finished rollouts cost nothing. Noise comes from each rollout's own
 generator, so a rollout's frames do not depend on which other rollouts share its batch.
-
-`reference_block` is the naive baseline the benchmark compares against and nothing else uses.
 """
 
 from __future__ import annotations
 
 import contextlib
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 import torch
 from torch import Tensor
 
-from wpe.model.diffusion import CLEAN, Diffusion, ddim_sample, ddim_timesteps, rollout_schedule
-from wpe.model.dit import KV, DiT, apply_rope, rope_angles
+from wpe.model.diffusion import (
+    CLEAN,
+    Diffusion,
+    ddim_sample,
+    ddim_step,
+    rollout_schedule,
+    stabilize,
+)
+from wpe.model.dit import DiT
+from wpe.model.kv_cache import KVCache
+from wpe.rollout.config import SamplerConfig
 
 if TYPE_CHECKING:
-    from wpe.training.checkpoint import WorldModel
-
-PRECISIONS = ("fp32", "bf16")
-
-
-@dataclass(frozen=True)
-class SamplerConfig:
-    context: int = 4  # c: frames of context per block
-    horizon: int = 1  # h: frames generated per block by `generate` (open loop)
-    ddim_steps: int = 10
-    lag: int = 1  # pyramid schedule: frame j of a block starts j*lag steps later; 0 = all frames together
-    stabilization_t: int = 14
-    use_cache: bool = True
-    rolling_cache: bool = False  # keep context k/v across blocks (approximate, see the module doc); needs use_cache
-    precision: str = "fp32"  # "bf16": bf16 autocast around the network (CPU and CUDA)
-    compile: bool = False  # torch.compile the network (see benchmarks/rollout.py for whether it pays)
-    # Action guidance w: v = v(no new actions) + w * (v(actions) - v(no new actions)); 1 = off.
-    # Needs a model trained with action dropout; costs a second pass per step.
-    action_guidance: float = 1.0
-
-    def __post_init__(self) -> None:
-        if self.context < 1 or self.horizon < 1 or self.ddim_steps < 1 or self.lag < 0:
-            raise ValueError(
-                f"need context >= 1, horizon >= 1, ddim_steps >= 1 and lag >= 0, got context={self.context}, "
-                f"horizon={self.horizon}, ddim_steps={self.ddim_steps}, lag={self.lag}"
-            )
-        if self.rolling_cache and not self.use_cache:
-            raise ValueError("rolling_cache needs use_cache")
-        if not self.action_guidance >= 0:  # NaN too
-            raise ValueError(f"action_guidance must be >= 0 (1 = off), got {self.action_guidance}")
-        if self.precision not in PRECISIONS:
-            raise ValueError(f"precision must be one of {PRECISIONS}, got {self.precision!r}")
+    from wpe.model.run import WorldModel
 
 
 class WindowSampler:
     def __init__(self, model: DiT, diffusion: Diffusion, config: SamplerConfig):
-        window = config.context + config.horizon
-        if window > model.config.max_frames:
-            raise ValueError(
-                f"context {config.context} + horizon {config.horizon} = {window} exceeds the model's "
-                f"trained window of {model.config.max_frames} frames"
-            )
+        try:
+            config = config.for_window(model.config.max_frames)
+        except ValueError as exc:
+            raise ValueError(str(exc)) from None
         self.model, self.diffusion, self.config = model, diffusion, config
         self.frame_passes = 0  # frames run through the network (x batch), for benchmarks and tests
         self._net: Callable = model.forward_with_cache
@@ -106,8 +82,7 @@ class WindowSampler:
     def for_world_model(cls, wm: WorldModel, config: SamplerConfig) -> WindowSampler:
         """The sampler of a loaded run, refusing guidance for a network that never learned to
         predict without actions (action guidance would contrast it with an input it never saw)."""
-        dropout = float(wm.config.get("train", {}).get("action_dropout", 0.0))
-        if config.action_guidance != 1.0 and not dropout:
+        if config.action_guidance != 1.0 and not wm.config.action_dropout:
             raise ValueError(f"action_guidance {config.action_guidance} needs a world model trained with action "
                              "dropout (wpe train --action-dropout); this one was not (use 1)")
         return cls(wm.model, wm.diffusion, config)
@@ -116,17 +91,27 @@ class WindowSampler:
     def max_frames(self) -> int:
         return self.model.config.max_frames
 
-    def _autocast(self, device: torch.device) -> contextlib.AbstractContextManager:
+    @property
+    def guided(self) -> bool:
+        return self.config.action_guidance != 1.0
+
+    def autocast(self, device: torch.device) -> contextlib.AbstractContextManager:
         if self.config.precision == "bf16":
             return torch.autocast(device.type, dtype=torch.bfloat16)
         return contextlib.nullcontext()
 
+    def network(self, x: Tensor, t: Tensor, actions: Tensor, past_kv: KVCache | None = None,
+                action_mask: Tensor | None = None) -> tuple[Tensor, KVCache]:
+        """One counted pass of the network (`DiT.forward_with_cache`)."""
+        self.frame_passes += x.shape[0] * x.shape[1]
+        return self._net(x, t, actions, past_kv, action_mask)
+
     @torch.no_grad()
     def block(self, context: Tensor, context_actions: Tensor, actions: Tensor, noise: Tensor | None = None,
-              past_kv: list[KV] | None = None) -> tuple[Tensor, list[KV] | None]:
+              past_kv: KVCache | None = None) -> tuple[Tensor, KVCache | None]:
         """One block: ``context`` (B, u, C, h, w) clean latents with the actions that caused them,
         ``actions`` (B, n, A) for the n new frames; returns the n new latents and the context's
-        per-layer temporal k/v (None without the cache).
+        temporal k/v (None without the cache).
 
         ``past_kv`` (cache only): k/v of P earlier context frames, rotated to positions 0..P-1,
         that ``context`` follows (the rolling cache); the window is then P + u + n frames.
@@ -135,55 +120,46 @@ class WindowSampler:
         if past_kv is not None and not cfg.use_cache:
             raise ValueError("past_kv (the rolling cache) needs use_cache")
         b, n = actions.shape[:2]
-        c = context.shape[1] + (0 if past_kv is None else past_kv[0][0].shape[2])
+        c = context.shape[1] + (0 if past_kv is None else past_kv.frames)
         if c + n > self.max_frames:
             raise ValueError(f"block of {c} context + {n} new frames exceeds the model's trained window of "
                              f"{self.max_frames} frames")
         noise = torch.randn(b, n, *context.shape[2:], device=context.device) if noise is None else noise
         schedule = rollout_schedule(context.shape[1], n, cfg.ddim_steps, cfg.lag, self.diffusion.num_timesteps)
-        with self._autocast(context.device):
+        with self.autocast(context.device):
             if not cfg.use_cache:
                 all_actions = torch.cat([context_actions, actions], dim=1)
 
                 def model_fn(x: Tensor, t: Tensor) -> Tensor:
-                    return self._guided_net(x, t, all_actions, None, context.shape[1])[0]
+                    return self._guided(x, t, all_actions, None, context.shape[1])[0]
 
                 x = torch.cat([context, noise], dim=1)
                 return ddim_sample(model_fn, self.diffusion, x, schedule, cfg.stabilization_t)[:, c:], None
             return self._cached_block(context, context_actions, actions, noise, schedule[:, context.shape[1]:],
                                       past_kv)
 
-    def _net_counted(self, x: Tensor, t: Tensor, actions: Tensor, past_kv: list | None = None,
-                     action_mask: Tensor | None = None):
-        self.frame_passes += x.shape[0] * x.shape[1]
-        return self._net(x, t, actions, past_kv, action_mask)
-
-    @property
-    def guided(self) -> bool:
-        return self.config.action_guidance != 1.0
-
-    def _guided_net(self, x: Tensor, t: Tensor, actions: Tensor, past_kv: list[KV] | None,
-                    context: int) -> tuple[Tensor, list[KV]]:
+    def _guided(self, x: Tensor, t: Tensor, actions: Tensor, past_kv: KVCache | None,
+                context: int) -> tuple[Tensor, KVCache]:
         """v for x (B, T) whose first ``context`` frames are context, with action guidance.
 
         Guided, the batch runs twice in one pass: as given, and with the new frames' actions
         withheld (the context keeps its actions, so both halves share the context's k/v). The
-        returned k/v then hold both halves (2B rows per token, the conditional half first), as
+        returned k/v then hold both halves (2B batch elements, the conditional half first), as
         ``past_kv`` must. (The first pass thus computes the context twice; the two copies agree.)
         The action-free half withholds all of the block's new actions at once, a pattern per-frame
         action dropout trains with probability p^h: guidance suits h = 1 best.
         """
         if not self.guided:
-            return self._net_counted(x, t, actions, past_kv)
+            return self.network(x, t, actions, past_kv)
         b, n = x.shape[:2]
         mask = torch.ones(2 * b, n, dtype=torch.bool, device=x.device)
         mask[b:, context:] = False
-        out, kv = self._net_counted(torch.cat([x, x]), torch.cat([t, t]), torch.cat([actions, actions]), past_kv, mask)
+        out, kv = self.network(torch.cat([x, x]), torch.cat([t, t]), torch.cat([actions, actions]), past_kv, mask)
         cond, free = out[:b].float(), out[b:].float()  # combined in fp32: under bf16 the difference is small
         return free + self.config.action_guidance * (cond - free), kv
 
     def _cached_block(self, context: Tensor, context_actions: Tensor, actions: Tensor, x: Tensor,
-                      schedule: Tensor, past_kv: list[KV] | None) -> tuple[Tensor, list[KV]]:
+                      schedule: Tensor, past_kv: KVCache | None) -> tuple[Tensor, KVCache]:
         """DDIM over the new frames with the context (and finished new frames) in the KV cache.
 
         Exactly what ``ddim_sample`` computes on context + new frames (`block` without the
@@ -199,72 +175,56 @@ class WindowSampler:
         passes instead of (c + h)(S + h - 1) for S DDIM steps.
         The schedule steers the loop from the CPU, so on CUDA nothing waits for the device.
         """
-        diffusion, stab = self.diffusion, self.config.stabilization_t
+        stab = self.config.stabilization_t
         b, n = x.shape[:2]
-        p = 0 if past_kv is None else past_kv[0][0].shape[2]
-        c = p + context.shape[1]
+        u = context.shape[1]
+        p = 0 if past_kv is None else past_kv.frames
         schedule_dev = schedule.to(x.device)
-        t_ctx = torch.full((b, context.shape[1]), stab, device=x.device, dtype=torch.long)
-        x_ctx = diffusion.q_sample(context, t_ctx, torch.zeros_like(context))
-        context_kv: list[KV] | None = None
+        x_ctx, t_ctx = stabilize(self.diffusion, context, torch.full((b, u), CLEAN, device=x.device), stab)
+        context_kv: KVCache | None = None
         cached = 0  # new frames whose k/v are in past_kv
         if self.guided and past_kv is not None:  # both halves of the guided batch see the same context
-            past_kv = [(torch.cat([k, k]), torch.cat([v, v])) for k, v in past_kv]
+            past_kv = past_kv.repeat_batch(2)
         for step in range(len(schedule) - 1):
             t, t_next = schedule[step], schedule[step + 1]
             changing = torch.nonzero(t != t_next).flatten().tolist()
             if not changing:
                 continue
-            hi, lo = changing[-1] + 1, cached
-            clean = (t == CLEAN).tolist()
-            t_dev = schedule_dev[step]
-            clean_dev = t_dev == CLEAN
-            t_in = torch.where(clean_dev, torch.full_like(t_dev, stab), t_dev).expand(b, n)
-            x_in = torch.where(clean_dev.view(1, n, 1, 1, 1), diffusion.q_sample(x, t_in, torch.zeros_like(x)), x)
+            lo, hi = cached, changing[-1] + 1
+            t_dev = schedule_dev[step].expand(b, n)
+            x_in, t_in = stabilize(self.diffusion, x, t_dev, stab)
             xs, ts, acts = x_in[:, lo:hi], t_in[:, lo:hi], actions[:, lo:hi]
             first = context_kv is None  # the first pass also computes the context's k/v
             if first:
                 xs, ts, acts = torch.cat([x_ctx, xs], 1), torch.cat([t_ctx, ts], 1), torch.cat([context_actions, acts], 1)
-            out, kv = self._guided_net(xs, ts, acts, past_kv, context.shape[1] if first else 0)
+            out, kv = self._guided(xs, ts, acts, past_kv, u if first else 0)
             if first:
-                rows = kv[0][0].shape[0] // 2 if self.guided else kv[0][0].shape[0]  # the conditional half
-                context_kv = [(k[:rows, :, p:c], v[:rows, :, p:c]) for k, v in kv]
+                context_kv = kv.batch_range(0, b).frame_range(p, p + u)  # the conditional half
             v = out[:, -(hi - lo):].to(x.dtype)
-            xw, tw = x_in[:, lo:hi], t_in[:, lo:hi]
-            x0 = diffusion.x0_from_v(xw, tw, v)
-            eps = diffusion.eps_from_v(xw, tw, v)
-            x_next = diffusion.q_sample(x0, schedule_dev[step + 1, lo:hi].expand(b, hi - lo), eps)
-            hold = (schedule_dev[step, lo:hi] == schedule_dev[step + 1, lo:hi]).view(1, hi - lo, 1, 1, 1)
-            x = torch.cat([x[:, :lo], torch.where(hold, x[:, lo:hi], x_next), x[:, hi:]], 1)
+            stepped = ddim_step(self.diffusion, x[:, lo:hi], t_dev[:, lo:hi],
+                                schedule_dev[step + 1, lo:hi].expand(b, hi - lo), v)
+            x = torch.cat([x[:, :lo], stepped, x[:, hi:]], 1)
             # Cache every new frame that was already finished in this pass: the cache grows to the
             # context and new frames [0, finished).
             finished = lo
+            clean = (t == CLEAN).tolist()
             while finished < hi and clean[finished]:
                 finished += 1
-            past_kv = [(k[:, :, : c + finished], val[:, :, : c + finished]) for k, val in kv]
+            past_kv = kv.frame_range(0, p + u + finished)
             cached = finished
         return x, context_kv
 
     @torch.no_grad()
     def generate(self, context: Tensor, actions: Tensor, generator: torch.Generator | None = None) -> Tensor:
         """Open-loop rollout: ``context`` (B, c0, ...) latents, ``actions`` (B, c0 + N, A) for the
-        context frames and the N frames to generate; returns (B, N, ...) latents."""
+        context frames and the N frames to generate; returns (B, N, ...) latents, in blocks of at
+        most ``config.horizon`` frames."""
         b, c0 = context.shape[:2]
         rollouts = Rollouts(self, b, generator=generator)
         for i in range(b):
             rollouts.reset(i, context[i], actions[i, :c0])
         new = rollouts.advance({i: actions[i, c0:] for i in range(b)}, max_block=self.config.horizon)
         return torch.stack([new[i] for i in range(b)])
-
-
-def _rotate(kv: list[KV], start: int, sign: int) -> list[KV]:
-    """Keys rotated by ``sign`` x their temporal positions start, start+1, ... (values unchanged):
-    sign -1 takes keys out of the window they were computed in, +1 puts them into a new one."""
-    out = []
-    for k, v in kv:  # in fp32: bf16 keys would pick up rounding error on each rotation
-        angles = rope_angles(torch.arange(start, start + k.shape[2], device=k.device), k.shape[-1])
-        out.append((apply_rope(k.float(), sign * angles).to(k.dtype), v))
-    return out
 
 
 class Rollouts:
@@ -287,7 +247,7 @@ class Rollouts:
         self._actions: list[list[Tensor]] = [[] for _ in range(num)]
         self._generators: list[torch.Generator | None] = [None] * num
         self._shared_generator = generator  # for rollouts reset without a seed
-        self._kv: list[list[KV] | None] = [None] * num  # rolling cache: k/v of frames [end - F, end) of the history
+        self._kv: list[KVCache | None] = [None] * num  # rolling cache: k/v of frames [end - F, end) of the history
         self._kv_end = [0] * num
         self.model_calls = 0  # blocks run (one batched model pass sequence each), for tests and reports
 
@@ -320,7 +280,7 @@ class Rollouts:
         the oldest c - u of the window, u >= 1 being those generated since the last block."""
         kv = self._kv[index]
         need = c - (len(self._latents[index]) - self._kv_end[index])
-        return need if kv is not None and 0 < need <= kv[0][0].shape[2] else 0
+        return need if kv is not None and 0 < need <= kv.frames else 0
 
     @torch.no_grad()
     def advance(self, actions: Mapping[int, Tensor], max_block: int | None = None) -> dict[int, Tensor]:
@@ -363,60 +323,17 @@ class Rollouts:
         empty = next(iter(self._latents[i][0] for i in actions), None)
         return {i: torch.stack(f) if f else empty.new_zeros((0, *empty.shape)) for i, f in out.items()}
 
-    def _gather_kv(self, idx: list[int], kept: int) -> list[KV]:
+    def _gather_kv(self, idx: list[int], kept: int) -> KVCache:
         """The rolling cache's last ``kept`` frames of each rollout, batched and rotated to 0..kept-1."""
-        layers = []
-        for layer in range(len(self._kv[idx[0]])):
-            k = torch.cat([self._kv[i][layer][0][:, :, -kept:] for i in idx])
-            v = torch.cat([self._kv[i][layer][1][:, :, -kept:] for i in idx])
-            layers.append((k, v))
-        return _rotate(layers, 0, +1)
+        latest = [self._kv[i] for i in idx]
+        return KVCache.join([kv.frame_range(kv.frames - kept, kv.frames) for kv in latest]).positioned(0, +1)
 
-    def _store_kv(self, idx: list[int], context_kv: list[KV], kept: int, c: int) -> None:
+    def _store_kv(self, idx: list[int], context_kv: KVCache, kept: int, c: int) -> None:
         """Add the k/v of the block's new context frames (positions kept..c-1) to each rollout's
         rolling cache, unrotated, keeping the last c frames."""
-        unrotated = _rotate(context_kv, kept, -1)
-        tokens = unrotated[0][0].shape[0] // len(idx)
+        unrotated = context_kv.positioned(kept, -1)
         for row, i in enumerate(idx):
-            rows = slice(row * tokens, (row + 1) * tokens)
-            fresh = [(k[rows], v[rows]) for k, v in unrotated]
-            if kept:  # torch.cat copies
-                fresh = [(torch.cat([ok, k], 2)[:, :, -c:], torch.cat([ov, v], 2)[:, :, -c:])
-                         for (ok, ov), (k, v) in zip(self._kv[i], fresh)]
-            else:  # copies, not views pinning the whole batch's tensors
-                fresh = [(k.clone(), v.clone()) for k, v in fresh]
-            self._kv[i] = fresh
+            fresh = unrotated.batch_range(row, row + 1)
+            # Copies either way (cat copies), not views pinning the whole batch's tensors.
+            self._kv[i] = self._kv[i].then(fresh, keep=c) if kept else fresh.clone()
             self._kv_end[i] = len(self._latents[i])  # the cache ends where this block's context ends
-
-
-# --- the naive reference (benchmarks only) ---------------------------------------------------
-
-
-@torch.no_grad()
-def reference_block(sampler: WindowSampler, context: Tensor, context_actions: Tensor, actions: Tensor,
-                    noise: Tensor | None = None, generator: torch.Generator | None = None) -> Tensor:
-    """REFERENCE ONLY (benchmarks/rollout.py): the naive algorithm diffusion forcing improves on.
-
-    Every block re-denoises the whole window: context and new frames are noised jointly to the
-    same level at every DDIM step (the context by re-noising its true latents, "replacement"
-    conditioning), nothing is held clean and nothing is cached, so each block costs
-    ``ddim_steps`` passes over all c + n frames. Returns the n new latents.
-    """
-    cfg, diffusion = sampler.config, sampler.diffusion
-    b, n = actions.shape[:2]
-    c = context.shape[1]
-    shape = (b, n, *context.shape[2:])
-    x_new = torch.randn(shape, device=context.device, generator=generator) if noise is None else noise
-    ctx_noise = torch.randn(context.shape, device=context.device, generator=generator)
-    all_actions = torch.cat([context_actions, actions], dim=1)
-    levels = ddim_timesteps(cfg.ddim_steps, diffusion.num_timesteps).flip(0).to(context.device)  # 999 .. -1
-    with sampler._autocast(context.device):
-        for t, t_next in zip(levels[:-1], levels[1:]):
-            tt = torch.full((b, c + n), int(t), device=context.device, dtype=torch.long)
-            x = torch.cat([diffusion.q_sample(context, tt[:, :c], ctx_noise), x_new], dim=1)
-            v = sampler._net_counted(x, tt, all_actions)[0].to(x.dtype)
-            x0 = diffusion.x0_from_v(x, tt, v)[:, c:]
-            eps = diffusion.eps_from_v(x, tt, v)[:, c:]
-            t_n = torch.full((b, n), int(t_next), device=context.device, dtype=torch.long)
-            x_new = diffusion.q_sample(x0, t_n, eps) if int(t_next) != CLEAN else x0
-    return x_new

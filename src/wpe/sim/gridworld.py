@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from wpe.data.episode import MASK_BACKGROUND, MASK_OBJECT, MASK_ROBOT
-from wpe.sim import Observation, checked_action
+from wpe.sim.base import Observation, checked_action
 
 # Square colours, pairwise at least 127 apart in some channel so noisy frames still classify.
 PALETTE = np.array(

@@ -19,7 +19,7 @@ from metaworld.env_dict import ALL_V3_ENVIRONMENTS_GOAL_OBSERVABLE
 
 from wpe.data.episode import MASK_BACKGROUND, MASK_OBJECT, MASK_ROBOT
 from wpe.errors import WpeError
-from wpe.sim import Observation, checked_action
+from wpe.sim.base import Observation, checked_action
 
 INSTRUCTIONS: dict[str, str] = {
     "assembly-v3": "pick up the nut and place it onto the peg",

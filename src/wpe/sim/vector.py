@@ -19,12 +19,15 @@ segmentation masks where ``masks=True``.
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from wpe.rollout.base import RolloutError, RolloutVectorEnv
 from wpe.sim.metaworld import INSTRUCTIONS, MetaWorldConfig, MetaWorldSim
+
+if TYPE_CHECKING:
+    from wpe.model.run import WorldModel
 
 
 class MetaWorldVectorEnv(RolloutVectorEnv):
@@ -67,16 +70,14 @@ class MetaWorldVectorEnv(RolloutVectorEnv):
         self._masks: list[list[np.ndarray]] = [[] for _ in range(b)]
 
     @classmethod
-    def from_world_model(cls, world_model: Any, num_envs: int = 1, task: str | Sequence[str] = "reach-v3",
+    def from_world_model(cls, world_model: WorldModel, num_envs: int = 1, task: str | Sequence[str] = "reach-v3",
                          **kwargs: Any) -> MetaWorldVectorEnv:
         """The simulator a world model was trained on: its resolution, camera and frame skip."""
-        config = world_model.config if hasattr(world_model, "config") else world_model
-        data = config["data"]
-        if data["height"] != data["width"]:
+        data = world_model.config.data
+        if data.height != data.width:
             raise RolloutError(cls.name, None, f"Meta-World renders square frames; the world model wants "
-                                               f"{data['height']}x{data['width']}")
-        kw = {"frame_skip": int(data["frame_skip"]), "resolution": int(data["height"]),
-              "camera": data.get("camera") or "corner2", **kwargs}
+                                               f"{data.height}x{data.width}")
+        kw = {"frame_skip": data.frame_skip, "resolution": data.height, "camera": data.camera or "corner2", **kwargs}
         return cls(num_envs, task, **kw)
 
     def _start(self, indices: list[int], seeds: list[int], options: dict[str, Any]) -> dict[int, tuple[np.ndarray, str]]:

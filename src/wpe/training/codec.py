@@ -10,12 +10,13 @@ from pathlib import Path
 import numpy as np
 import torch
 import torch.nn.functional as F
-from tqdm import tqdm
+from torch.optim.lr_scheduler import CosineAnnealingLR
 
 from wpe.data import open_dataset
 from wpe.errors import WpeError
 from wpe.io import write_json
 from wpe.model.codecs import ConvAutoencoder, frames_to_unit
+from wpe.train_loop import TrainLoop
 
 
 @dataclass
@@ -73,31 +74,26 @@ def train_codec(data: str | Path, out: str | Path, cfg: CodecTrainConfig, progre
     val = val_all[rng.choice(len(val_all), size=min(cfg.val_frames, len(val_all)), replace=False)]
     codec = ConvAutoencoder(cfg.downsample, cfg.latent_channels, cfg.base_channels)
     codec.latent_shape(dataset.info.height, dataset.info.width)
-    opt = torch.optim.AdamW(codec.parameters(), lr=cfg.lr, weight_decay=0.0)
-    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, cfg.steps, eta_min=cfg.lr * 0.05)
     history = []
     start = time.perf_counter()
-    bar = tqdm(range(cfg.steps), desc="train-codec", unit="step", disable=not progress)
-    for step in bar:
-        x = frames_to_unit(torch.from_numpy(train[rng.integers(len(train), size=cfg.batch_size)]))
-        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.precision == "bf16"):
-            rec = codec(x)
-        loss = F.mse_loss(rec.float(), x) + 0.1 * F.l1_loss(rec.float(), x)
-        if not torch.isfinite(loss):
-            raise WpeError(f"codec loss is {loss.item()} at step {step}; try a lower --lr")
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
-        sched.step()
-        bar.set_postfix(loss=f"{loss.item():.4f}")
-        if (step + 1) % cfg.val_every == 0 or step + 1 == cfg.steps:
-            codec.eval()
-            val_psnr = psnr(reconstruction_mse(codec, val))
-            codec.train()
-            history.append({"step": step + 1, "val_psnr": val_psnr, "seconds": time.perf_counter() - start})
-            bar.write(f"step {step + 1}: val PSNR {val_psnr:.2f} dB")
+    with TrainLoop(codec, cfg.steps, lr=cfg.lr, weight_decay=0.0, bf16=cfg.precision == "bf16",
+                   schedule=lambda opt: CosineAnnealingLR(opt, cfg.steps, eta_min=cfg.lr * 0.05),
+                   desc="train-codec", progress=progress) as loop:
+        while not loop.done:
+            x = frames_to_unit(torch.from_numpy(train[rng.integers(len(train), size=cfg.batch_size)]))
+            with loop.forward():
+                rec = codec(x)
+            loss = F.mse_loss(rec.float(), x) + 0.1 * F.l1_loss(rec.float(), x)
+            loop.update(loss, check=_check_finite)
+            loop.postfix(loss=f"{loss.item():.4f}")
+            if loop.due(cfg.val_every):
+                codec.eval()
+                val_psnr = psnr(reconstruction_mse(codec, val))
+                history.append({"step": loop.step, "val_psnr": val_psnr, "seconds": time.perf_counter() - start})
+                loop.write(f"step {loop.step}: val PSNR {val_psnr:.2f} dB")
     codec.eval()
-    codec.fit_latent_scale(torch.from_numpy(train[rng.choice(len(train), size=min(512, len(train)), replace=False)])[None])
+    scale_frames = train[rng.choice(len(train), size=min(512, len(train)), replace=False)]
+    codec.fit_latent_scale(torch.from_numpy(scale_frames)[None])
     result = {
         "config": asdict(cfg),
         "val_psnr": psnr(reconstruction_mse(codec, val)),
@@ -110,3 +106,8 @@ def train_codec(data: str | Path, out: str | Path, cfg: CodecTrainConfig, progre
     codec.save(out)
     write_json(Path(out) / "train_metrics.json", result)
     return result
+
+
+def _check_finite(loss: torch.Tensor, grad_norm: torch.Tensor | None, step: int) -> None:
+    if not torch.isfinite(loss):
+        raise WpeError(f"codec loss is {loss.item()} at step {step}; try a lower --lr")

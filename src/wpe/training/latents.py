@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import hashlib
-import json
 import os
 from pathlib import Path
 
@@ -14,8 +13,8 @@ from torch import Tensor
 from tqdm import tqdm
 
 from wpe.data.dataset import Dataset
-from wpe.io import atomic_path
 from wpe.errors import DatasetError
+from wpe.io import atomic_path
 from wpe.model.codecs import FrameCodec
 
 DEFAULT_CACHE = Path(os.environ.get("WPE_CACHE", Path.home() / ".cache" / "wpe")) / "latents"

@@ -11,8 +11,13 @@ import pytest
 from PIL import Image
 
 from wpe.cli.main import main
-from wpe.evaluation.action_encoding import ActionEncodingStudyConfig, ActionEncodingStudyError, position_errors, score
 from wpe.sim.gridworld import GridWorld, GridWorldConfig
+from wpe.studies.action_encoding import (
+    ActionEncodingStudyConfig,
+    ActionEncodingStudyError,
+    position_errors,
+    score,
+)
 
 
 def _frames(grid: GridWorldConfig, positions: list) -> tuple[np.ndarray, np.ndarray]:

@@ -40,10 +40,11 @@ from scipy.ndimage import gaussian_filter
 
 from wpe.data.episode import Episode
 from wpe.errors import WpeError
-from wpe.evaluation.fidelity import (FidelityConfig, FidelityReport, jsonable, moving_region, nanmean, ratio,
-                                     reconstruct, region_mse)
+from wpe.model.run import WorldModel
 from wpe.sim.vector import MetaWorldVectorEnv
-from wpe.training.checkpoint import WorldModel
+from wpe.studies.common import jsonable, nanmean, ratio
+from wpe.studies.fidelity import FidelityConfig, FidelityReport, reconstruct
+from wpe.studies.metrics import moving_region, region_mse
 
 REPLAY_TOLERANCE = 1e-5  # max |state difference|: the replay must be the recording's trajectory
 MAX_BLUR = 16.0  # largest Gaussian sigma (pixels) the blurred following model searches

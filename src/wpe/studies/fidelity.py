@@ -1,10 +1,9 @@
 """How faithfully the world model follows actions: open-loop rollouts against the true video.
 
-Every figure comes with the repeat-last-frame baseline (the last context frame held still),
-which a static scene makes hard to beat on whole-frame error. The moving region (pixels
-where the true frame differs from the last context frame, plus the robot arm) is where a
-model that ignores its actions cannot hide; swapping in another episode's actions measures
-whether the model listens to them at all.
+Every figure (`wpe.studies.metrics`) comes with the repeat-last-frame baseline (the last
+context frame held still), which a static scene makes hard to beat on whole-frame error; the
+moving region is where a model that ignores its actions cannot hide, and swapping in another
+episode's actions measures whether the model listens to them at all.
 
 `FidelityReport.to_json`, `codec_floor`, `plot_error_vs_time` and `format_table` are the
 outputs `wpe fidelity` and `benchmarks/world_model_targets.py` share.
@@ -12,43 +11,48 @@ outputs `wpe fidelity` and `benchmarks/world_model_targets.py` share.
 
 from __future__ import annotations
 
-import warnings
-from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import torch
-from pytorch_msssim import ssim
 
-from wpe.data.episode import MASK_OBJECT, MASK_ROBOT, Episode
+from wpe.data.actions import frame_actions
+from wpe.data.episode import Episode
 from wpe.data.video import write_video
 from wpe.errors import WpeError
-from wpe.io import atomic_path, write_bytes, write_json
-from wpe.rollout.sampler import SamplerConfig, WindowSampler
-from wpe.training.checkpoint import WorldModel
-from wpe.training.clips import frame_actions
-
-
-@dataclass(frozen=True)
-class FidelityConfig:
-    context: int = 4  # world-model frames of true context
-    frames: int = 32  # frames generated open-loop after the context
-    horizon: int = 1
-    ddim_steps: int = 10
-    precision: str = "bf16"
-    rolling_cache: bool = False  # keep context k/v across blocks (approximate; wpe.rollout.sampler)
-    action_guidance: float = 1.0  # > 1 follows the actions more (needs a model trained with action dropout)
-    moving_threshold: float = 0.1  # max-channel |true - last context| in [0, 1] that counts as moving
-    batch: int = 16
-    seed: int = 0
-    start: int = 0  # world-model frames skipped before the context (aligns targets across contexts)
-    lpips: bool = False  # also LPIPS, from local weights (wpe.evaluation.lpips)
+from wpe.io import atomic_path
+from wpe.model.run import WorldModel
+from wpe.rollout.config import OPEN_LOOP, SamplerConfig
+from wpe.rollout.sampler import WindowSampler
+from wpe.studies.common import jsonable, nanmean, ratio
+from wpe.studies.metrics import frame_metrics
 
 
 class FidelityError(WpeError, ValueError):
     """Episodes or settings a fidelity run cannot use."""
+
+
+@dataclass(frozen=True)
+class FidelityConfig:
+    frames: int = 32  # frames generated open-loop after the context
+    sampler: SamplerConfig = OPEN_LOOP  # its context is the true frames each rollout starts from
+    moving_threshold: float = 0.1  # max-channel |true - last context| in [0, 1] that counts as moving
+    batch: int = 16
+    seed: int = 0
+    start: int = 0  # world-model frames skipped before the context (aligns targets across contexts)
+    lpips: bool = False  # also LPIPS, from local weights (wpe.studies.lpips)
+
+    def __post_init__(self) -> None:
+        if self.sampler.context is None:
+            raise FidelityError("fidelity needs an explicit sampler context: the true frames each rollout starts from")
+        if self.frames < 1 or self.start < 0:
+            raise FidelityError(f"need frames >= 1 and start >= 0, got frames={self.frames}, start={self.start}")
+
+    @property
+    def context(self) -> int:
+        """World-model frames of true context."""
+        return self.sampler.context
 
 
 def frames_needed(cfg: FidelityConfig, frame_skip: int) -> int:
@@ -77,9 +81,7 @@ def episode_view(wm: WorldModel, ep: Episode, cfg: FidelityConfig) -> EpisodeVie
 
 def _sampler(wm: WorldModel, cfg: FidelityConfig) -> WindowSampler:
     try:
-        return WindowSampler.for_world_model(wm, SamplerConfig(
-            context=cfg.context, horizon=cfg.horizon, ddim_steps=cfg.ddim_steps, precision=cfg.precision,
-            rolling_cache=cfg.rolling_cache, action_guidance=cfg.action_guidance))
+        return WindowSampler.for_world_model(wm, cfg.sampler)
     except ValueError as exc:
         raise FidelityError(str(exc)) from None
 
@@ -97,53 +99,6 @@ def generate(wm: WorldModel, sampler: WindowSampler, context: np.ndarray, action
         gen = sampler.generate(z, a, generator=g)
         out.append(wm.codec.decode(gen.float()).cpu().numpy())
     return np.concatenate(out)
-
-
-def _masked_mse(err: np.ndarray, mask: np.ndarray) -> np.ndarray:
-    """err (B, T, H, W) squared error averaged over channels; mask bool (B, T, H, W) -> (B, T), NaN where empty."""
-    n = mask.sum(axis=(-1, -2))
-    with np.errstate(invalid="ignore", divide="ignore"):
-        return np.where(n > 0, (err * mask).sum(axis=(-1, -2)) / n, np.nan)
-
-
-def _squared_error(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """uint8 (..., H, W, 3) pair -> squared error in [0, 1] units averaged over channels (..., H, W)."""
-    return ((a.astype(np.float32) / 255 - b.astype(np.float32) / 255) ** 2).mean(-1)
-
-
-def moving_region(true: np.ndarray, last: np.ndarray, masks: np.ndarray | None, threshold: float) -> np.ndarray:
-    """bool (B, T, H, W): where uint8 ``true`` (B, T, H, W, 3) differs from the last context
-    frame ``last`` (B, H, W, 3) by more than ``threshold`` in some channel, plus the robot arm."""
-    moving = np.abs(true.astype(np.float32) / 255 - last[:, None].astype(np.float32) / 255).max(-1) > threshold
-    return moving | (masks == MASK_ROBOT) if masks is not None else moving
-
-
-def region_mse(a: np.ndarray, b: np.ndarray, region: np.ndarray) -> np.ndarray:
-    """MSE (B, T) between uint8 frame sets (B, T, H, W, 3) inside ``region``; NaN where it is empty."""
-    return _masked_mse(_squared_error(a, b), region)
-
-
-def frame_metrics(pred: np.ndarray, true: np.ndarray, last: np.ndarray, masks: np.ndarray | None,
-                  moving_threshold: float, lpips: Callable | None = None) -> dict[str, np.ndarray]:
-    """Per-episode, per-frame metrics (B, T) of uint8 predictions against the truth; ``lpips``
-    maps two (N, 3, H, W) batches in [0, 1] to (N,) distances."""
-    p, t = pred.astype(np.float32) / 255, true.astype(np.float32) / 255
-    err = _squared_error(pred, true)
-    mse = err.mean(axis=(-1, -2))
-    moving = moving_region(true, last, masks, moving_threshold)
-    out = {"mse": mse, "psnr": 10 * np.log10(1.0 / np.maximum(mse, 1e-10)), "moving_mse": _masked_mse(err, moving)}
-    b, n = mse.shape
-    xs = torch.from_numpy(p.reshape(b * n, *p.shape[2:])).permute(0, 3, 1, 2)
-    ys = torch.from_numpy(t.reshape(b * n, *t.shape[2:])).permute(0, 3, 1, 2)
-    win = min(11, p.shape[2] - (p.shape[2] + 1) % 2)  # odd, no larger than the frame
-    out["ssim"] = ssim(xs, ys, data_range=1.0, size_average=False, win_size=win).numpy().reshape(b, n)
-    if lpips is not None:
-        with torch.no_grad():
-            out["lpips"] = lpips(xs, ys).numpy().reshape(b, n)
-    if masks is not None:
-        out["arm_mse"] = _masked_mse(err, masks == MASK_ROBOT)
-        out["object_mse"] = _masked_mse(err, masks == MASK_OBJECT)
-    return out
 
 
 @dataclass
@@ -195,28 +150,6 @@ class FidelityReport:
         return paths
 
 
-def nanmean(v: np.ndarray, axis: int | None = None) -> np.ndarray:
-    """Mean over the defined values; NaN, without a warning, where none is (no arm in view)."""
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)
-        return np.nanmean(v, axis=axis)
-
-
-def ratio(a: float, b: float) -> float:
-    return a / b if b > 0 else float("nan")
-
-
-def jsonable(obj: Any) -> Any:
-    """``obj`` with NaN/inf floats replaced by None (strict JSON has no NaN)."""
-    if isinstance(obj, dict):
-        return {k: jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [jsonable(v) for v in obj]
-    if isinstance(obj, (float, np.floating)):
-        return float(obj) if np.isfinite(obj) else None
-    return obj
-
-
 def _swap_partners(episodes: list[Episode]) -> list[int | None]:
     """For each episode, the next episode of the same task (cyclically); None if it is alone."""
     partners: list[int | None] = []
@@ -227,18 +160,10 @@ def _swap_partners(episodes: list[Episode]) -> list[int | None]:
 
 
 def fidelity(wm: WorldModel, episodes: list[Episode], cfg: FidelityConfig, swap: bool = True) -> FidelityReport:
-    window = wm.model.config.max_frames
-    if min(cfg.context, cfg.horizon, cfg.frames, cfg.ddim_steps) < 1 or cfg.start < 0:
-        raise FidelityError(f"need context, horizon, frames and ddim_steps >= 1 and start >= 0, got context="
-                            f"{cfg.context}, horizon={cfg.horizon}, frames={cfg.frames}, ddim_steps={cfg.ddim_steps}, "
-                            f"start={cfg.start}")
-    if cfg.context + cfg.horizon > window:
-        raise FidelityError(f"context {cfg.context} + horizon {cfg.horizon} exceeds the model's trained window of "
-                            f"{window} frames (config.json: model.max_frames)")
     sampler = _sampler(wm, cfg)  # before loading anything, so bad sampling settings fail at once
     perceptual = None
     if cfg.lpips:  # before generating, so missing weights fail at once
-        from wpe.evaluation.lpips import LPIPS
+        from wpe.studies.lpips import LPIPS
 
         perceptual = LPIPS.load()
     views = [v for v in (episode_view(wm, ep, cfg) for ep in episodes) if v is not None]
@@ -299,7 +224,9 @@ TABLE_METRICS = ("mse", "psnr", "ssim", "moving_mse", "arm_mse", "object_mse", "
 
 def plot_error_vs_time(per_frame: dict[str, list], path: str | Path) -> None:
     """PNG of each metric against the generated frame: model, repeat-last baseline, swapped actions."""
-    from matplotlib.figure import Figure  # no pyplot: no global state, no display needed
+    from matplotlib.figure import (
+        Figure,  # no pyplot: no global state, no display needed
+    )
 
     metrics = [m for m in ERROR_PLOTS if f"model/{m}" in per_frame]
     fig = Figure(figsize=(4.5 * len(metrics), 3.6), dpi=100)
@@ -330,13 +257,3 @@ def format_table(summary: dict) -> str:
     ratios = ("mse_ratio", "moving_mse_ratio", "action_sensitivity")
     lines.append("  ".join(f"{r} {cell(r)}" for r in ratios if r in summary))
     return "\n".join(lines)
-
-
-def write_study(out: str | Path, name: str, result: dict, table: str,
-                plot: Callable[[dict, Path], None]) -> list[Path]:
-    """A study's report files: OUT/NAME.json (``result``), NAME.md (``table``) and NAME.png (``plot``)."""
-    paths = [Path(out) / f"{name}.{ext}" for ext in ("json", "md", "png")]
-    write_json(paths[0], result)
-    write_bytes(paths[1], table.encode())
-    plot(result, paths[2])
-    return paths

@@ -11,7 +11,7 @@ from wpe.cli.main import main
 from wpe.collect import CollectConfig, collect
 from wpe.data import open_dataset
 from wpe.model.codecs import IdentityCodec
-from wpe.training.world_model import TrainConfig, TrainingError, subset_episodes
+from wpe.training.config import TrainConfig, TrainingError, subset_episodes
 
 
 @pytest.fixture(scope="module")

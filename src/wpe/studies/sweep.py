@@ -28,17 +28,18 @@ import numpy as np
 
 from wpe.data.episode import MASK_ROBOT
 from wpe.errors import WpeError
-from wpe.evaluation.fidelity import jsonable
 from wpe.io import atomic_path
+from wpe.model.run import WorldModel
+from wpe.rollout.config import SamplerConfig
 from wpe.rollout.env import WorldModelEnv
 from wpe.sim.metaworld import MetaWorldSim
 from wpe.sim.vector import MetaWorldVectorEnv
-from wpe.training.checkpoint import WorldModel
+from wpe.studies.common import jsonable
 
 SIGNS = (1, -1)
 DISTANCE = "arm-masked MSE over the union of the two true final frames' arm masks (whole-frame MSE where empty)"
 DISPLACEMENT = ("not reported: the centroid of changed pixels does not track the sweep direction even on the "
-                "simulator's frames (see wpe.evaluation.sweep)")
+                "simulator's frames (see wpe.studies.sweep)")
 
 
 class SweepError(WpeError):
@@ -51,8 +52,7 @@ class SweepConfig:
     seeds: tuple[int, ...] = (0, 1)
     amplitude: float = 1.0
     frames: int = 8  # world-model frames per sweep
-    ddim_steps: int = 10
-    precision: str = "bf16"
+    sampler: SamplerConfig = SamplerConfig()
 
     def __post_init__(self) -> None:
         if not self.seeds or self.frames < 1 or not self.amplitude > 0:
@@ -101,7 +101,7 @@ def generated_sweeps(wm: WorldModel, start: np.ndarray, cfg: SweepConfig) -> tup
     batch, and the action values clipped to the training data's range (S, D, 2)."""
     k, d = wm.frame_skip, MetaWorldSim.action_dim
     rows = [(s, dim, sign) for s in range(len(cfg.seeds)) for dim in range(d) for sign in SIGNS]
-    env = WorldModelEnv(wm, len(rows), max_steps=cfg.frames * k, ddim_steps=cfg.ddim_steps, precision=cfg.precision)
+    env = WorldModelEnv(wm, len(rows), max_steps=cfg.frames * k, sampler=cfg.sampler)
     try:
         env.reset(seed=list(range(len(rows))), options={"frames": start[[s for s, _, _ in rows]]})
         chunk = np.stack([_chunk(dim, sign, cfg, k) for _, dim, sign in rows])
@@ -163,7 +163,9 @@ def format_table(result: dict) -> str:
 
 def contact_sheet(result: dict, true: np.ndarray, gen: np.ndarray, path: str | Path, seed_index: int = 0) -> None:
     """PNG: for each sweep of one seed, a row of true frames and a row of generated frames over time."""
-    from matplotlib.figure import Figure  # no pyplot: no global state, no display needed
+    from matplotlib.figure import (
+        Figure,  # no pyplot: no global state, no display needed
+    )
 
     rows, labels = [], []
     for x in result["sweeps"]:

@@ -18,9 +18,10 @@ from pathlib import Path
 import numpy as np
 
 from wpe.data.episode import Episode
-from wpe.evaluation.fidelity import FidelityConfig, FidelityError, fidelity, jsonable
 from wpe.io import atomic_path
-from wpe.training.checkpoint import WorldModel
+from wpe.model.run import WorldModel
+from wpe.studies.common import jsonable
+from wpe.studies.fidelity import FidelityConfig, FidelityError, fidelity
 
 METRICS = ("arm_mse", "mse", "moving_mse")
 
@@ -47,7 +48,8 @@ class ContextHorizonConfig:
         return max((c for c in self.contexts for h in self.horizons if self.skipped(c, h, window) is None), default=0)
 
     def cell_config(self, c: int, h: int, window: int) -> FidelityConfig:
-        return replace(self.base, context=c, horizon=h, start=self.max_context(window) - c)
+        return replace(self.base, sampler=replace(self.base.sampler, context=c, horizon=h),
+                       start=self.max_context(window) - c)
 
 
 def context_horizon(wm: WorldModel, episodes: list[Episode], cfg: ContextHorizonConfig) -> dict:
@@ -109,7 +111,9 @@ def _num(v: float | None) -> str:
 
 def heatmap(result: dict, path: str | Path) -> None:
     """PNG: the model's headline metric per (c, h); cells not run are blank and labelled."""
-    from matplotlib.figure import Figure  # no pyplot: no global state, no display needed
+    from matplotlib.figure import (
+        Figure,  # no pyplot: no global state, no display needed
+    )
 
     m, cs, hs = result["metric"], result["contexts"], result["horizons"]
     cells = [[_cell(result, c, h) for h in hs] for c in cs]

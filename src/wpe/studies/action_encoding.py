@@ -14,7 +14,7 @@ cover their range, and with n > 1 every square moves), ``episodes`` scenes each;
 scene is a test scene. One world-model frame is one gridworld step (frame skip 1).
 
 Scoring: each test episode is generated open-loop from its first ``context`` frames under its
-true actions (`wpe.evaluation.fidelity.fidelity`), and in every generated frame each square's
+true actions (`wpe.studies.fidelity.fidelity`), and in every generated frame each square's
 position is measured from the pixels (`wpe.sim.gridworld.square_positions`) and compared with
 the true position (the episode's simulator states): the Euclidean distance in pixels between
 measured and true top-left corners. A square whose colour is not found in a generated frame is
@@ -41,14 +41,18 @@ import numpy as np
 from wpe.collect import CollectConfig, collect
 from wpe.data.episode import Episode
 from wpe.errors import WpeError
-from wpe.evaluation.fidelity import FidelityConfig, fidelity, frames_needed, jsonable
-from wpe.evaluation.heldout import heldout_episodes
 from wpe.io import atomic_path
 from wpe.model.codecs import IdentityCodec
 from wpe.model.presets import ACTION_ENCODINGS, DiTConfig
+from wpe.model.run import WorldModel, load_world_model
+from wpe.rollout.config import SamplerConfig
 from wpe.sim.gridworld import PALETTE, GridWorldConfig, square_positions
-from wpe.training.checkpoint import WorldModel, load_world_model
-from wpe.training.world_model import TrainConfig, ensure_trained
+from wpe.studies.common import jsonable
+from wpe.studies.fidelity import FidelityConfig, fidelity, frames_needed
+from wpe.studies.heldout import heldout_episodes
+from wpe.studies.validation import FidelityValidation
+from wpe.training.config import TrainConfig
+from wpe.training.world_model import ensure_trained
 
 ERROR = "Euclidean distance (px) between each square's top-left corner measured in the frame and the true one"
 MISS = "a square whose colour is not found in a frame counts as the frame diagonal"
@@ -114,8 +118,8 @@ class ActionEncodingStudyConfig:
                 "action_decimals": self.action_decimals}
 
     def fidelity_config(self) -> FidelityConfig:
-        return FidelityConfig(context=self.context, frames=self.frames, horizon=1, ddim_steps=self.ddim_steps,
-                              precision=self.precision, seed=self.seed)
+        sampler = SamplerConfig(context=self.context, horizon=1, ddim_steps=self.ddim_steps, precision=self.precision)
+        return FidelityConfig(frames=self.frames, sampler=sampler, seed=self.seed)
 
 
 # --- scoring ---------------------------------------------------------------------------------
@@ -197,7 +201,7 @@ def train_config(cfg: ActionEncodingStudyConfig, encoding: str) -> TrainConfig:
 def action_encoding_study(cfg: ActionEncodingStudyConfig, out: str | Path, device: str = "cpu",
                           progress: bool = True) -> dict:
     """Collect, train every (n, encoding) model, score them; writes nothing but the data and runs
-    under ``out`` (`wpe.evaluation.fidelity.write_study` writes the report files)."""
+    under ``out`` (`wpe.studies.fidelity.write_study` writes the report files)."""
     out = Path(out)
     codec = out / "codec"
     if not (codec / "codec.json").is_file():
@@ -209,7 +213,8 @@ def action_encoding_study(cfg: ActionEncodingStudyConfig, out: str | Path, devic
         episodes = None
         for encoding in cfg.encodings:
             run = out / "runs" / f"n{n}-{encoding}"
-            trained = ensure_trained(data, codec, run, train_config(cfg, encoding), out / "cache", progress)
+            trained = ensure_trained(data, codec, run, train_config(cfg, encoding), out / "cache", progress,
+                                     validate=FidelityValidation(data))
             wm = load_world_model(run, device=device)
             if episodes is None:
                 need = frames_needed(cfg.fidelity_config(), wm.frame_skip)
@@ -263,7 +268,9 @@ def format_table(result: dict) -> str:
 
 def plot(result: dict, path: str | Path) -> None:
     """PNG: position error against the generated frame, per encoding and the baseline; a panel per n."""
-    from matplotlib.figure import Figure  # no pyplot: no global state, no display needed
+    from matplotlib.figure import (
+        Figure,  # no pyplot: no global state, no display needed
+    )
 
     entries = result["squares"]
     fig = Figure(figsize=(4.8 * len(entries), 3.8), dpi=100)

@@ -23,9 +23,8 @@ from wpe.data import open_dataset
 from wpe.data.dataset import Dataset
 from wpe.data.episode import MASK_OBJECT, Episode
 from wpe.errors import DatasetError
-from wpe.evaluation.fidelity import FidelityError
-from wpe.training.checkpoint import WorldModel
-from wpe.training.world_model import _check_data
+from wpe.model.run import WorldModel
+from wpe.studies.fidelity import FidelityError
 
 MASKS_KEY = "masks"
 
@@ -72,6 +71,6 @@ def heldout_episodes(wm: WorldModel, data: str | Path, split: str = "test", per_
                      masks_dir: str | Path | None = None) -> list[Episode]:
     """Load the picked episodes of ``data``, after checking its resolution and action dim against the run."""
     ds = open_dataset(data)
-    _check_data(wm.config, ds.info, Path(data))
+    wm.config.data.check(ds.info, data)
     episodes = [ds.load(eid) for eid in select_episodes(ds, split, per_task, min_length)]
     return episodes if masks_dir is None else [with_mask_file(ep, masks_dir) for ep in episodes]

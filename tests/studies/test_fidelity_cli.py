@@ -16,9 +16,11 @@ from wpe.collect import CollectConfig, collect
 from wpe.data import open_dataset
 from wpe.data.episode import MASK_ROBOT
 from wpe.data.video import read_video
-from wpe.evaluation.lpips import BACKBONE, CHANNELS, HEADS, LPIPS
 from wpe.model.codecs import IdentityCodec
-from wpe.training.world_model import TrainConfig, train
+from wpe.rollout.config import SamplerConfig
+from wpe.studies.lpips import BACKBONE, CHANNELS, HEADS, LPIPS
+from wpe.training.config import TrainConfig
+from wpe.training.world_model import train
 
 FAST = ["--ddim-steps", "2", "--precision", "fp32"]
 
@@ -184,16 +186,24 @@ def test_sweep_compares_each_direction_with_the_simulator(mw_run, tmp_path, caps
 
 
 def test_swap_reference_replays_the_swaps_in_the_simulator(mw_run):
-    from wpe.evaluation.fidelity import FidelityConfig, episode_view, fidelity, frame_metrics
-    from wpe.evaluation.swap_reference import (MAX_BLUR, SwapReferenceError, _blur, simulate_report, simulated_swaps,
-                                               swap_reference, swapped_actions)
-    from wpe.training.checkpoint import load_world_model
-    from wpe.training.clips import frame_actions
+    from wpe.data.actions import frame_actions
+    from wpe.model.run import load_world_model
+    from wpe.studies.fidelity import FidelityConfig, episode_view, fidelity
+    from wpe.studies.metrics import frame_metrics
+    from wpe.studies.swap_reference import (
+        MAX_BLUR,
+        SwapReferenceError,
+        _blur,
+        simulate_report,
+        simulated_swaps,
+        swap_reference,
+        swapped_actions,
+    )
 
     wm = load_world_model(mw_run)
     ds = open_dataset(_data(mw_run))
     episodes = [ds.load(i) for i in ds.episode_ids("train") + ds.episode_ids("test")]  # two reach scenes
-    cfg = FidelityConfig(context=2, frames=3, ddim_steps=2, precision="fp32")
+    cfg = FidelityConfig(frames=3, sampler=SamplerConfig(context=2, horizon=1, ddim_steps=2, precision="fp32"))
     report = fidelity(wm, episodes, cfg)
     ref = swap_reference(wm, episodes, report)
     assert ref["pairs"] == 2 and ref["replay_state_error"] == 0.0
@@ -241,19 +251,19 @@ def test_swap_reference_replays_the_swaps_in_the_simulator(mw_run):
     assert np.array_equal(own["swapped"][0], own["own"][0, cfg.context:])
     assert (own["swapped"][1] != own["own"][1, cfg.context:]).any()
     # The state check also covers a one-frame context (the switch at the reset).
-    assert simulated_swaps(wm, episodes, [(0, 1)], FidelityConfig(context=1, frames=3))["state_error"][0] == 0
+    assert simulated_swaps(wm, episodes, [(0, 1)], FidelityConfig(frames=3, sampler=SamplerConfig(context=1, horizon=1)))["state_error"][0] == 0
     # A recording the simulator does not reproduce (here: the wrong seed) is refused by name.
     wrong = [episodes[0].__class__(**{**vars(episodes[0]), "seed": episodes[0].seed + 1}), episodes[1]]
     with pytest.raises(SwapReferenceError, match=f"does not reproduce episode {episodes[0].episode_id}"):
         swap_reference(wm, wrong, report)
     for c in (1, 2):  # also when the switch is the reset itself
-        bad = simulated_swaps(wm, wrong, [(0, 1)], FidelityConfig(context=c, frames=3))["state_error"][0]
+        bad = simulated_swaps(wm, wrong, [(0, 1)], FidelityConfig(frames=3, sampler=SamplerConfig(context=c, horizon=1)))["state_error"][0]
         assert bad > 1e-3
 
 
 def test_first_sigma_finds_the_blur_that_gives_an_error(mw_run):
-    from wpe.evaluation.fidelity import region_mse
-    from wpe.evaluation.swap_reference import MAX_BLUR, _blur, _first_sigma
+    from wpe.studies.metrics import region_mse
+    from wpe.studies.swap_reference import MAX_BLUR, _blur, _first_sigma
 
     ds = open_dataset(_data(mw_run))
     frames = ds.load(ds.episode_ids("train")[0]).frames[None, :8]  # real rendered frames
@@ -274,14 +284,15 @@ def test_first_sigma_finds_the_blur_that_gives_an_error(mw_run):
 def test_swapped_rollouts_share_the_sampling_noise_of_their_own(mw_run):
     """An episode swapped with a copy of itself is rolled out exactly as under its own actions,
     also when an unpaired episode comes first (the swapped rollouts are not a shifted batch)."""
-    from wpe.evaluation.fidelity import FidelityConfig, fidelity
-    from wpe.training.checkpoint import load_world_model
+    from wpe.model.run import load_world_model
+    from wpe.studies.fidelity import FidelityConfig, fidelity
 
     wm = load_world_model(mw_run)
     ds = open_dataset(_data(mw_run))
     first, second = (ds.load(i) for i in ds.episode_ids("train") + ds.episode_ids("test"))
     alone = replace(second, task="another-task")
     twin = replace(first, episode_id=first.episode_id + "-twin")
-    report = fidelity(wm, [alone, first, twin], FidelityConfig(context=2, frames=3, ddim_steps=2, precision="fp32"))
+    report = fidelity(wm, [alone, first, twin], FidelityConfig(frames=3, sampler=SamplerConfig(
+        context=2, horizon=1, ddim_steps=2, precision="fp32")))
     assert report.paired == [1, 2] and report.partners == [2, 1]
     np.testing.assert_array_equal(report.swapped_generated, report.generated[[1, 2]])

@@ -19,12 +19,15 @@ from pathlib import Path
 
 import numpy as np
 
-from wpe.data.dataset import open_datasets
-from wpe.evaluation.fidelity import FidelityConfig, FidelityError, fidelity, frames_needed, jsonable
-from wpe.evaluation.heldout import heldout_episodes
+from wpe.data.formats import open_datasets
 from wpe.io import atomic_path
-from wpe.training.checkpoint import load_world_model
-from wpe.training.world_model import TrainConfig, ensure_trained, subset_episodes
+from wpe.model.run import load_world_model
+from wpe.studies.common import jsonable
+from wpe.studies.fidelity import FidelityConfig, FidelityError, fidelity, frames_needed
+from wpe.studies.heldout import heldout_episodes
+from wpe.studies.validation import FidelityValidation
+from wpe.training.config import TrainConfig, subset_episodes
+from wpe.training.world_model import ensure_trained
 
 # Summary figures in the table and plot: (key in the fidelity summary, heading).
 COLUMNS = (("model/mse", "MSE"), ("baseline/mse", "MSE repeat-last"), ("model/psnr", "PSNR dB"),
@@ -54,7 +57,7 @@ def data_size_study(data: str | Path, codec: str | Path, out: str | Path, cfg: D
     for fraction in sorted(cfg.fractions):
         run = out / "runs" / f"fraction-{fraction:g}"
         tcfg = replace(cfg.train, train_fraction=fraction)
-        trained = ensure_trained(data, codec, run, tcfg, progress=progress)
+        trained = ensure_trained(data, codec, run, tcfg, progress=progress, validate=FidelityValidation(data))
         wm = load_world_model(run, device=device)
         if episodes is None:
             need = frames_needed(cfg.fidelity, wm.frame_skip)
@@ -74,7 +77,7 @@ def data_size_study(data: str | Path, codec: str | Path, out: str | Path, cfg: D
 
 def format_table(result: dict) -> str:
     lines = [f"Open-loop fidelity on {len(result['test_episodes'])} held-out episodes of {result['data']} "
-             f"({result['config']['fidelity']['context']} context frames, {result['config']['fidelity']['frames']} "
+             f"({result['config']['fidelity']['sampler']['context']} context frames, {result['config']['fidelity']['frames']} "
              f"generated), one recipe ({result['config']['train']['steps']} steps) per training fraction.", "",
              "| fraction | train episodes | train frames | " + " | ".join(h for _, h in COLUMNS) + " |",
              "|---" * (3 + len(COLUMNS)) + "|"]
@@ -87,7 +90,9 @@ def format_table(result: dict) -> str:
 
 def plot(result: dict, path: str | Path) -> None:
     """PNG: whole-frame and moving-region MSE against the generated frame, one line per fraction."""
-    from matplotlib.figure import Figure  # no pyplot: no global state, no display needed
+    from matplotlib.figure import (
+        Figure,  # no pyplot: no global state, no display needed
+    )
 
     fig = Figure(figsize=(9.5, 3.6), dpi=100)
     for i, (metric, title) in enumerate((("mse", "whole-frame MSE"), ("moving_mse", "moving-region MSE"))):

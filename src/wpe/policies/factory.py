@@ -1,0 +1,97 @@
+"""The spec-string factory: ``make_policy`` builds the policy a spec names.
+
+Each scheme lives in its own module, imported only when a spec uses it (remote clients and
+torch load slowly); those modules depend on ``wpe.policies.base`` alone, never on this one.
+
+Spec grammar (``make_policy``)::
+
+    spec     := wrapper ":" spec | base
+    wrapper  := "noise(" SIGMA ["," opt]* ")"        Gaussian action noise, clipped
+              | "chunk(" K ["," opt]* ")"            re-plan every K steps
+    base     := "openpi:" WS_URL ["?" query]         openpi websocket policy server
+              | "http:" HTTP_URL ["?" query]         OpenVLA-style JSON /act server
+              | "replay:" [opt ("," opt)*]           recorded actions from ctx["actions"]
+              | "sweep:" opt ("," opt)*              one action dimension at a time
+              | "random:" [opt ("," opt)*]           uniform actions
+              | "bc:" PATH ["?" query]               image behaviour-cloning checkpoint (wpe train-policy)
+              | "suite:" NAME ["?root=" DIR]         a policy of a benchmark suite by name (wpe.policies.suite)
+              | ["py:"] MODULE.PATH ":" FACTORY ["?" query]   factory(**query)
+    opt      := KEY "=" VALUE
+    query    := KEY "=" VALUE ("&" KEY "=" VALUE)*
+
+The options of each are the fields of its config dataclass: ``NoiseConfig`` and
+``ChunkConfig`` (``wpe.policies.wrappers``), ``OpenPIConfig`` and ``HttpConfig``
+(``wpe.policies.remote``), ``ReplayConfig``, ``SweepConfig`` and ``RandomConfig``
+(``wpe.policies.openloop``) and ``BCPolicyConfig`` (``wpe.policies.bc``); an unknown option
+is refused with the valid list. Values are parsed as int, float, ``true``/``false``/``none``,
+else kept as strings. The scheme names above are reserved; ``py:`` forces an import path
+whose module has one of those names. Options in a URL's ``?query`` configure the client and
+are not sent to the server. Examples::
+
+    noise(0.3,seed=1):chunk(4):openpi:ws://localhost:8000?resize=224x224&timeout=5
+    http:http://gpu-box:8000/act?unnorm_key=bridge_orig
+    sweep:dim=2,amp=0.5,period=20
+    bc:runs/bc/step-000300.safetensors?device=cpu
+    mypkg.policies:make_policy?checkpoint=runs/a&temperature=0.0
+"""
+
+from __future__ import annotations
+
+import re
+from typing import Any
+
+from wpe.policies.base import BAD_SPEC, Policy, PolicyError, parse_options, split_url
+
+_WRAPPER = re.compile(r"^(noise|chunk)\(([^()]*)\):(.+)$", re.S)
+_IMPORT = re.compile(r"^([A-Za-z_][\w.]*):([A-Za-z_]\w*)(?:\?(.*))?$", re.S)
+_SCHEMES = ("openpi", "http", "replay", "sweep", "random", "bc", "suite", "py")
+
+
+def make_policy(spec: str, **ctx: Any) -> Policy:
+    """Build the policy ``spec`` names (grammar in the module docstring).
+
+    ``ctx`` carries what a spec string cannot: ``action_dim`` (sweep, random, and shape
+    checks of remote replies), ``actions`` (replay: an array (T, A), or a mapping of
+    arrays picked with ``key=``), ``seed`` (default seed of wrappers and open-loop policies).
+    """
+    spec = spec.strip()
+    if m := _WRAPPER.match(spec):
+        from wpe.policies import wrappers
+
+        kind, args, inner = m.groups()
+        return wrappers.build(kind, spec, *parse_options(args, ",", spec), make_policy(inner, **ctx), ctx)
+    scheme, colon, rest = spec.partition(":")
+    if not colon:
+        raise PolicyError(spec, BAD_SPEC, "expected SCHEME:... or MODULE.PATH:FACTORY")
+    if scheme in ("openpi", "http"):
+        from wpe.policies import remote
+
+        url, opts = split_url(rest, spec)
+        return remote.build(scheme, spec, url, opts, ctx)
+    if scheme in ("replay", "sweep", "random"):
+        from wpe.policies import openloop
+
+        args, opts = parse_options(rest, ",", spec)
+        if args:
+            raise PolicyError(spec, BAD_SPEC, f"{scheme} options must be key=value, got {args}")
+        return openloop.build(scheme, spec, opts, ctx)
+    if scheme == "bc":
+        from wpe.policies import bc
+
+        path, opts = split_url(rest, spec)
+        return bc.build(spec, path, opts, ctx)
+    if scheme == "suite":
+        from wpe.policies.suite import policy_spec
+
+        name, opts = split_url(rest, spec)
+        return make_policy(policy_spec(spec, name, opts), **ctx)
+    target = rest if scheme == "py" else spec
+    if m := _IMPORT.match(target):
+        from wpe.policies import adapters
+
+        module, factory, query = m.groups()
+        _, opts = split_url("?" + (query or ""), spec)
+        return adapters.from_import_path(module, factory, opts, spec)
+    raise PolicyError(
+        spec, BAD_SPEC, f"unknown scheme {scheme!r}; expected one of {list(_SCHEMES)} or MODULE.PATH:FACTORY[?k=v]"
+    )
