@@ -5,7 +5,7 @@ STAMP := $(VENV)/.installed-dev
 export MUJOCO_GL ?= egl
 DEMO_OUT ?= demo_out
 
-.PHONY: demo test setup bench clean
+.PHONY: demo test format setup bench clean
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || python3 -m venv $(VENV)
@@ -19,7 +19,13 @@ demo: $(STAMP)
 	$(VENV)/bin/wpe demo --out $(DEMO_OUT)
 
 test: $(STAMP)
+	$(VENV)/bin/ruff check src tests benchmarks
+	$(VENV)/bin/ruff format --check src tests benchmarks
 	$(VENV)/bin/pytest -q
+
+format: $(STAMP)  # apply the formatter and the linter's safe fixes
+	$(VENV)/bin/ruff format src tests benchmarks
+	$(VENV)/bin/ruff check --fix src tests benchmarks
 
 bench: $(STAMP)
 	$(PY) benchmarks/collect.py

@@ -76,7 +76,9 @@ def main() -> None:
     e2e = {}
     for workers in (1, 2):
         with tempfile.TemporaryDirectory() as d:
-            cfg = CollectConfig(env="metaworld", tasks=TASKS, noise=(0.1,), episodes=2, max_steps=args.steps, workers=workers)
+            cfg = CollectConfig(
+                env="metaworld", tasks=TASKS, noise=(0.1,), episodes=2, max_steps=args.steps, workers=workers
+            )
             r = collect(cfg, d, progress=False)
             e2e[f"workers={workers}"] = r.frames / r.seconds
 

@@ -16,8 +16,14 @@ from wpe.rollout.sampler import WindowSampler
 
 
 @torch.no_grad()
-def reference_block(sampler: WindowSampler, context: Tensor, context_actions: Tensor, actions: Tensor,
-                    noise: Tensor | None = None, generator: torch.Generator | None = None) -> Tensor:
+def reference_block(
+    sampler: WindowSampler,
+    context: Tensor,
+    context_actions: Tensor,
+    actions: Tensor,
+    noise: Tensor | None = None,
+    generator: torch.Generator | None = None,
+) -> Tensor:
     """The n new latents of one block, with ``sampler``'s network, schedule and precision."""
     cfg, diffusion = sampler.config, sampler.diffusion
     b, n = actions.shape[:2]

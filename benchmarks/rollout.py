@@ -44,9 +44,9 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from reference_sampler import reference_block
 from torch.utils.flop_counter import FlopCounterMode
 
+from reference_sampler import reference_block
 from wpe.data.actions import ActionNormalizer
 from wpe.io import write_json
 from wpe.model.codecs import ConvAutoencoder
@@ -73,8 +73,21 @@ def sync(device: torch.device) -> None:
 
 
 class _MallInfo2(ctypes.Structure):
-    _fields_ = [(name, ctypes.c_size_t) for name in ("arena", "ordblks", "smblks", "hblks", "hblkhd", "usmblks",
-                                                    "fsmblks", "uordblks", "fordblks", "keepcost")]
+    _fields_ = [
+        (name, ctypes.c_size_t)
+        for name in (
+            "arena",
+            "ordblks",
+            "smblks",
+            "hblks",
+            "hblkhd",
+            "usmblks",
+            "fsmblks",
+            "uordblks",
+            "fordblks",
+            "keepcost",
+        )
+    ]
 
 
 def _heap_reader():
@@ -90,6 +103,7 @@ def _heap_reader():
         in_use()
         return in_use, "heap in use (mallinfo2)"
     except (AttributeError, OSError, TypeError):
+
         def rss() -> int:
             with open("/proc/self/statm") as fh:
                 return int(fh.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
@@ -176,8 +190,9 @@ def frame_passes(method: str, c: int, h: int, steps: int, lag: int) -> int:
     return {"cached": c + new, "rolling": min(h, c) + new, "uncached": (c + h) * rows, "naive": (c + h) * steps}[method]
 
 
-def time_blocks(sampler: WindowSampler, method: str, b: int, c: int, h: int, blocks: int, device: torch.device,
-                seed: int = 0) -> tuple[float, float, int]:
+def time_blocks(
+    sampler: WindowSampler, method: str, b: int, c: int, h: int, blocks: int, device: torch.device, seed: int = 0
+) -> tuple[float, float, int]:
     """Seconds for ``blocks`` blocks of B x h frames (after one untimed warm-up block, which also
     fills the rolling cache), peak MiB, and the frames the network processed."""
     cfg = sampler.model.config
@@ -187,6 +202,7 @@ def time_blocks(sampler: WindowSampler, method: str, b: int, c: int, h: int, blo
     hist_a = torch.randn(b, c, cfg.action_dim, generator=g).to(device)
     acts = torch.randn(b, h, cfg.action_dim, generator=g).to(device)
     if method == "naive":
+
         def run_block() -> None:
             reference_block(sampler, hist, hist_a, acts)
     else:
@@ -225,9 +241,19 @@ def throughput_grid(args: argparse.Namespace, device: torch.device, peaks: dict[
             sec, _, _ = time_blocks(replace_cfg(probe, ddim_steps=1, use_cache=False), "uncached", 4, 1, 1, 1, device)
             t_pass = sec / (4 * 2)
             for method in args.methods:
-                sampler = WindowSampler(model, diffusion, SamplerConfig(
-                    context=max(args.contexts), horizon=1, ddim_steps=args.ddim_steps, lag=args.lag,
-                    use_cache=method != "uncached", rolling_cache=method == "rolling", precision=precision))
+                sampler = WindowSampler(
+                    model,
+                    diffusion,
+                    SamplerConfig(
+                        context=max(args.contexts),
+                        horizon=1,
+                        ddim_steps=args.ddim_steps,
+                        lag=args.lag,
+                        use_cache=method != "uncached",
+                        rolling_cache=method == "rolling",
+                        precision=precision,
+                    ),
+                )
                 for b in args.batches:
                     for c in args.contexts:
                         for h in args.horizons:
@@ -240,15 +266,24 @@ def throughput_grid(args: argparse.Namespace, device: torch.device, peaks: dict[
                                 continue
                             seconds, mib, done = time_blocks(sampler, method, b, c, h, args.blocks, device)
                             achieved = flops * done / seconds
-                            rows.append({**key, "frames_per_s": b * h * args.blocks / seconds,
-                                         "seconds": seconds, "peak_mib": mib,
-                                         "passes_per_frame": done / (b * h * args.blocks),
-                                         "gflop_per_frame": flops * done / (b * h * args.blocks) / 1e9,
-                                         "achieved_tflops": achieved / 1e12,
-                                         "fraction_of_matmul_peak": achieved / peaks[precision]})
-                            print(f"{preset} {precision} {method:8s} B={b:2d} c={c} h={h}: "
-                                  f"{rows[-1]['frames_per_s']:9.2f} frames/s, {mib:7.1f} MiB, "
-                                  f"{rows[-1]['fraction_of_matmul_peak']:.1%} of peak", flush=True)
+                            rows.append(
+                                {
+                                    **key,
+                                    "frames_per_s": b * h * args.blocks / seconds,
+                                    "seconds": seconds,
+                                    "peak_mib": mib,
+                                    "passes_per_frame": done / (b * h * args.blocks),
+                                    "gflop_per_frame": flops * done / (b * h * args.blocks) / 1e9,
+                                    "achieved_tflops": achieved / 1e12,
+                                    "fraction_of_matmul_peak": achieved / peaks[precision],
+                                }
+                            )
+                            print(
+                                f"{preset} {precision} {method:8s} B={b:2d} c={c} h={h}: "
+                                f"{rows[-1]['frames_per_s']:9.2f} frames/s, {mib:7.1f} MiB, "
+                                f"{rows[-1]['fraction_of_matmul_peak']:.1%} of peak",
+                                flush=True,
+                            )
     return rows, skipped
 
 
@@ -284,14 +319,18 @@ def derived(rows: list[dict], steps: int, lag: int) -> dict:
         ceiling = frame_passes("uncached", 8, 1, steps, lag) / frame_passes(method, 8, 1, steps, lag)
         for tag, ratio in out[f"{method}_over_uncached"].items():
             if "/c=8/h=1" in tag:
-                targets[f"{method}/{tag}"] = {"over_uncached": ratio, "frame_pass_ceiling": ceiling,
-                                              "meets_5x": ratio >= 5}
+                targets[f"{method}/{tag}"] = {
+                    "over_uncached": ratio,
+                    "frame_pass_ceiling": ceiling,
+                    "meets_5x": ratio >= 5,
+                }
     out["target_c8_h1_5x"] = targets
     return out
 
 
-def sampler_fidelity(model: DiT, diffusion: Diffusion, codec, device: torch.device, frames: int, c: int,
-                     steps: int, **variant) -> dict:
+def sampler_fidelity(
+    model: DiT, diffusion: Diffusion, codec, device: torch.device, frames: int, c: int, steps: int, **variant
+) -> dict:
     """A sampler ``variant`` (e.g. precision="bf16", rolling_cache=True) against fp32 with the exact
     cache, on the same noise: open-loop latents (and decoded frames where a codec is given)."""
     cfg = model.config
@@ -305,9 +344,14 @@ def sampler_fidelity(model: DiT, diffusion: Diffusion, codec, device: torch.devi
         out[name] = sampler.generate(ctx, acts, generator=torch.Generator(device=device).manual_seed(1))
     ref, var = out["reference"], out["variant"]
     err = (var - ref).flatten(2).norm(dim=-1) / ref.flatten(2).norm(dim=-1).clamp(min=1e-8)
-    res = {"variant": variant, "frames": frames, "context": c, "latent_rel_error_mean": float(err.mean()),
-           "latent_rel_error_first_frame": float(err[:, 0].mean()),
-           "latent_rel_error_last_frame": float(err[:, -1].mean())}
+    res = {
+        "variant": variant,
+        "frames": frames,
+        "context": c,
+        "latent_rel_error_mean": float(err.mean()),
+        "latent_rel_error_first_frame": float(err[:, 0].mean()),
+        "latent_rel_error_last_frame": float(err[:, -1].mean()),
+    }
     if codec is not None:
         a = codec.decode(ref).float() / 255
         b = codec.decode(var).float() / 255
@@ -324,19 +368,42 @@ def stand_in_world_model(preset: str, device: torch.device, max_frames: int) -> 
     codec = ConvAutoencoder(downsample=down, latent_channels=cfg.in_channels, base_channels=32)
     model = build_model(preset, max_frames, device)
     a = cfg.action_dim
-    data = RunData(height=size, width=size, action_dim=a, frame_skip=1, action_norm=ActionNormalizer((0.0,) * a, (1.0,) * a),
-                   fps=80.0, action_names=tuple(f"a{i}" for i in range(a)), action_low=(-1.0,) * a,
-                   action_high=(1.0,) * a, camera="")
-    return WorldModel(model=model, codec=codec.to(device).eval(), diffusion=Diffusion(),
-                      config=RunConfig(model=model.config, data=data), step=0)
+    data = RunData(
+        height=size,
+        width=size,
+        action_dim=a,
+        frame_skip=1,
+        action_norm=ActionNormalizer((0.0,) * a, (1.0,) * a),
+        fps=80.0,
+        action_names=tuple(f"a{i}" for i in range(a)),
+        action_low=(-1.0,) * a,
+        action_high=(1.0,) * a,
+        camera="",
+    )
+    return WorldModel(
+        model=model,
+        codec=codec.to(device).eval(),
+        diffusion=Diffusion(),
+        config=RunConfig(model=model.config, data=data),
+        step=0,
+    )
 
 
-def episode_time(wm: WorldModel, b: int, steps: int, c: int, precision: str, ddim_steps: int,
-                 rolling_cache: bool = False) -> dict:
+def episode_time(
+    wm: WorldModel, b: int, steps: int, c: int, precision: str, ddim_steps: int, rolling_cache: bool = False
+) -> dict:
     """Wall time of one ``steps``-raw-step episode per rollout in WorldModelEnv, one WM frame per env step."""
-    env = WorldModelEnv(wm, b, max_steps=steps, sampler=SamplerConfig(
-        context=min(c, wm.model.config.max_frames - 1), precision=precision, ddim_steps=ddim_steps,
-        rolling_cache=rolling_cache))
+    env = WorldModelEnv(
+        wm,
+        b,
+        max_steps=steps,
+        sampler=SamplerConfig(
+            context=min(c, wm.model.config.max_frames - 1),
+            precision=precision,
+            ddim_steps=ddim_steps,
+            rolling_cache=rolling_cache,
+        ),
+    )
     data = wm.config.data
     rng = np.random.default_rng(0)
     first = rng.integers(0, 256, (b, data.height, data.width, 3), dtype=np.uint8)
@@ -350,9 +417,18 @@ def episode_time(wm: WorldModel, b: int, steps: int, c: int, precision: str, ddi
     stepped = time.perf_counter() - start
     videos = env.videos()
     total = time.perf_counter() - start
-    return {"B": b, "raw_steps": steps, "env_steps": n, "context": env.sampler.config.context,
-            "precision": precision, "rolling_cache": rolling_cache, "seconds_steps": stepped, "seconds_with_video": total,
-            "ms_per_env_step": 1000 * stepped / n, "video_frames": len(videos[0])}
+    return {
+        "B": b,
+        "raw_steps": steps,
+        "env_steps": n,
+        "context": env.sampler.config.context,
+        "precision": precision,
+        "rolling_cache": rolling_cache,
+        "seconds_steps": stepped,
+        "seconds_with_video": total,
+        "ms_per_env_step": 1000 * stepped / n,
+        "video_frames": len(videos[0]),
+    }
 
 
 def compile_check(args: argparse.Namespace, device: torch.device) -> dict:
@@ -361,8 +437,11 @@ def compile_check(args: argparse.Namespace, device: torch.device) -> dict:
     res = {"config": "cpu preset, cached, B=8, c=4, h=1"}
     for precision in args.precisions:
         for compiled in (False, True):
-            sampler = WindowSampler(model, Diffusion(), SamplerConfig(context=4, horizon=1, ddim_steps=args.ddim_steps,
-                                                                       precision=precision, compile=compiled))
+            sampler = WindowSampler(
+                model,
+                Diffusion(),
+                SamplerConfig(context=4, horizon=1, ddim_steps=args.ddim_steps, precision=precision, compile=compiled),
+            )
             t = time.perf_counter()
             try:
                 time_blocks(sampler, "cached", 8, 4, 1, 1, device)  # includes the compilation
@@ -372,7 +451,9 @@ def compile_check(args: argparse.Namespace, device: torch.device) -> dict:
             first = time.perf_counter() - t
             seconds, _, _ = time_blocks(sampler, "cached", 8, 4, 1, args.blocks, device)
             res[f"{precision}/{'compiled' if compiled else 'eager'}"] = {
-                "frames_per_s": 8 * args.blocks / seconds, "first_call_s": first}
+                "frames_per_s": 8 * args.blocks / seconds,
+                "first_call_s": first,
+            }
         e, c = res.get(f"{precision}/eager", {}), res.get(f"{precision}/compiled", {})
         if "frames_per_s" in e and "frames_per_s" in c:
             res[f"{precision}/speedup"] = c["frames_per_s"] / e["frames_per_s"]
@@ -381,30 +462,44 @@ def compile_check(args: argparse.Namespace, device: torch.device) -> dict:
 
 
 def markdown(result: dict) -> str:
-    lines = ["# Rollout benchmark", "", f"Machine: {result['machine']}; device {result['device']}; "
-             f"{result['threads']} threads; DDIM steps {result['settings']['ddim_steps']}, lag {result['settings']['lag']}.",
-             "", "Matmul peak (TFLOP/s): " + ", ".join(f"{k} {v / 1e12:.3f}" for k, v in result["matmul_peak"].items()),
-             "", "| preset | precision | method | B | c | h | frames/s | peak MiB | % of matmul peak |",
-             "|---|---|---|---|---|---|---|---|---|"]
+    lines = [
+        "# Rollout benchmark",
+        "",
+        f"Machine: {result['machine']}; device {result['device']}; "
+        f"{result['threads']} threads; DDIM steps {result['settings']['ddim_steps']}, lag {result['settings']['lag']}.",
+        "",
+        "Matmul peak (TFLOP/s): " + ", ".join(f"{k} {v / 1e12:.3f}" for k, v in result["matmul_peak"].items()),
+        "",
+        "| preset | precision | method | B | c | h | frames/s | peak MiB | % of matmul peak |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
     for r in result["rows"]:
-        lines.append(f"| {r['preset']} | {r['precision']} | {r['method']} | {r['B']} | {r['c']} | {r['h']} | "
-                     f"{r['frames_per_s']:.2f} | {r['peak_mib']:.1f} | {100 * r['fraction_of_matmul_peak']:.1f} |")
+        lines.append(
+            f"| {r['preset']} | {r['precision']} | {r['method']} | {r['B']} | {r['c']} | {r['h']} | "
+            f"{r['frames_per_s']:.2f} | {r['peak_mib']:.1f} | {100 * r['fraction_of_matmul_peak']:.1f} |"
+        )
     d = result["derived"]
     for name in ("cached_over_uncached", "rolling_over_uncached", "rolling_over_cached"):
-        lines += ["", f"## {name.replace('_', ' ').capitalize()}", ""] + [f"- {k}: {v:.2f}x" for k, v in d[name].items()]
-    lines += ["", "## Batch efficiency fps(B) / (B fps(1))", ""] + [f"- {k}: {v:.2f}" for k, v in
-                                                                     d["batch_efficiency"].items()]
+        lines += ["", f"## {name.replace('_', ' ').capitalize()}", ""] + [
+            f"- {k}: {v:.2f}x" for k, v in d[name].items()
+        ]
+    lines += ["", "## Batch efficiency fps(B) / (B fps(1))", ""] + [
+        f"- {k}: {v:.2f}" for k, v in d["batch_efficiency"].items()
+    ]
     lines += ["", "## Target: cached over uncached at c=8, h=1 (>= 5x)", ""] + [
         f"- {k}: {v['over_uncached']:.2f}x (frame-pass ceiling {v['frame_pass_ceiling']:.2f}x)"
-        for k, v in d["target_c8_h1_5x"].items()]
+        for k, v in d["target_c8_h1_5x"].items()
+    ]
     lines += ["", "## bf16 over fp32 throughput", ""] + [f"- {k}: {v:.2f}x" for k, v in d["bf16_over_fp32"].items()]
     for name in ("bf16_fidelity", "rolling_cache_fidelity", "compile", "episode"):
         if result.get(name):
             lines += ["", f"## {name}", "", "```json", json.dumps(result[name], indent=2), "```"]
     if result["skipped"]:
         lines += ["", f"## Skipped ({len(result['skipped'])} configurations over the time limit)", ""]
-        lines += [f"- {s['preset']}/{s['precision']}/{s['method']} B={s['B']} c={s['c']} h={s['h']}: ~{s['estimated_s']} s"
-                  for s in result["skipped"]]
+        lines += [
+            f"- {s['preset']}/{s['precision']}/{s['method']} B={s['B']} c={s['c']} h={s['h']}: ~{s['estimated_s']} s"
+            for s in result["skipped"]
+        ]
     return "\n".join(lines) + "\n"
 
 
@@ -452,29 +547,50 @@ def main() -> None:
         fid_model, codec, source = wm.model, wm.codec, f"random weights ({args.presets[0]} preset)"
     c_fid = min(4, fid_model.config.max_frames - 1)
     n_fid = 4 if args.quick else 16
-    fidelity = {"model": source, **sampler_fidelity(fid_model, wm.diffusion, codec, device, n_fid, c_fid,
-                                                   args.ddim_steps, precision="bf16")}
-    rolling = {"model": source, "runs": [sampler_fidelity(fid_model, wm.diffusion, codec, device, n_fid, c,
-                                                          args.ddim_steps, rolling_cache=True)
-                                         for c in sorted({c_fid, fid_model.config.max_frames - 1})]}
-    episodes = [episode_time(wm, b, args.episode_steps, 4, prec, args.ddim_steps, rolling)
-                for b in args.episode_batches for prec in args.precisions for rolling in (False, True)]
+    fidelity = {
+        "model": source,
+        **sampler_fidelity(fid_model, wm.diffusion, codec, device, n_fid, c_fid, args.ddim_steps, precision="bf16"),
+    }
+    rolling = {
+        "model": source,
+        "runs": [
+            sampler_fidelity(fid_model, wm.diffusion, codec, device, n_fid, c, args.ddim_steps, rolling_cache=True)
+            for c in sorted({c_fid, fid_model.config.max_frames - 1})
+        ],
+    }
+    episodes = [
+        episode_time(wm, b, args.episode_steps, 4, prec, args.ddim_steps, rolling)
+        for b in args.episode_batches
+        for prec in args.precisions
+        for rolling in (False, True)
+    ]
     compiled = None if args.no_compile else compile_check(args, device)
 
     result = {
         "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores",
         "device": str(device) if device.type == "cpu" else torch.cuda.get_device_name(device),
-        "threads": torch.get_num_threads(), "torch": torch.__version__,
+        "threads": torch.get_num_threads(),
+        "torch": torch.__version__,
         "memory": "CUDA allocator peak" if device.type == "cuda" else CPU_MEMORY,
         "settings": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()},
-        "matmul_peak": peaks, "rows": rows, "skipped": skipped, "derived": derived(rows, args.ddim_steps, args.lag),
-        "bf16_fidelity": fidelity, "rolling_cache_fidelity": rolling, "episode": {"model": source, "runs": episodes}, "compile": compiled,
+        "matmul_peak": peaks,
+        "rows": rows,
+        "skipped": skipped,
+        "derived": derived(rows, args.ddim_steps, args.lag),
+        "bf16_fidelity": fidelity,
+        "rolling_cache_fidelity": rolling,
+        "episode": {"model": source, "runs": episodes},
+        "compile": compiled,
     }
     write_json(args.out, result)
     args.md.parent.mkdir(parents=True, exist_ok=True)
     args.md.write_text(markdown(result))
-    print(json.dumps({k: result[k] for k in ("derived", "bf16_fidelity", "rolling_cache_fidelity", "episode",
-                                             "compile")}, indent=2))
+    print(
+        json.dumps(
+            {k: result[k] for k in ("derived", "bf16_fidelity", "rolling_cache_fidelity", "episode", "compile")},
+            indent=2,
+        )
+    )
 
 
 if __name__ == "__main__":

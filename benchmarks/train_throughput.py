@@ -44,7 +44,7 @@ def main() -> None:
         for prec, model in models.items():
             start = time.perf_counter()
             with torch.autocast("cpu", dtype=torch.bfloat16, enabled=prec == "bf16"):
-                loss = diffusion.training_loss(lambda x, t: model(x, t, actions), x0)
+                loss = diffusion.training_loss(lambda x, t: model(x, t, actions), x0)  # noqa: B023 (called here)
             opts[prec].zero_grad()
             loss.backward()
             opts[prec].step()
@@ -53,7 +53,10 @@ def main() -> None:
     tokens = args.batch * args.frames * cfg.tokens_per_frame
     med = {k: statistics.median(v) for k, v in times.items()}
     result = {
-        "preset": args.preset, "batch": args.batch, "frames": args.frames, "tokens_per_step": tokens,
+        "preset": args.preset,
+        "batch": args.batch,
+        "frames": args.frames,
+        "tokens_per_step": tokens,
         "threads": torch.get_num_threads(),
         "seconds_per_step_median": med,
         "tokens_per_s_median": {k: tokens / v for k, v in med.items()},

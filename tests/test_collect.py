@@ -56,7 +56,19 @@ def test_test_split_holds_whole_scenes_and_is_stable_as_episodes_grow():
 
 
 def test_rerun_with_other_settings_is_refused(tmp_path, capsys):
-    args = ["collect", "--env", "gridworld", "--episodes", "2", "--max-steps", "5", "--workers", "1", "--out", str(tmp_path)]
+    args = [
+        "collect",
+        "--env",
+        "gridworld",
+        "--episodes",
+        "2",
+        "--max-steps",
+        "5",
+        "--workers",
+        "1",
+        "--out",
+        str(tmp_path),
+    ]
     assert main(args) == 0
     assert main([*args, "--episodes", "3"]) == 0  # adding episodes resumes
     assert main([*args, "--seed", "1"]) == 2
@@ -64,7 +76,9 @@ def test_rerun_with_other_settings_is_refused(tmp_path, capsys):
 
 
 def test_gridworld_collection(tmp_path):
-    cfg = CollectConfig(env="gridworld", tasks=("grid",), noise=(0.0,), episodes=3, max_steps=40, n_squares=3, workers=1)
+    cfg = CollectConfig(
+        env="gridworld", tasks=("grid",), noise=(0.0,), episodes=3, max_steps=40, n_squares=3, workers=1
+    )
     ds = collect(cfg, tmp_path, progress=False).dataset
     assert ds.info.action_dim == 6 and ds.info.action_names[:2] == ["vx0", "vy0"]
     assert all(r.success for r in ds.records())  # the noiseless expert reaches the target
@@ -79,12 +93,28 @@ def _committed(out: Path) -> int:
 
 @pytest.mark.slow
 def test_killed_collection_resumes_to_the_same_dataset(tmp_path):
-    args = ["collect", "--env", "metaworld", "--tasks", "reach-v3", "--noise", "0,0.3", "--episodes", "4",
-            "--max-steps", "10", "--no-masks", "--workers", "1"]
+    args = [
+        "collect",
+        "--env",
+        "metaworld",
+        "--tasks",
+        "reach-v3",
+        "--noise",
+        "0,0.3",
+        "--episodes",
+        "4",
+        "--max-steps",
+        "10",
+        "--no-masks",
+        "--workers",
+        "1",
+    ]
     out = tmp_path / "killed"
     proc = subprocess.Popen(
         [sys.executable, "-m", "wpe.cli.main", *args, "--out", str(out)],
-        env={**os.environ, "MUJOCO_GL": "egl"}, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+        env={**os.environ, "MUJOCO_GL": "egl"},
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
         start_new_session=True,
     )
     deadline = time.time() + 120
@@ -104,7 +134,10 @@ def test_killed_collection_resumes_to_the_same_dataset(tmp_path):
 
 @pytest.mark.parametrize(
     ("flag", "value", "expected"),
-    [("--tasks", "reach-v3,fly-v3", "unknown Meta-World task 'fly-v3'"), ("--camera", "nosecam", "unknown Meta-World camera")],
+    [
+        ("--tasks", "reach-v3,fly-v3", "unknown Meta-World task 'fly-v3'"),
+        ("--camera", "nosecam", "unknown Meta-World camera"),
+    ],
 )
 def test_bad_names_fail_before_any_work(tmp_path, capsys, flag, value, expected):
     out = tmp_path / "out"

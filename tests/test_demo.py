@@ -26,8 +26,19 @@ def test_shipped_suite_is_complete_and_small():
 @pytest.mark.slow
 def test_demo_on_a_subset_writes_the_report(tmp_path, capsys):
     out = tmp_path / "demo"
-    args = ["demo", "--out", str(out), "--tasks", "reach-v3,button-press-v3", "--policies", "bc-3000,random",
-            "--episodes", "1", "--batch-size", "2"]
+    args = [
+        "demo",
+        "--out",
+        str(out),
+        "--tasks",
+        "reach-v3,button-press-v3",
+        "--policies",
+        "bc-3000,random",
+        "--episodes",
+        "1",
+        "--batch-size",
+        "2",
+    ]
     assert main(args) == 0
     printed = capsys.readouterr().out
     assert "| pooled |" in printed and "report:" in printed

@@ -22,8 +22,9 @@ from dataclasses import dataclass
 from pathlib import Path
 
 SRC = Path(__file__).resolve().parents[1] / "src"
-# Subpackages that must not import wpe.training, and the ones wpe.training must not import.
-WITHOUT_TRAINING = ("wpe.rollout", "wpe.sim", "wpe.evaluation", "wpe.model")
+# Subpackages that must not import wpe.training (all that sampling and evaluation load), and the
+# ones wpe.training must not import.
+WITHOUT_TRAINING = ("wpe.rollout", "wpe.sim", "wpe.evaluation", "wpe.model", "wpe.reward", "wpe.policies", "wpe.data")
 ABOVE_TRAINING = ("wpe.evaluation", "wpe.studies")
 
 
@@ -54,7 +55,8 @@ def find_modules(root: Path, package: str) -> dict[str, Path]:
 
 def _is_type_checking(test: ast.expr) -> bool:
     return (isinstance(test, ast.Name) and test.id == "TYPE_CHECKING") or (
-        isinstance(test, ast.Attribute) and test.attr == "TYPE_CHECKING")
+        isinstance(test, ast.Attribute) and test.attr == "TYPE_CHECKING"
+    )
 
 
 def _statements(tree: ast.AST) -> list[ast.Import | ast.ImportFrom]:
@@ -178,7 +180,7 @@ def test_graph_rules(tmp_path):
     files = {
         "__init__.py": "",
         "a.py": "from typing import TYPE_CHECKING\nif TYPE_CHECKING:\n    from pkg import b\n"
-                "def f():\n    from pkg.sub import c, NAME\n",
+        "def f():\n    from pkg.sub import c, NAME\n",
         "b.py": "import os\nimport pkg.a\nfrom . import a\n",
         "sub/__init__.py": "from pkg.sub import c\nNAME = 1\n",
         "sub/c.py": "from ..b import _x\nfrom .. import b\n",
@@ -189,10 +191,12 @@ def test_graph_rules(tmp_path):
     edges = {(e.module, e.target, e.names, e.implied) for edges in graph.values() for e in edges}
     assert edges == {
         ("pkg.a", "pkg.sub.c", (), False),  # not pkg.b: TYPE_CHECKING only
-        ("pkg.a", "pkg.sub", (), True), ("pkg.a", "pkg.sub", ("NAME",), False),
+        ("pkg.a", "pkg.sub", (), True),
+        ("pkg.a", "pkg.sub", ("NAME",), False),
         ("pkg.b", "pkg.a", (), False),  # not os: outside the package
         ("pkg.sub", "pkg.sub.c", (), False),  # an __init__ importing its own submodule: no edge back
-        ("pkg.sub.c", "pkg.b", ("_x",), False), ("pkg.sub.c", "pkg.b", (), False),
+        ("pkg.sub.c", "pkg.b", ("_x",), False),
+        ("pkg.sub.c", "pkg.b", (), False),
     }
     cycle = find_cycles(graph)
     assert [[e.module for e in c] for c in cycle] == [["pkg.a", "pkg.sub.c", "pkg.b"]]
@@ -201,12 +205,17 @@ def test_graph_rules(tmp_path):
 def test_no_import_cycles():
     cycles = find_cycles(GRAPH)
     assert not cycles, "import cycles:\n" + "\n".join(
-        " -> ".join([c[0].module] + [e.target for e in c]) + "".join(f"\n    {e}" for e in c) for c in cycles)
+        " -> ".join([c[0].module] + [e.target for e in c]) + "".join(f"\n    {e}" for e in c) for c in cycles
+    )
 
 
 def test_no_private_names_across_subpackages():
-    bad = [e for e in STATEMENTS if _subpackage(e.module) != _subpackage(e.target)
-           and any(n.startswith("_") and not n.startswith("__") for n in (*e.names, *e.target.split(".")))]
+    bad = [
+        e
+        for e in STATEMENTS
+        if _subpackage(e.module) != _subpackage(e.target)
+        and any(n.startswith("_") and not n.startswith("__") for n in (*e.names, *e.target.split(".")))
+    ]
     assert not bad, "private names imported from another subpackage:\n" + "\n".join(map(str, bad))
 
 
@@ -218,3 +227,17 @@ def test_evaluation_side_does_not_import_training():
 def test_training_does_not_import_evaluation():
     bad = [e for e in STATEMENTS if _under(e.module, ("wpe.training",)) and _under(e.target, ABOVE_TRAINING)]
     assert not bad, f"wpe.training must not import {', '.join(ABOVE_TRAINING)}:\n" + "\n".join(map(str, bad))
+
+
+def test_subpackages_form_layers():
+    """Collapsed to subpackages and top-level modules (wpe.data, wpe.collect, ...), the graph has no
+    cycle either: the README's layout lists them in an order where each imports only those above."""
+    units: dict[str, list[Import]] = {_subpackage(m): [] for m in GRAPH}
+    for e in STATEMENTS:
+        a, b = _subpackage(e.module), _subpackage(e.target)
+        if a != b and b != "wpe":
+            units[a].append(Import(a, b, e.where))
+    cycles = find_cycles(units)
+    assert not cycles, "subpackage cycles:\n" + "\n".join(
+        " -> ".join([c[0].module] + [e.target for e in c]) + "".join(f"\n    {e}" for e in c) for c in cycles
+    )

@@ -7,12 +7,7 @@ import pytest
 
 from wpe.data.episode import MASK_OBJECT, MASK_ROBOT
 from wpe.policies import ExpertPolicy, RandomPolicy
-from wpe.sim.metaworld import (
-    INSTRUCTIONS,
-    MetaWorldConfig,
-    MetaWorldError,
-    MetaWorldSim,
-)
+from wpe.sim.metaworld import INSTRUCTIONS, MetaWorldConfig, MetaWorldError, MetaWorldSim
 
 
 @pytest.fixture(scope="module")

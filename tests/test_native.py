@@ -182,7 +182,9 @@ def test_frame_action_count_mismatch(bridge_copy):
     npz = bridge_copy / "train" / "000000005.npz"
     a = np.load(npz)["arr_0"]
     np.savez(npz, arr_0=a[:-3])
-    with pytest.raises(DatasetError, match=r"000000005\.mp4 \[frames\]: frame/action count mismatch: decoded 31 frames, expected 28"):
+    with pytest.raises(
+        DatasetError, match=r"000000005\.mp4 \[frames\]: frame/action count mismatch: decoded 31 frames, expected 28"
+    ):
         open_dataset(bridge_copy).load("train/000000005")
 
 

@@ -42,10 +42,24 @@ def store(tmp_path_factory) -> Path:
             key = EpisodeKey(k.run_id, k.policy, k.task, k.seed, WPE_ENV, WPE_REWARD)
             s.record(EpisodeResult(key, r.episode_index, "ok", success, 0.8 if success else 0.1, str(video)))
         k = true[0].key
-        s.record(EpisodeResult(EpisodeKey(k.run_id, k.policy, k.task, 1002, WPE_ENV, WPE_REWARD), 2, "error",
-                               error="reward_error: RuntimeError: boom"))
-        s.record(EpisodeResult(EpisodeKey(k.run_id, k.policy, k.task, k.seed, "metaworld", WPE_REWARD), 0, "ok",
-                               True, 0.9, true[0].video))
+        s.record(
+            EpisodeResult(
+                EpisodeKey(k.run_id, k.policy, k.task, 1002, WPE_ENV, WPE_REWARD),
+                2,
+                "error",
+                error="reward_error: RuntimeError: boom",
+            )
+        )
+        s.record(
+            EpisodeResult(
+                EpisodeKey(k.run_id, k.policy, k.task, k.seed, "metaworld", WPE_REWARD),
+                0,
+                "ok",
+                True,
+                0.9,
+                true[0].video,
+            )
+        )
     return path
 
 
@@ -116,8 +130,28 @@ def test_missing_source_names_the_store_and_the_source(store, tmp_path, capsys):
 
 def test_cli_writes_the_report(store, tmp_path, capsys):
     out = tmp_path / "r"
-    assert main(["report", "--store", str(store), "--wpe-env", WPE_ENV, "--wpe-reward", WPE_REWARD,
-                 "--run-id", "eval", "--videos-per-task", "1", "--n-boot", "20", "--out", str(out)]) == 0
+    assert (
+        main(
+            [
+                "report",
+                "--store",
+                str(store),
+                "--wpe-env",
+                WPE_ENV,
+                "--wpe-reward",
+                WPE_REWARD,
+                "--run-id",
+                "eval",
+                "--videos-per-task",
+                "1",
+                "--n-boot",
+                "20",
+                "--out",
+                str(out),
+            ]
+        )
+        == 0
+    )
     assert f"wrote {out / 'report.html'}" in capsys.readouterr().out
     assert len(_Tags((out / "report.html").read_text())("video")) == 2
 
@@ -130,8 +164,16 @@ def _chromium() -> str | None:
 def test_chromium_loads_the_plot_and_decodes_the_videos(store, tmp_path):
     out = tmp_path / "out"
     path = write_report(out, [store], WPE_ENV, WPE_REWARD, videos_per_task=2, n_boot=50)
-    cmd = [_chromium(), "--headless", "--no-sandbox", "--disable-gpu", f"--user-data-dir={tmp_path / 'profile'}",
-           "--virtual-time-budget=10000", "--dump-dom", path.as_uri()]
+    cmd = [
+        _chromium(),
+        "--headless",
+        "--no-sandbox",
+        "--disable-gpu",
+        f"--user-data-dir={tmp_path / 'profile'}",
+        "--virtual-time-budget=10000",
+        "--dump-dom",
+        path.as_uri(),
+    ]
     dom = subprocess.run(cmd, capture_output=True, text=True, timeout=120, check=True).stdout
     tags = _Tags(dom)
     assert {r["data-policy"] for r in tags("tr") if "data-policy" in r} == set(POLICIES)

@@ -89,7 +89,9 @@ def make_sim(cfg: CollectConfig, task: str):
         from wpe.sim.metaworld import MetaWorldConfig, MetaWorldSim
 
         return MetaWorldSim(
-            MetaWorldConfig(task=task, camera=cfg.camera, resolution=cfg.resolution, max_steps=cfg.max_steps, masks=cfg.masks)
+            MetaWorldConfig(
+                task=task, camera=cfg.camera, resolution=cfg.resolution, max_steps=cfg.max_steps, masks=cfg.masks
+            )
         )
     if cfg.env == "gridworld":
         from wpe.sim.gridworld import GridWorld, GridWorldConfig

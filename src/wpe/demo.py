@@ -42,15 +42,23 @@ def load_truth(suite: Suite, store: ResultStore, specs: dict[str, str], tasks: t
             shutil.copyfile(suite.root / "videos" / row["video"], dst)
         plan.append((key, row["index"]))
         success = None if row["success"] is None else bool(row["success"])
-        added += store.record(EpisodeResult(key, row["index"], "ok", success,
-                                            None if success is None else float(success), video))
+        added += store.record(
+            EpisodeResult(key, row["index"], "ok", success, None if success is None else float(success), video)
+        )
     store.plan(plan)
     return added
 
 
-def run_demo(out: str | Path, episodes: int = 4, tasks: tuple[str, ...] | None = None,
-             policies: list[str] | None = None, verify_truth: bool = False, batch_size: int = 14,
-             suite_dir: str | Path = SUITE_DIR, progress: bool = True) -> dict:
+def run_demo(
+    out: str | Path,
+    episodes: int = 4,
+    tasks: tuple[str, ...] | None = None,
+    policies: list[str] | None = None,
+    verify_truth: bool = False,
+    batch_size: int = 14,
+    suite_dir: str | Path = SUITE_DIR,
+    progress: bool = True,
+) -> dict:
     """Evaluate the suite's policies in its world model and write ``out/report.html``."""
     from wpe.evaluation.agreement import agreement, format_table, write_table
     from wpe.io import write_json
@@ -63,23 +71,30 @@ def run_demo(out: str | Path, episodes: int = 4, tasks: tuple[str, ...] | None =
     specs = suite.specs(policies)
     out = Path(out)
     store_path = out / "results.db"
-    common = dict(policies=tuple(specs.values()), tasks=tuple(tasks), seed=suite.seed, max_steps=suite.max_steps,
-                  run_id=RUN_ID, batch_size=batch_size)
+    common = dict(
+        policies=tuple(specs.values()),
+        tasks=tuple(tasks),
+        seed=suite.seed,
+        max_steps=suite.max_steps,
+        run_id=RUN_ID,
+        batch_size=batch_size,
+    )
     with ResultStore(store_path) as store:
         # Shipped and measured truth share keys: mixing them in one store would pass one off as the other.
         truth = store.results(env="metaworld", reward=SIM_REWARD, run_id=RUN_ID)
         measured = any(r.timings for r in truth)
         shipped = bool(truth) and not measured
         if (verify_truth and shipped) or (not verify_truth and measured):
-            raise SuiteError(f"{store_path} already holds {'shipped' if shipped else 'measured'} true values; "
-                             "use a fresh --out for " + ("--verify-truth" if verify_truth else "the shipped values"))
+            raise SuiteError(
+                f"{store_path} already holds {'shipped' if shipped else 'measured'} true values; "
+                "use a fresh --out for " + ("--verify-truth" if verify_truth else "the shipped values")
+            )
         if not verify_truth:
             load_truth(suite, store, specs, tuple(tasks))
     if verify_truth:
         evaluate(EvalConfig(**common, env="metaworld", episodes=suite.true_episodes), store_path, progress)
     wpe_env = suite.env
-    summary = evaluate(EvalConfig(**common, env=wpe_env, reward=suite.reward, episodes=episodes), store_path,
-                       progress)
+    summary = evaluate(EvalConfig(**common, env=wpe_env, reward=suite.reward, episodes=episodes), store_path, progress)
     cells = {(p, t) for p in specs.values() for t in tasks}  # a store may hold cells of earlier calls
     with ResultStore(store_path) as store:
         wpe = {c: x for c, x in store.outcomes(wpe_env, suite.reward, RUN_ID).items() if c in cells}
@@ -87,8 +102,9 @@ def run_demo(out: str | Path, episodes: int = 4, tasks: tuple[str, ...] | None =
     result = agreement(wpe, true)
     write_table(result, out / "agreement.md")
     write_json(out / "agreement.json", result.to_dict())
-    report = write_report(out, [store_path], wpe_env, suite.reward, run_id=RUN_ID,
-                          title="wpe demo: metaworld-5 policy family")
+    report = write_report(
+        out, [store_path], wpe_env, suite.reward, run_id=RUN_ID, title="wpe demo: metaworld-5 policy family"
+    )
     print(format_table(result))
     print(f"world-model episodes run now: {summary.ran} in {summary.seconds:.0f} s; report: {report}")
     return {"report": str(report), "agreement": result.to_dict(), "seconds": summary.seconds}

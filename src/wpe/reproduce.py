@@ -56,8 +56,17 @@ def family(root: Path) -> dict[str, str]:
 def _data(work: Path) -> None:
     from wpe.collect import CollectConfig, collect
 
-    collect(CollectConfig(env="metaworld", tasks=TASKS, noise=(0.0, 0.1, 0.3, 0.5, 1.0), episodes=16,
-                          max_steps=MAX_STEPS, test_fraction=0.25), work / "data")
+    collect(
+        CollectConfig(
+            env="metaworld",
+            tasks=TASKS,
+            noise=(0.0, 0.1, 0.3, 0.5, 1.0),
+            episodes=16,
+            max_steps=MAX_STEPS,
+            test_fraction=0.25,
+        ),
+        work / "data",
+    )
 
 
 def _codec(work: Path) -> None:
@@ -73,10 +82,26 @@ def _world_model(work: Path) -> None:
     from wpe.training.world_model import train
 
     run = work / "world_model"
-    cfg = TrainConfig(preset="cpu", frame_skip=4, clip_length=8, batch_size=8, lr=3e-4, warmup_steps=200,
-                      steps=4750, ckpt_every=250, val_every=1000)
-    train(work / "data", work / "codec", run, cfg, resume=(run / "latest.json").is_file(), cache_dir=DEFAULT_CACHE,
-          validate=FidelityValidation(work / "data"))
+    cfg = TrainConfig(
+        preset="cpu",
+        frame_skip=4,
+        clip_length=8,
+        batch_size=8,
+        lr=3e-4,
+        warmup_steps=200,
+        steps=4750,
+        ckpt_every=250,
+        val_every=1000,
+    )
+    train(
+        work / "data",
+        work / "codec",
+        run,
+        cfg,
+        resume=(run / "latest.json").is_file(),
+        cache_dir=DEFAULT_CACHE,
+        validate=FidelityValidation(work / "data"),
+    )
 
 
 def _world_model_tuned(work: Path) -> None:
@@ -86,11 +111,27 @@ def _world_model_tuned(work: Path) -> None:
     from wpe.training.world_model import train
 
     run = work / "world_model_tuned"
-    cfg = TrainConfig(frame_skip=4, clip_length=8, batch_size=8, lr=1e-4, warmup_steps=50, steps=1500,
-                      ckpt_every=250, val_every=500, init_from=str(work / "world_model"))
+    cfg = TrainConfig(
+        frame_skip=4,
+        clip_length=8,
+        batch_size=8,
+        lr=1e-4,
+        warmup_steps=50,
+        steps=1500,
+        ckpt_every=250,
+        val_every=500,
+        init_from=str(work / "world_model"),
+    )
     data = [work / "data", work / "reward_data"]
-    train(data, "", run, cfg, resume=(run / "latest.json").is_file(), cache_dir=DEFAULT_CACHE,
-          validate=FidelityValidation(data))
+    train(
+        data,
+        "",
+        run,
+        cfg,
+        resume=(run / "latest.json").is_file(),
+        cache_dir=DEFAULT_CACHE,
+        validate=FidelityValidation(data),
+    )
 
 
 def _policies(work: Path) -> None:
@@ -105,20 +146,37 @@ def _policies(work: Path) -> None:
 
 
 def _rollouts(work: Path, name: str, seed: int, episodes: int, record: str | None) -> None:
-    cfg = EvalConfig(policies=tuple(family(work).values()), tasks=TASKS, episodes=episodes, seed=seed,
-                     max_steps=MAX_STEPS, run_id=name, record=record, save_videos=record is None)
+    cfg = EvalConfig(
+        policies=tuple(family(work).values()),
+        tasks=TASKS,
+        episodes=episodes,
+        seed=seed,
+        max_steps=MAX_STEPS,
+        run_id=name,
+        record=record,
+        save_videos=record is None,
+    )
     evaluate(cfg, work / f"{name}.db")
 
 
 def _reward(work: Path) -> None:
     from wpe.reward.classifier import ClassifierConfig, train_classifier
 
-    train_classifier([work / "reward_data", work / "data"], work / "reward.safetensors",
-                     ClassifierConfig(steps=1500, bf16=True), progress=True)
+    train_classifier(
+        [work / "reward_data", work / "data"],
+        work / "reward.safetensors",
+        ClassifierConfig(steps=1500, bf16=True),
+        progress=True,
+    )
 
 
-def pack(work: Path, out: Path, truth_store: Path | None = None, truth_run: str = "truth",
-         names: dict[str, str] | None = None) -> Path:
+def pack(
+    work: Path,
+    out: Path,
+    truth_store: Path | None = None,
+    truth_run: str = "truth",
+    names: dict[str, str] | None = None,
+) -> Path:
     """Write the shipped suite directory from a work dir's stage outputs. ``names`` maps the
     policy specs of the truth store to suite names (default: the specs the recipe used)."""
     from wpe.training.checkpoint import export_run
@@ -143,20 +201,40 @@ def pack(work: Path, out: Path, truth_store: Path | None = None, truth_run: str 
             video = f"{names[r.key.policy]}/{r.key.task}.mp4"
             (out / "videos" / video).parent.mkdir(parents=True, exist_ok=True)
             shutil.copyfile(store_path.parent / r.video, out / "videos" / video)
-        episodes.append({"policy": names[r.key.policy], "task": r.key.task, "seed": r.key.seed,
-                         "index": r.episode_index, "success": r.success, "video": video})
+        episodes.append(
+            {
+                "policy": names[r.key.policy],
+                "task": r.key.task,
+                "seed": r.key.seed,
+                "index": r.episode_index,
+                "success": r.success,
+                "video": video,
+            }
+        )
     want = set(range(TRUE_SEED, TRUE_SEED + TRUE_EPISODES))
     cells: dict[tuple[str, str], set[int]] = {}
     for e in episodes:
         cells.setdefault((e["policy"], e["task"]), set()).add(e["seed"])
     short = sorted(f"{p}/{t}" for p in POLICIES for t in TASKS if cells.get((p, t)) != want)
     if short:  # suite.json promises these scenes for every cell; errored or missing episodes break that
-        raise SuiteError(f"{store_path}: run {truth_run!r} lacks ok episodes of scenes {min(want)}-{max(want)} "
-                         f"for {short[:5]}{' ...' if len(short) > 5 else ''}")
-    write_json(out / "truth.json", {"source": "Meta-World (metaworld 3.1.1), success at any step",
-                                    "episodes": episodes})
-    write_json(out / "suite.json", {"name": "metaworld-5", "tasks": list(TASKS), "policies": POLICIES,
-                                    "seed": TRUE_SEED, "true_episodes": TRUE_EPISODES, "max_steps": MAX_STEPS})
+        raise SuiteError(
+            f"{store_path}: run {truth_run!r} lacks ok episodes of scenes {min(want)}-{max(want)} "
+            f"for {short[:5]}{' ...' if len(short) > 5 else ''}"
+        )
+    write_json(
+        out / "truth.json", {"source": "Meta-World (metaworld 3.1.1), success at any step", "episodes": episodes}
+    )
+    write_json(
+        out / "suite.json",
+        {
+            "name": "metaworld-5",
+            "tasks": list(TASKS),
+            "policies": POLICIES,
+            "seed": TRUE_SEED,
+            "true_episodes": TRUE_EPISODES,
+            "max_steps": MAX_STEPS,
+        },
+    )
     return out
 
 
@@ -165,8 +243,10 @@ STAGES: dict[str, tuple[str, Callable[[Path], None]]] = {
     "codec": ("codec/codec.json", _codec),
     "world_model": ("world_model/latest.json", _world_model),
     "policies": ("policies.done", _policies),
-    "reward_data": ("reward_data.done", lambda w: _rollouts(w, "reward_data", REWARD_SEED, REWARD_EPISODES,
-                                                           str(w / "reward_data"))),
+    "reward_data": (
+        "reward_data.done",
+        lambda w: _rollouts(w, "reward_data", REWARD_SEED, REWARD_EPISODES, str(w / "reward_data")),
+    ),
     "world_model_tuned": ("world_model_tuned/latest.json", _world_model_tuned),
     "reward": ("reward.safetensors", _reward),
     "truth": ("truth.done", lambda w: _rollouts(w, "truth", TRUE_SEED, TRUE_EPISODES, None)),

@@ -25,8 +25,14 @@ class Suite:
     @classmethod
     def load(cls, root: str | Path = SUITE_DIR) -> Suite:
         d = read_description(root)
-        return cls(Path(root), tuple(d["tasks"]), dict(d["policies"]), int(d["seed"]), int(d["true_episodes"]),
-                   int(d["max_steps"]))
+        return cls(
+            Path(root),
+            tuple(d["tasks"]),
+            dict(d["policies"]),
+            int(d["seed"]),
+            int(d["true_episodes"]),
+            int(d["max_steps"]),
+        )
 
     @property
     def world_model(self) -> Path:

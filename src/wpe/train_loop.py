@@ -43,9 +43,20 @@ class TrainLoop:
     optimiser, stepped after each update; ``grad_clip`` clips the gradient norm before it.
     """
 
-    def __init__(self, model: nn.Module, steps: int, *, lr: float, weight_decay: float,
-                 betas: tuple[float, float] = (0.9, 0.999), schedule: Schedule | None = None,
-                 grad_clip: float | None = None, bf16: bool = False, desc: str = "train", progress: bool = True):
+    def __init__(
+        self,
+        model: nn.Module,
+        steps: int,
+        *,
+        lr: float,
+        weight_decay: float,
+        betas: tuple[float, float] = (0.9, 0.999),
+        schedule: Schedule | None = None,
+        grad_clip: float | None = None,
+        bf16: bool = False,
+        desc: str = "train",
+        progress: bool = True,
+    ):
         self.model, self.steps, self.step = model, steps, 0
         self.opt = torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=weight_decay, betas=betas)
         self.schedule = schedule(self.opt) if schedule else None

@@ -15,21 +15,18 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from tiny_runs import TINY, train_tiny
 from wpe.cli.main import main
 from wpe.collect import CollectConfig, collect
 from wpe.data import open_dataset
 from wpe.data.video import read_video
 from wpe.evaluation.evaluate import EvalConfig, EvaluationError, evaluate, rescore
 from wpe.evaluation.store import ResultStore, StoreError
-from wpe.model.codecs import IdentityCodec
 from wpe.reward.classifier import ClassifierConfig, train_classifier
 from wpe.rollout.config import SamplerConfig
-from wpe.training.config import TrainConfig
-from wpe.training.world_model import train
 
 HERE = Path(__file__).parent
 NOISY = "noise(0.5):random:"
-
 
 
 @pytest.fixture(scope="session")
@@ -37,35 +34,59 @@ def mw_run(tmp_path_factory) -> dict[str, Path]:
     """A Meta-World dataset (reach succeeds, push does not in 56 steps), a 2-step world model on it
     (identity codec, frame skip 4) and a 3-step success classifier."""
     root = tmp_path_factory.mktemp("evaluate")
-    data, codec, run, clf = root / "mw", root / "codec", root / "run", root / "clf.safetensors"
-    collect(CollectConfig(env="metaworld", tasks=("reach-v3", "push-v3"), episodes=3, max_steps=56, workers=1,
-                          test_fraction=0.34, masks=False), data, progress=False)
-    IdentityCodec().save(codec)
-    train(data, codec, run, TrainConfig(steps=2, batch_size=2, clip_length=6, frame_skip=4, precision="fp32",
-                                        model_overrides={"dim": 32, "depth": 1, "num_heads": 2, "patch_size": 8},
-                                        val_every=1000, ckpt_every=2, log_every=1, val_episodes=0),
-          cache_dir=None, progress=False)
+    data, clf = root / "mw", root / "clf.safetensors"
+    collect(
+        CollectConfig(
+            env="metaworld",
+            tasks=("reach-v3", "push-v3"),
+            episodes=3,
+            max_steps=56,
+            workers=1,
+            test_fraction=0.34,
+            masks=False,
+        ),
+        data,
+        progress=False,
+    )
+    run = train_tiny(data, root, clip_length=6, frame_skip=4, model_overrides={**TINY, "patch_size": 8})
     train_classifier(data, clf, ClassifierConfig(steps=3, batch_size=4, frames=4, width=8, eval_every=1))
     return {"data": data, "run": run, "classifier": clf}
 
 
 def _rows(path: Path) -> list[tuple]:
     with ResultStore(path) as store:
-        return sorted((r.key.policy, r.key.task, r.key.seed, r.status, r.success, (r.error or "").split(":")[0])
-                      for r in store.results())
+        return sorted(
+            (r.key.policy, r.key.task, r.key.seed, r.status, r.success, (r.error or "").split(":")[0])
+            for r in store.results()
+        )
 
 
 def test_failing_policies_are_errors_and_the_run_goes_on(tmp_path):
-    policies = ("random:", "eval_policies:faulty?mode=nonfinite", "eval_policies:faulty?mode=shape",
-                "eval_policies:faulty?mode=raise")
-    cfg = EvalConfig(policies=policies, tasks=("reach-v3",), episodes=2, max_steps=16, batch_size=4,
-                     save_videos=False, record=str(tmp_path / "data"))
+    policies = (
+        "random:",
+        "eval_policies:faulty?mode=nonfinite",
+        "eval_policies:faulty?mode=shape",
+        "eval_policies:faulty?mode=raise",
+    )
+    cfg = EvalConfig(
+        policies=policies,
+        tasks=("reach-v3",),
+        episodes=2,
+        max_steps=16,
+        batch_size=4,
+        save_videos=False,
+        record=str(tmp_path / "data"),
+    )
     summary = evaluate(cfg, tmp_path / "s.db", progress=False)
     rows = _rows(tmp_path / "s.db")
     assert len(rows) == 8 and summary.ran == 8 and summary.errors == 6
     reasons = {p: {r[5] for r in rows if r[0] == p} for p in policies}
-    assert reasons == {"random:": {""}, policies[1]: {"non_finite"}, policies[2]: {"wrong_shape"},
-                       policies[3]: {"raised"}}
+    assert reasons == {
+        "random:": {""},
+        policies[1]: {"non_finite"},
+        policies[2]: {"wrong_shape"},
+        policies[3]: {"raised"},
+    }
     assert all(r[4] is None for r in rows if r[3] == "error")  # neither success nor failure
     est = summary.estimates
     assert est["random:", "reach-v3"].n == 2 and est["random:", "reach-v3"].mean == 0.0
@@ -79,8 +100,24 @@ def test_failing_policies_are_errors_and_the_run_goes_on(tmp_path):
 
 
 def test_killed_run_resumes_to_the_same_results(tmp_path):
-    args = ["evaluate", "--env", "metaworld", "--tasks", "reach-v3,button-press-v3", "--policy", NOISY,
-            "--policy", "random:", "--episodes", "3", "--max-steps", "24", "--batch-size", "2", "--no-videos"]
+    args = [
+        "evaluate",
+        "--env",
+        "metaworld",
+        "--tasks",
+        "reach-v3,button-press-v3",
+        "--policy",
+        NOISY,
+        "--policy",
+        "random:",
+        "--episodes",
+        "3",
+        "--max-steps",
+        "24",
+        "--batch-size",
+        "2",
+        "--no-videos",
+    ]
     assert main([*args, "--store", str(tmp_path / "whole.db")]) == 0
     env = {**os.environ, "PYTHONPATH": str(HERE), "OMP_NUM_THREADS": "1"}
     killed = tmp_path / "killed.db"
@@ -109,8 +146,14 @@ def test_killed_run_resumes_to_the_same_results(tmp_path):
 def test_world_model_rollouts_start_from_the_simulator_frames(mw_run, tmp_path):
     store = tmp_path / "s.db"
     policies = ["eval_policies:brightness", NOISY]
-    common = dict(policies=tuple(policies), tasks=("reach-v3", "push-v3"), episodes=2, max_steps=24,
-                  batch_size=3, sampler=SamplerConfig(precision="fp32"))
+    common = dict(
+        policies=tuple(policies),
+        tasks=("reach-v3", "push-v3"),
+        episodes=2,
+        max_steps=24,
+        batch_size=3,
+        sampler=SamplerConfig(precision="fp32"),
+    )
     true = evaluate(EvalConfig(**common), store, progress=False)
     wm_env = f"worldmodel:{mw_run['run']}"
     reward = f"classifier:{mw_run['classifier']}"
@@ -133,8 +176,21 @@ def test_world_model_rollouts_start_from_the_simulator_frames(mw_run, tmp_path):
     with sqlite3.connect(store) as db:
         (value,) = db.execute("SELECT value FROM settings WHERE env = ?", (wm_env,)).fetchone()
         recorded = json.loads(value)
-        old = {k: recorded[k] for k in ("max_steps", "history", "max_calls", "fovy", "context", "horizon",
-                                        "ddim_steps", "precision", "weights", "world_model_step")}
+        old = {
+            k: recorded[k]
+            for k in (
+                "max_steps",
+                "history",
+                "max_calls",
+                "fovy",
+                "context",
+                "horizon",
+                "ddim_steps",
+                "precision",
+                "weights",
+                "world_model_step",
+            )
+        }
         db.execute("UPDATE settings SET value = ? WHERE env = ?", (json.dumps(old), wm_env))
     assert evaluate(EvalConfig(**common, env=wm_env, reward=reward), store, progress=False).ran == 0
     other = {**common, "sampler": SamplerConfig(precision="fp32", ddim_steps=3)}
@@ -142,8 +198,24 @@ def test_world_model_rollouts_start_from_the_simulator_frames(mw_run, tmp_path):
         evaluate(EvalConfig(**other, env=wm_env, reward=reward), store, progress=False)
 
     out = tmp_path / "agreement"
-    assert main(["compare", "--store", str(store), "--wpe-env", wm_env, "--wpe-reward", reward,
-                 "--out", str(out), "--n-boot", "50"]) == 0
+    assert (
+        main(
+            [
+                "compare",
+                "--store",
+                str(store),
+                "--wpe-env",
+                wm_env,
+                "--wpe-reward",
+                reward,
+                "--out",
+                str(out),
+                "--n-boot",
+                "50",
+            ]
+        )
+        == 0
+    )
     result = json.loads((out / "agreement.json").read_text())
     assert len(result["cells"]) == 4 and set(result["pooled"]) >= {"spearman", "mmrv", "mae", "bias"}
     assert (out / "scatter.png").stat().st_size > 1000 and "| pooled |" in (out / "agreement.md").read_text()
@@ -154,8 +226,9 @@ def test_world_model_rollouts_start_from_the_simulator_frames(mw_run, tmp_path):
 
 
 def test_shards_partition_the_plan_and_merge(tmp_path):
-    common = dict(policies=("random:", NOISY), tasks=("reach-v3",), episodes=4, max_steps=8, batch_size=4,
-                  save_videos=False)
+    common = dict(
+        policies=("random:", NOISY), tasks=("reach-v3",), episodes=4, max_steps=8, batch_size=4, save_videos=False
+    )
     for i in range(2):
         evaluate(EvalConfig(**common, shard=f"{i}/2"), tmp_path / f"shard{i}.db", progress=False)
     shards = [_rows(tmp_path / f"shard{i}.db") for i in range(2)]
@@ -171,8 +244,26 @@ def test_bad_configuration_is_refused(tmp_path, capsys):
         EvalConfig(policies=("random:",), tasks=("reach-v3",), env="worldmodel:runs/x")
     with pytest.raises(EvaluationError, match="env must be"):
         EvalConfig(policies=("random:",), tasks=("reach-v3",), env="mujoco")
-    assert main(["evaluate", "--env", "metaworld", "--tasks", "reach-v3", "--policy", "nonsense",
-                 "--store", str(tmp_path / "s.db")]) == 2
+    assert (
+        main(
+            [
+                "evaluate",
+                "--env",
+                "metaworld",
+                "--tasks",
+                "reach-v3",
+                "--policy",
+                "nonsense",
+                "--store",
+                str(tmp_path / "s.db"),
+            ]
+        )
+        == 2
+    )
     assert "nonsense" in capsys.readouterr().err
-    assert main(["compare", "--store", str(tmp_path / "missing.db"), "--wpe-env", "worldmodel:x",
-                 "--wpe-reward", "oracle"]) == 2
+    assert (
+        main(
+            ["compare", "--store", str(tmp_path / "missing.db"), "--wpe-env", "worldmodel:x", "--wpe-reward", "oracle"]
+        )
+        == 2
+    )

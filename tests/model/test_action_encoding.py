@@ -34,8 +34,10 @@ def test_each_encoding_conditions_every_frame_on_its_action(encoding):
 
 
 def test_linear_keeps_the_state_dict_keys_and_old_configs_load_as_linear():
-    assert [k for k in DiT(TINY).state_dict() if k.startswith("action_embed")] == ["action_embed.weight",
-                                                                                 "action_embed.bias"]
+    assert [k for k in DiT(TINY).state_dict() if k.startswith("action_embed")] == [
+        "action_embed.weight",
+        "action_embed.bias",
+    ]
     old = {k: v for k, v in asdict(TINY).items() if not k.startswith("action_")} | {"action_dim": TINY.action_dim}
     cfg = DiTConfig(**old)  # a config.json written before action encodings existed
     assert cfg.action_encoding == "linear" and cfg == TINY
@@ -68,8 +70,11 @@ def test_bins_quantise_each_dim_over_the_clipped_range():
 def test_digits_write_each_value_as_a_signed_decimal_string():
     model = _model("digits")  # range 3, 2 decimals: 5 characters
     a = torch.tensor([[1.25, -0.03, 0.526], [0.004, -0.004, 9.0], [-7.0, 2.0, -1.0]])
-    assert _strings(model.action_embed.tokens(a)) == [["+1.25", "-0.03", "+0.53"], ["+0.00", "+0.00", "+3.00"],
-                                                      ["-3.00", "+2.00", "-1.00"]]
+    assert _strings(model.action_embed.tokens(a)) == [
+        ["+1.25", "-0.03", "+0.53"],
+        ["+0.00", "+0.00", "+3.00"],
+        ["-3.00", "+2.00", "-1.00"],
+    ]
     wide = _model("digits", action_range=12.0, action_decimals=1)
     assert _strings(wide.action_embed.tokens(torch.tensor([[-11.96, 0.5, 30.0]]))) == [["-12.0", "+00.5", "+12.0"]]
     g = torch.Generator().manual_seed(0)

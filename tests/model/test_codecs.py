@@ -4,13 +4,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from wpe.model.codecs import (
-    ConvAutoencoder,
-    DiffusersVAE,
-    IdentityCodec,
-    frames_to_unit,
-    load_codec,
-)
+from wpe.model.codecs import ConvAutoencoder, DiffusersVAE, IdentityCodec, frames_to_unit, load_codec
 
 
 def random_frames(b=2, t=3, h=16, w=16, seed=0):
@@ -124,5 +118,5 @@ def test_diffusers_vae_save_and_load(tmp_path):
 def test_diffusers_vae_refuses_pickled_weights(tmp_path):
     tiny_autoencoder_kl().save_pretrained(str(tmp_path), safe_serialization=False)
     assert not list(tmp_path.glob("*.safetensors"))
-    with pytest.raises(Exception):
+    with pytest.raises(OSError, match="no file named diffusion_pytorch_model.safetensors"):
         DiffusersVAE.from_pretrained(tmp_path)

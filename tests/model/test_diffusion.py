@@ -129,4 +129,3 @@ def test_stabilize_shows_clean_frames_at_the_low_level_without_noise():
     alpha, _ = d.coefficients(torch.tensor([[14]]), x)
     torch.testing.assert_close(x_in[:, [0, 2]], alpha * x[:, [0, 2]], rtol=0, atol=0)
     assert torch.equal(x_in[:, 1], x[:, 1])
-

@@ -12,14 +12,33 @@ SHIPPED = Path(__file__).resolve().parents[2] / "artifacts" / "metaworld-5" / "w
 
 # config.json as the first wpe releases wrote it: no camera, action names, paths or action encoding.
 OLD = {
-    "format": "wpe-world-model", "version": 1,
-    "model": {"in_channels": 3, "latent_size": 32, "patch_size": 4, "dim": 32, "depth": 1, "num_heads": 2,
-              "mlp_ratio": 4.0, "action_dim": 4, "max_frames": 6},
+    "format": "wpe-world-model",
+    "version": 1,
+    "model": {
+        "in_channels": 3,
+        "latent_size": 32,
+        "patch_size": 4,
+        "dim": 32,
+        "depth": 1,
+        "num_heads": 2,
+        "mlp_ratio": 4.0,
+        "action_dim": 4,
+        "max_frames": 6,
+    },
     "schedule": {"num_timesteps": 1000, "start": -3.0, "end": 3.0, "tau": 1.0},
-    "data": {"path": "/data/grid", "fps": 10.0, "height": 32, "width": 32, "action_dim": 2, "frame_skip": 2,
-             "action_norm": {"mean": [0.0, 0.1], "std": [1.0, 0.5]}, "action_low": [-1.0, -1.0],
-             "action_high": [1.0, 1.0]},
-    "codec": "codec", "train": {"preset": "cpu", "steps": 2, "lr": 8e-05},
+    "data": {
+        "path": "/data/grid",
+        "fps": 10.0,
+        "height": 32,
+        "width": 32,
+        "action_dim": 2,
+        "frame_skip": 2,
+        "action_norm": {"mean": [0.0, 0.1], "std": [1.0, 0.5]},
+        "action_low": [-1.0, -1.0],
+        "action_high": [1.0, 1.0],
+    },
+    "codec": "codec",
+    "train": {"preset": "cpu", "steps": 2, "lr": 8e-05},
 }
 
 
@@ -28,15 +47,22 @@ def test_a_run_written_by_the_previous_format_loads():
     raw = json.loads((SHIPPED / "config.json").read_text())
     cfg = read_config(SHIPPED)
     assert cfg.model.dim == raw["model"]["dim"] and cfg.model.action_encoding == "linear"
-    assert cfg.data.frame_skip == 4 and cfg.data.camera == "corner2" and cfg.data.action_names == ("dx", "dy", "dz", "gripper")
-    assert cfg.data.action_norm == ActionNormalizer(tuple(raw["data"]["action_norm"]["mean"]),
-                                                    tuple(raw["data"]["action_norm"]["std"]))
+    assert (
+        cfg.data.frame_skip == 4
+        and cfg.data.camera == "corner2"
+        and cfg.data.action_names == ("dx", "dy", "dz", "gripper")
+    )
+    assert cfg.data.action_norm == ActionNormalizer(
+        tuple(raw["data"]["action_norm"]["mean"]), tuple(raw["data"]["action_norm"]["std"])
+    )
     assert cfg.action_dropout == 0.0 and cfg.train["init_from"] == "runs/wm_mw5"
     wm = load_world_model(SHIPPED)
     assert wm.frame_skip == 4 and wm.action_dim == 4 and wm.step == 1500
     # Written back, it is the same JSON but for the keys the old writer left out.
     again = cfg.to_json()
-    assert {k: again[k] for k in raw if k not in ("model", "data")} == {k: raw[k] for k in raw if k not in ("model", "data")}
+    assert {k: again[k] for k in raw if k not in ("model", "data")} == {
+        k: raw[k] for k in raw if k not in ("model", "data")
+    }
     for part in ("model", "data"):
         assert {k: again[part][k] for k in raw[part]} == raw[part]
 
@@ -48,12 +74,15 @@ def test_older_configs_get_defaults_and_round_trip():
     assert RunConfig.from_json(json.loads(json.dumps(cfg.to_json()))) == cfg
 
 
-@pytest.mark.parametrize(("change", "message"), [
-    (lambda d: d.pop("model"), "missing field 'model'"),
-    (lambda d: d["data"].pop("frame_skip"), "frame_skip"),
-    (lambda d: d["data"].update(colour="red"), "colour"),
-    (lambda d: d.update(version=2), "version 2"),
-])
+@pytest.mark.parametrize(
+    ("change", "message"),
+    [
+        (lambda d: d.pop("model"), "missing field 'model'"),
+        (lambda d: d["data"].pop("frame_skip"), "frame_skip"),
+        (lambda d: d["data"].update(colour="red"), "colour"),
+        (lambda d: d.update(version=2), "version 2"),
+    ],
+)
 def test_bad_configs_are_refused_by_name(change, message):
     raw = json.loads(json.dumps(OLD))
     change(raw)

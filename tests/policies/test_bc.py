@@ -19,20 +19,21 @@ from wpe.data.dataset import DatasetInfo
 from wpe.data.native import NativeWriter
 from wpe.errors import DatasetError, WpeError
 from wpe.policies.base import BAD_SPEC, WRONG_SHAPE, PolicyError
-from wpe.policies.bc import (
-    BCConfig,
-    BCNet,
-    BCPolicy,
-    load_samples,
-    select_episodes,
-    train_bc,
-)
+from wpe.policies.bc import BCConfig, BCNet, BCPolicy, load_samples, select_episodes, train_bc
 from wpe.policies.factory import make_policy
 from wpe.sim.vector import MetaWorldVectorEnv
 
 # 2 tasks x noise {0, 0.5} x 2 scenes of 25 frames; scene 1 is the test split.
-MW = dict(env="metaworld", tasks=("reach-v3", "push-v3"), noise=(0.0, 0.5), episodes=2, max_steps=24, workers=1,
-          test_fraction=0.5, masks=False)
+MW = dict(
+    env="metaworld",
+    tasks=("reach-v3", "push-v3"),
+    noise=(0.0, 0.5),
+    episodes=2,
+    max_steps=24,
+    workers=1,
+    test_fraction=0.5,
+    masks=False,
+)
 TINY = dict(width=8, batch_size=8, threads=1)
 
 
@@ -92,7 +93,11 @@ def test_checkpoints_and_their_config(bc_run, mw_data):
     out, saved = bc_run
     assert [m["name"] for m in saved] == ["step-000002", "final"]
     assert sorted(p.name for p in out.iterdir()) == [
-        "final.json", "final.safetensors", "step-000002.json", "step-000002.safetensors"]  # no temporary files
+        "final.json",
+        "final.safetensors",
+        "step-000002.json",
+        "step-000002.safetensors",
+    ]  # no temporary files
     for m in saved:
         path = out / f"{m['name']}.safetensors"
         assert path.read_bytes()[8:9] == b"{"  # safetensors: a length, then a JSON header; no pickle
@@ -109,8 +114,23 @@ def test_checkpoints_and_their_config(bc_run, mw_data):
 
 
 def test_cli_caps_demos_per_task_and_prints_losses(mw_data, tmp_path, capsys):
-    args = ["train-policy", "--data", str(mw_data), "--out", str(tmp_path), "--steps", "2", "--save-at", "1",
-            "--demos-per-task", "1", "--width", "8", "--batch-size", "4"]
+    args = [
+        "train-policy",
+        "--data",
+        str(mw_data),
+        "--out",
+        str(tmp_path),
+        "--steps",
+        "2",
+        "--save-at",
+        "1",
+        "--demos-per-task",
+        "1",
+        "--width",
+        "8",
+        "--batch-size",
+        "4",
+    ]
     assert main(args) == 0
     printed = capsys.readouterr().out
     assert "step-000001.safetensors" in printed and "final.safetensors" in printed and "test -" not in printed
@@ -160,8 +180,9 @@ def test_drives_metaworld_for_a_full_episode(bc_run):
 
 def _dataset(root: Path, episode_id: str, source: str) -> Path:
     writer = NativeWriter(root, DatasetInfo(fps=10.0, height=16, width=16, action_dim=2))
-    writer.add(episode_id, Episode(frames=_frames(6, size=16), actions=np.zeros((6, 2), np.float32), task="t",
-                                   source=source))
+    writer.add(
+        episode_id, Episode(frames=_frames(6, size=16), actions=np.zeros((6, 2), np.float32), task="t", source=source)
+    )
     writer.finalize()
     return root
 

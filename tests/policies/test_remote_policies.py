@@ -11,22 +11,9 @@ import pytest
 from policy_servers import ACTION_DIM, HORIZON, openpi_actions, openvla_action
 
 from wpe.data.resize import resize_image
-from wpe.policies.base import (
-    BAD_REPLY,
-    DISCONNECT,
-    NON_FINITE,
-    SERVER_ERROR,
-    TIMEOUT,
-    WRONG_SHAPE,
-    PolicyError,
-)
+from wpe.policies.base import BAD_REPLY, DISCONNECT, NON_FINITE, SERVER_ERROR, TIMEOUT, WRONG_SHAPE, PolicyError
 from wpe.policies.factory import make_policy
-from wpe.policies.remote import (
-    json_numpy_dumps,
-    json_numpy_loads,
-    msgpack_dumps,
-    msgpack_loads,
-)
+from wpe.policies.remote import json_numpy_dumps, json_numpy_loads, msgpack_dumps, msgpack_loads
 
 RNG = np.random.default_rng(0)
 FRAMES = RNG.integers(0, 256, size=(3, 12, 16, 3), dtype=np.uint8)

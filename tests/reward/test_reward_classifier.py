@@ -13,13 +13,7 @@ from reward_helpers import TASKS, reach_dataset, reach_video, run_cli
 from wpe.data import open_dataset
 from wpe.errors import DatasetError
 from wpe.reward import RewardError
-from wpe.reward.classifier import (
-    ClassifierConfig,
-    ClassifierReward,
-    choose_threshold,
-    fit_temperature,
-    rates,
-)
+from wpe.reward.classifier import ClassifierConfig, ClassifierReward, choose_threshold, fit_temperature, rates
 from wpe.reward.factory import make_reward
 from wpe.reward.validate import validate_reward
 

@@ -11,16 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from PIL import Image
-from reward_helpers import (
-    GREEN,
-    RED,
-    FakeVLM,
-    colour_video,
-    episode,
-    is_mostly_green,
-    run_cli,
-    write_dataset,
-)
+from reward_helpers import GREEN, RED, FakeVLM, colour_video, episode, is_mostly_green, run_cli, write_dataset
 
 from wpe.data import Episode
 from wpe.reward import RewardError

@@ -21,8 +21,9 @@ def _frames(b: int, seed: int = 0) -> np.ndarray:
 
 
 def _env(wm, b: int = 3, max_steps: int = 8, **sampling) -> WorldModelEnv:
-    return WorldModelEnv(wm, b, max_steps=max_steps, sampler=SamplerConfig(**{"ddim_steps": 3, "precision": "fp32",
-                                                                              **sampling}))
+    return WorldModelEnv(
+        wm, b, max_steps=max_steps, sampler=SamplerConfig(**{"ddim_steps": 3, "precision": "fp32", **sampling})
+    )
 
 
 def test_vector_env_api(grid_wm):
@@ -159,8 +160,11 @@ def test_bad_input_names_the_rollout(grid_wm):
         env.reset(options={"frames": [_frames(1)[0], _frames(1)[0], np.zeros((16, 16, 3), np.uint8)]})
     env.reset(seed=0, options={"frames": _frames(3)})
     good = np.zeros((3, 2, 2), np.float32)
-    with pytest.raises(RolloutError, match=r"rollout 1: expected raw actions of shape \(m, 2\) with m a positive "
-                                           r"multiple of the frame skip 2, got \(3, 2\)"):
+    with pytest.raises(
+        RolloutError,
+        match=r"rollout 1: expected raw actions of shape \(m, 2\) with m a positive "
+        r"multiple of the frame skip 2, got \(3, 2\)",
+    ):
         env.step([good[0], np.zeros((3, 2)), good[2]])
     with pytest.raises(RolloutError, match=r"rollout 0: expected raw actions .* got \(2, 3\)"):
         env.step(np.zeros((3, 2, 3)))
@@ -203,8 +207,9 @@ def test_out_of_range_actions_are_clipped_and_counted(random_wm):
 
 
 def test_make_vec_registration(grid_run):
-    env = gymnasium.make_vec(WORLD_MODEL_ENV_ID, num_envs=2, world_model=grid_run, max_episode_steps=4,
-                             sampler=SamplerConfig(ddim_steps=2))
+    env = gymnasium.make_vec(
+        WORLD_MODEL_ENV_ID, num_envs=2, world_model=grid_run, max_episode_steps=4, sampler=SamplerConfig(ddim_steps=2)
+    )
     assert isinstance(env.unwrapped, WorldModelEnv) and env.num_envs == 2 and env.max_steps == 4
     obs, info = env.reset(seed=0, options={"frames": _frames(2)})
     assert obs.shape == (2, 32, 32, 3)

@@ -24,13 +24,30 @@ RES, K = 32, 2
 
 def _meta_world_model() -> WorldModel:
     """An untrained pixel-space world model shaped for 32 px Meta-World at frame skip 2."""
-    model = DiT(DiTConfig(in_channels=3, latent_size=RES, patch_size=8, dim=32, depth=1, num_heads=2,
-                          action_dim=4 * K, max_frames=4)).eval()
-    data = RunData(height=RES, width=RES, action_dim=4, frame_skip=K, action_norm=ActionNormalizer((0.0,) * 4, (0.5,) * 4),
-                   fps=80.0, action_names=("dx", "dy", "dz", "gripper"), action_low=(-1.0,) * 4,
-                   action_high=(1.0,) * 4, camera="corner2")
-    return WorldModel(model=model, codec=IdentityCodec(), diffusion=Diffusion(),
-                      config=RunConfig(model=model.config, data=data), step=0)
+    model = DiT(
+        DiTConfig(
+            in_channels=3, latent_size=RES, patch_size=8, dim=32, depth=1, num_heads=2, action_dim=4 * K, max_frames=4
+        )
+    ).eval()
+    data = RunData(
+        height=RES,
+        width=RES,
+        action_dim=4,
+        frame_skip=K,
+        action_norm=ActionNormalizer((0.0,) * 4, (0.5,) * 4),
+        fps=80.0,
+        action_names=("dx", "dy", "dz", "gripper"),
+        action_low=(-1.0,) * 4,
+        action_high=(1.0,) * 4,
+        camera="corner2",
+    )
+    return WorldModel(
+        model=model,
+        codec=IdentityCodec(),
+        diffusion=Diffusion(),
+        config=RunConfig(model=model.config, data=data),
+        step=0,
+    )
 
 
 @pytest.fixture(scope="module")

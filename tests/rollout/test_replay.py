@@ -11,8 +11,8 @@ from wpe.data import open_dataset
 def test_replay_writes_labelled_world_model_videos(grid_run, tmp_path, capsys):
     src = open_dataset(grid_run.parent / "grid")
     out = tmp_path / "replayed"
-    assert main(["replay", "--run", str(grid_run), "--data", str(src.path), "--out", str(out),
-                 "--precision", "fp32", "--ddim-steps", "2"]) == 0
+    args = ["replay", "--run", str(grid_run), "--data", str(src.path), "--out", str(out)]
+    assert main([*args, "--precision", "fp32", "--ddim-steps", "2"]) == 0
     assert "2 episodes replayed" in capsys.readouterr().out
     ds = open_dataset(out)
     truth = {r.episode_id: r for r in src.records() if r.split == "test"}
@@ -25,6 +25,5 @@ def test_replay_writes_labelled_world_model_videos(grid_run, tmp_path, capsys):
         # It starts from the true frame (both went through lossy H.264 once more or less).
         assert np.abs(ep.frames[0].astype(int) - src.load(r.episode_id).frames[0]).mean() < 3
     # Resumable: a second call replays nothing.
-    assert main(["replay", "--run", str(grid_run), "--data", str(src.path), "--out", str(out),
-                 "--precision", "fp32", "--ddim-steps", "2"]) == 0
+    assert main([*args, "--precision", "fp32", "--ddim-steps", "2"]) == 0
     assert "0 episodes replayed" in capsys.readouterr().out

@@ -17,8 +17,18 @@ from reference_sampler import reference_block  # noqa: E402  (the benchmark's ba
 
 def _model(max_frames: int = 8, depth: int = 2, seed: int = 0) -> DiT:
     torch.manual_seed(seed)
-    model = DiT(DiTConfig(in_channels=4, latent_size=8, patch_size=2, dim=32, depth=depth, num_heads=2, action_dim=3,
-                          max_frames=max_frames))
+    model = DiT(
+        DiTConfig(
+            in_channels=4,
+            latent_size=8,
+            patch_size=2,
+            dim=32,
+            depth=depth,
+            num_heads=2,
+            action_dim=3,
+            max_frames=max_frames,
+        )
+    )
     # Random, non-zero weights everywhere (zero-initialised layers would make any sampler agree).
     for p in model.parameters():
         torch.nn.init.normal_(p, std=0.2)
@@ -30,16 +40,19 @@ def _cfg(**settings) -> SamplerConfig:
     return SamplerConfig(precision="fp32", **settings)
 
 
-@pytest.mark.parametrize(("context", "horizon", "lag", "guidance"),
-                         [(4, 1, 1, 1.0), (3, 4, 1, 1.0), (2, 3, 0, 1.0), (4, 1, 1, 2.5), (3, 4, 1, 2.5), (2, 3, 0, 0.5)])
+@pytest.mark.parametrize(
+    ("context", "horizon", "lag", "guidance"),
+    [(4, 1, 1, 1.0), (3, 4, 1, 1.0), (2, 3, 0, 1.0), (4, 1, 1, 2.5), (3, 4, 1, 2.5), (2, 3, 0, 0.5)],
+)
 def test_cached_and_uncached_sampling_agree(context, horizon, lag, guidance):
     model, diffusion = _model(), Diffusion()
     ctx = torch.randn(2, 3, 4, 8, 8)
     actions = torch.randn(2, 3 + 7, 3)
     out = {}
     for cache in (True, False):
-        sampler = WindowSampler(model, diffusion, _cfg(context=context, horizon=horizon, lag=lag, use_cache=cache,
-                                                                action_guidance=guidance))
+        sampler = WindowSampler(
+            model, diffusion, _cfg(context=context, horizon=horizon, lag=lag, use_cache=cache, action_guidance=guidance)
+        )
         out[cache] = sampler.generate(ctx, actions, generator=torch.Generator().manual_seed(1))
     assert out[True].shape == (2, 7, 4, 8, 8)
     assert out[True].abs().mean() > 0.1
@@ -65,14 +78,17 @@ def test_action_guidance_sets_how_much_the_new_actions_matter(cache):
 
     def run(w, new_actions, context_actions=ctx_a):
         sampler = WindowSampler(model, diffusion, _cfg(context=3, horizon=2, use_cache=cache, action_guidance=w))
-        return sampler.generate(ctx, torch.cat([context_actions, new_actions], 1), generator=torch.Generator().manual_seed(3))
+        return sampler.generate(
+            ctx, torch.cat([context_actions, new_actions], 1), generator=torch.Generator().manual_seed(3)
+        )
 
     free = run(0.0, new_a)
     torch.testing.assert_close(run(0.0, -new_a), free, rtol=0, atol=1e-5)
     assert (run(0.0, new_a, -ctx_a) - free).abs().mean() > 1e-3
     plain = WindowSampler(model, diffusion, _cfg(context=3, horizon=2, use_cache=cache))
-    torch.testing.assert_close(run(1.0, new_a), plain.generate(ctx, torch.cat([ctx_a, new_a], 1),
-                                                               generator=torch.Generator().manual_seed(3)))
+    torch.testing.assert_close(
+        run(1.0, new_a), plain.generate(ctx, torch.cat([ctx_a, new_a], 1), generator=torch.Generator().manual_seed(3))
+    )
     assert (run(3.0, new_a) - free).abs().mean() > (run(1.0, new_a) - free).abs().mean()
 
 
@@ -83,7 +99,9 @@ def test_action_guidance_with_the_rolling_cache_is_exact_for_a_one_layer_model()
     acts = [torch.randn(2, n, 3, generator=g) for n in (1, 2, 1, 3, 1)]
     out = {}
     for rolling in (True, False):
-        sampler = WindowSampler(model, Diffusion(), _cfg(context=3, horizon=1, rolling_cache=rolling, action_guidance=2.0))
+        sampler = WindowSampler(
+            model, Diffusion(), _cfg(context=3, horizon=1, rolling_cache=rolling, action_guidance=2.0)
+        )
         r = Rollouts(sampler, 2)
         _start(r, ctx, ctx_a, seeds=(5, 6))
         for a in acts:
@@ -103,8 +121,9 @@ def test_window_longer_than_training_is_refused():
 
 
 def _rollouts(model, cache: bool, context: int = 3, num: int = 3, lag: int = 1, rolling: bool = False) -> Rollouts:
-    sampler = WindowSampler(model, Diffusion(), _cfg(context=context, horizon=1, lag=lag, use_cache=cache,
-                                                              rolling_cache=rolling))
+    sampler = WindowSampler(
+        model, Diffusion(), _cfg(context=context, horizon=1, lag=lag, use_cache=cache, rolling_cache=rolling)
+    )
     return Rollouts(sampler, num)
 
 
@@ -182,8 +201,13 @@ def test_reference_block_denoises_the_whole_window():
     calls = []
     original = sampler._net
     sampler._net = lambda x, t, a, *rest: calls.append(x.shape[1]) or original(x, t, a, *rest)
-    new = reference_block(sampler, torch.randn(1, 2, 4, 8, 8), torch.randn(1, 2, 3), torch.randn(1, 2, 3),
-                          generator=torch.Generator().manual_seed(0))
+    new = reference_block(
+        sampler,
+        torch.randn(1, 2, 4, 8, 8),
+        torch.randn(1, 2, 3),
+        torch.randn(1, 2, 3),
+        generator=torch.Generator().manual_seed(0),
+    )
     assert new.shape == (1, 2, 4, 8, 8) and torch.isfinite(new).all()
     assert calls == [4] * sampler.config.ddim_steps  # every step runs all c + h frames, nothing held or cached
 
@@ -205,9 +229,9 @@ def test_rotating_keys_out_of_and_into_a_window_round_trips():
     from wpe.model.rope import apply_rope, rope_angles
 
     k, v = torch.randn(6, 2, 5, 16), torch.randn(6, 2, 5, 16)
-    (plain, _), = KVCache(((k, v),), tokens=3).positioned(3, -1)
+    ((plain, _),) = KVCache(((k, v),), tokens=3).positioned(3, -1)
     assert (plain - k).abs().max() > 0.1  # a real rotation
-    (k2, v2), = KVCache(((plain, v),), tokens=3).positioned(3, +1)
+    ((k2, v2),) = KVCache(((plain, v),), tokens=3).positioned(3, +1)
     torch.testing.assert_close(k2, k, rtol=0, atol=1e-5)
     assert v2 is v
     # into a window: what the network's own rotary embedding gives at those positions
@@ -221,10 +245,18 @@ def test_rolling_cache_is_exact_for_a_one_layer_model_however_the_window_slides(
     model = _model(depth=1, seed=1)
     g = torch.Generator().manual_seed(9)
     starts = [torch.randn(n, 4, 8, 8, generator=g) for n in (1, 3, 5)]
-    plan = [({0: 1, 1: 2, 2: 1}, None), ({0: 3, 1: 1}, 2), ({0: 1, 1: 1, 2: 4}, None), ("reset", None),
-            ({0: 2, 1: 1, 2: 1}, 1), ({0: 1, 1: 3, 2: 2}, None)]
-    steps = [{i: torch.randn(n, 3, generator=g) for i, n in chunk.items()} if chunk != "reset" else chunk
-             for chunk, _ in plan]
+    plan = [
+        ({0: 1, 1: 2, 2: 1}, None),
+        ({0: 3, 1: 1}, 2),
+        ({0: 1, 1: 1, 2: 4}, None),
+        ("reset", None),
+        ({0: 2, 1: 1, 2: 1}, 1),
+        ({0: 1, 1: 3, 2: 2}, None),
+    ]
+    steps = [
+        {i: torch.randn(n, 3, generator=g) for i, n in chunk.items()} if chunk != "reset" else chunk
+        for chunk, _ in plan
+    ]
     out, passes = {}, {}
     for rolling in (True, False):
         r = _rollouts(model, cache=True, context=4, rolling=rolling)

@@ -24,8 +24,9 @@ PINNED = [
 @pytest.mark.parametrize(("settings", "figures", "frame_passes"), PINNED, ids=[str(p[0]) for p in PINNED])
 def test_fixed_seed_rollout_is_unchanged(settings, figures, frame_passes):
     torch.manual_seed(0)
-    model = DiT(DiTConfig(in_channels=4, latent_size=8, patch_size=2, dim=32, depth=2, num_heads=2, action_dim=3,
-                          max_frames=8))
+    model = DiT(
+        DiTConfig(in_channels=4, latent_size=8, patch_size=2, dim=32, depth=2, num_heads=2, action_dim=3, max_frames=8)
+    )
     for p in model.parameters():
         torch.nn.init.normal_(p, std=0.2)
     model.eval()

@@ -12,12 +12,7 @@ from PIL import Image
 
 from wpe.cli.main import main
 from wpe.sim.gridworld import GridWorld, GridWorldConfig
-from wpe.studies.action_encoding import (
-    ActionEncodingStudyConfig,
-    ActionEncodingStudyError,
-    position_errors,
-    score,
-)
+from wpe.studies.action_encoding import ActionEncodingStudyConfig, ActionEncodingStudyError, position_errors, score
 
 
 def _frames(grid: GridWorldConfig, positions: list) -> tuple[np.ndarray, np.ndarray]:
@@ -71,10 +66,40 @@ def test_bad_settings_fail_before_any_work():
         ActionEncodingStudyConfig(action_bins=1)
 
 
-TINY = ["--squares", "1,2", "--episodes", "5", "--max-steps", "6", "--resolution", "32", "--steps", "2",
-        "--batch-size", "2", "--clip-length", "3", "--dim", "32", "--depth", "1", "--num-heads", "2",
-        "--patch-size", "8", "--frames", "4", "--ddim-steps", "2", "--precision", "fp32", "--workers", "1",
-        "--test-episodes", "2"]
+TINY = [
+    "--squares",
+    "1,2",
+    "--episodes",
+    "5",
+    "--max-steps",
+    "6",
+    "--resolution",
+    "32",
+    "--steps",
+    "2",
+    "--batch-size",
+    "2",
+    "--clip-length",
+    "3",
+    "--dim",
+    "32",
+    "--depth",
+    "1",
+    "--num-heads",
+    "2",
+    "--patch-size",
+    "8",
+    "--frames",
+    "4",
+    "--ddim-steps",
+    "2",
+    "--precision",
+    "fp32",
+    "--workers",
+    "1",
+    "--test-episodes",
+    "2",
+]
 
 
 def test_study_end_to_end_writes_json_table_and_plot_and_resumes(tmp_path, capsys):
@@ -89,8 +114,9 @@ def test_study_end_to_end_writes_json_table_and_plot_and_resumes(tmp_path, capsy
         assert len(entry["test_episodes"]) == 3  # 2 expert noise levels + random, 1 test scene each
         for x in [*entry["encodings"].values(), entry["baseline"], entry["true_frames"]]:
             assert keys <= set(x) and len(x["per_frame"]) == 4
-            assert all(math.isfinite(v) for v in [x["position_error"], x["position_error_se"], x["miss_rate"],
-                                                  *x["per_frame"]])
+            assert all(
+                math.isfinite(v) for v in [x["position_error"], x["position_error_se"], x["miss_rate"], *x["per_frame"]]
+            )
         for x in entry["encodings"].values():
             assert x["train_steps"] == 2 and x["train_seconds"] > 0 and x["params"] > 0 and math.isfinite(x["mse"])
         # digits and bins tables: more parameters than the linear map, different per encoding

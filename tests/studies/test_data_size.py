@@ -17,8 +17,20 @@ from wpe.training.config import TrainConfig, TrainingError, subset_episodes
 @pytest.fixture(scope="module")
 def grid_data(tmp_path_factory):
     root = tmp_path_factory.mktemp("datasize")
-    collect(CollectConfig(env="gridworld", tasks=("a", "b"), noise=(0.3,), episodes=8, max_steps=6, resolution=32,
-                          test_fraction=0.25, workers=1), root / "data", progress=False)
+    collect(
+        CollectConfig(
+            env="gridworld",
+            tasks=("a", "b"),
+            noise=(0.3,),
+            episodes=8,
+            max_steps=6,
+            resolution=32,
+            test_fraction=0.25,
+            workers=1,
+        ),
+        root / "data",
+        progress=False,
+    )
     IdentityCodec().save(root / "codec")
     return root
 
@@ -41,15 +53,43 @@ def test_subsets_are_per_task_nested_and_never_empty(grid_data):
 
 def test_study_end_to_end_writes_table_and_plot_and_resumes(grid_data, capsys):
     out = grid_data / "study"
-    args = ["study", "data-size", "--data", str(grid_data / "data"), "--codec", str(grid_data / "codec"),
-            "--fractions", "0.5,1", "--steps", "2", "--batch-size", "2", "--clip-length", "4", "--context", "1", "--frames", "3",
-            "--ddim-steps", "2", "--precision", "fp32", "--episodes-per-task", "1", "--out", str(out),
-            "--model", json.dumps({"dim": 32, "depth": 1, "num_heads": 2, "patch_size": 8})]
+    args = [
+        "study",
+        "data-size",
+        "--data",
+        str(grid_data / "data"),
+        "--codec",
+        str(grid_data / "codec"),
+        "--fractions",
+        "0.5,1",
+        "--steps",
+        "2",
+        "--batch-size",
+        "2",
+        "--clip-length",
+        "4",
+        "--context",
+        "1",
+        "--frames",
+        "3",
+        "--ddim-steps",
+        "2",
+        "--precision",
+        "fp32",
+        "--episodes-per-task",
+        "1",
+        "--out",
+        str(out),
+        "--model",
+        json.dumps({"dim": 32, "depth": 1, "num_heads": 2, "patch_size": 8}),
+    ]
     assert main(args) == 0
     result = json.loads((out / "data_size.json").read_text())
     rows = result["rows"]
     assert [r["fraction"] for r in rows] == [0.5, 1.0] and len(result["test_episodes"]) == 2
-    assert rows[0]["train_episodes"] < rows[1]["train_episodes"] == len(open_dataset(grid_data / "data").splits()["train"])
+    assert (
+        rows[0]["train_episodes"] < rows[1]["train_episodes"] == len(open_dataset(grid_data / "data").splits()["train"])
+    )
     assert rows[0]["train_frames"] < rows[1]["train_frames"]
     for r in rows:
         assert r["train_steps"] == 2 and r["summary"]["model/mse"] > 0 and len(r["per_frame"]["model/mse"]) == 3

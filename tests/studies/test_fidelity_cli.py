@@ -11,38 +11,39 @@ import pytest
 import torch
 from PIL import Image
 
+from tiny_runs import TINY, train_tiny
 from wpe.cli.main import main
 from wpe.collect import CollectConfig, collect
 from wpe.data import open_dataset
 from wpe.data.episode import MASK_ROBOT
 from wpe.data.video import read_video
-from wpe.model.codecs import IdentityCodec
 from wpe.rollout.config import SamplerConfig
 from wpe.studies.lpips import BACKBONE, CHANNELS, HEADS, LPIPS
-from wpe.training.config import TrainConfig
-from wpe.training.world_model import train
 
 FAST = ["--ddim-steps", "2", "--precision", "fp32"]
-
 
 
 @pytest.fixture(scope="session")
 def mw_run(tmp_path_factory) -> Path:
     """Meta-World reach at 64 px with masks (2 episodes of 24 steps), identity codec, frame skip 2, 2 steps."""
     root = tmp_path_factory.mktemp("fidelity_mw")
-    data, codec, run = root / "mw", root / "codec", root / "run"
-    collect(CollectConfig(env="metaworld", tasks=("reach-v3",), episodes=2, max_steps=24, workers=1,
-                          test_fraction=0.5), data, progress=False)
-    IdentityCodec().save(codec)
-    train(data, codec, run, TrainConfig(steps=2, batch_size=2, clip_length=4, frame_skip=2, precision="fp32",
-                                        model_overrides={"dim": 32, "depth": 1, "num_heads": 2, "patch_size": 8},
-                                        val_every=1000, ckpt_every=2, log_every=1, val_episodes=0),
-          cache_dir=None, progress=False)
+    data = root / "mw"
+    collect(
+        CollectConfig(env="metaworld", tasks=("reach-v3",), episodes=2, max_steps=24, workers=1, test_fraction=0.5),
+        data,
+        progress=False,
+    )
+    run = train_tiny(data, root, clip_length=4, frame_skip=2, model_overrides={**TINY, "patch_size": 8})
     return run
 
 
 def _data(run: Path) -> str:
     return json.loads((run / "config.json").read_text())["data"]["path"]
+
+
+def _fidelity(run: Path, *args: str) -> list[str]:
+    """`wpe fidelity` on ``run``'s own data."""
+    return ["fidelity", "--run", str(run), "--data", _data(run), *args]
 
 
 @pytest.fixture
@@ -60,8 +61,8 @@ def lpips_home(tmp_path, monkeypatch) -> Path:
 
 def test_fidelity_writes_report_plot_and_videos(grid_run, lpips_home, tmp_path, capsys):
     out, c, n, k = tmp_path / "out", 2, 3, 2
-    assert main(["fidelity", "--run", str(grid_run), "--data", _data(grid_run), "--context", str(c), "--frames",
-                 str(n), "--videos", "1", "--lpips", "--out", str(out), *FAST]) == 0
+    args = ["--context", str(c), "--frames", str(n), "--videos", "1", "--lpips", "--out", str(out), *FAST]
+    assert main(_fidelity(grid_run, *args)) == 0
     result = json.loads((out / "fidelity.json").read_text())
     s, per_frame = result["summary"], result["per_frame"]
     metrics = ("mse", "psnr", "ssim", "moving_mse", "arm_mse", "object_mse", "lpips")
@@ -89,14 +90,12 @@ def test_fidelity_writes_report_plot_and_videos(grid_run, lpips_home, tmp_path, 
     assert "| mse |" in table and "| lpips |" in table and "repeat last" in table
 
 
-def test_lpips_is_zero_for_equal_images_and_needs_local_weights(grid_run, lpips_home, tmp_path, monkeypatch,
-                                                                 capsys):
+def test_lpips_is_zero_for_equal_images_and_needs_local_weights(grid_run, lpips_home, tmp_path, monkeypatch, capsys):
     net = LPIPS.load()
     x, y = torch.rand(2, 3, 32, 32), torch.rand(2, 3, 32, 32)
     assert torch.allclose(net(x, x), torch.zeros(2), atol=1e-6) and (net(x, y) > 0).all()
     monkeypatch.setenv("TORCH_HOME", str(tmp_path / "empty"))
-    assert main(["fidelity", "--run", str(grid_run), "--data", _data(grid_run), "--frames", "2", "--lpips",
-                 "--out", str(tmp_path / "o")]) == 2
+    assert main(_fidelity(grid_run, "--frames", "2", "--lpips", "--out", str(tmp_path / "o"))) == 2
     err = capsys.readouterr().err
     assert "LPIPS needs local weights" in err and f"empty/hub/checkpoints/{BACKBONE}" in err and HEADS in err
 
@@ -111,8 +110,7 @@ def test_mask_files_replace_episode_masks_and_must_fit(grid_run, tmp_path, capsy
         (bad / eid).parent.mkdir(parents=True, exist_ok=True)
         np.savez(good / f"{eid}.npz", masks=np.full((len(ep), *ep.resolution), MASK_ROBOT, np.uint8))
         np.savez(bad / f"{eid}.npz", masks=np.ones((len(ep), 16, 16), np.uint8))
-    common = ["fidelity", "--run", str(grid_run), "--data", _data(grid_run), "--context", "2", "--frames", "2",
-              "--videos", "0", *FAST]
+    common = _fidelity(grid_run, "--context", "2", "--frames", "2", "--videos", "0", *FAST)
     assert main([*common, "--masks-dir", str(good), "--out", str(tmp_path / "o")]) == 0
     s = json.loads((tmp_path / "o" / "fidelity.json").read_text())["summary"]
     assert s["baseline/arm_mse"] == pytest.approx(s["baseline/mse"], rel=1e-5)  # every pixel is arm
@@ -130,36 +128,61 @@ def test_bad_input_exits_2_with_a_clear_message(grid_run, mw_run, tmp_path, caps
         return capsys.readouterr().err
 
     out = str(tmp_path / "o")
-    assert "nope/config.json: not a world-model run" in error("fidelity", "--run", str(tmp_path / "nope"),
-                                                              "--data", _data(grid_run), "--out", out)
+    grid = _fidelity(grid_run, "--out", out)
+    assert "nope/config.json: not a world-model run" in error(
+        "fidelity", "--run", str(tmp_path / "nope"), "--data", _data(grid_run), "--out", out
+    )
     assert "dataset height is 64, but the run was trained with 32" in error(
-        "fidelity", "--run", str(grid_run), "--data", _data(mw_run), "--out", out)
-    assert "has the 67 frames the rollout needs (longest: 17)" in error(
-        "fidelity", "--run", str(grid_run), "--data", _data(grid_run), "--frames", "30", "--out", out)
+        "fidelity", "--run", str(grid_run), "--data", _data(mw_run), "--out", out
+    )
+    assert "has the 67 frames the rollout needs (longest: 17)" in error(*grid, "--frames", "30")
     assert "exceeds the model's trained window of 6 frames" in error(
-        "fidelity", "--run", str(grid_run), "--data", _data(grid_run), "--context", "4", "--horizon", "3",
-        "--frames", "3", "--out", out)
+        *grid, "--context", "4", "--horizon", "3", "--frames", "3"
+    )
+    short = [*grid, "--context", "2", "--frames", "3"]
     assert "action_guidance 2.0 needs a world model trained with action dropout" in error(
-        "fidelity", "--run", str(grid_run), "--data", _data(grid_run), "--context", "2", "--frames", "3",
-        "--action-guidance", "2", "--out", out)
-    assert "was not collected in Meta-World (source 'gridworld" in error(
-        "fidelity", "--run", str(grid_run), "--data", _data(grid_run), "--context", "2", "--frames", "3",
-        "--sim-reference", "--out", out)
+        *short, "--action-guidance", "2"
+    )
+    assert "was not collected in Meta-World (source 'gridworld" in error(*short, "--sim-reference")
     assert "drives Meta-World's 4 action dims; this run was trained on 2-dim" in error(
-        "study", "sweep", "--run", str(grid_run), "--out", out)
+        "study", "sweep", "--run", str(grid_run), "--out", out
+    )
 
 
 def test_context_horizon_grid_marks_cells_outside_the_window(grid_run, tmp_path, capsys):
     out = tmp_path / "ch"
-    assert main(["study", "context-horizon", "--run", str(grid_run), "--data", _data(grid_run), "--contexts", "1,2,4",
-                 "--horizons", "1,2,4", "--frames", "2", "--out", str(out), *FAST]) == 0
+    assert (
+        main(
+            [
+                "study",
+                "context-horizon",
+                "--run",
+                str(grid_run),
+                "--data",
+                _data(grid_run),
+                "--contexts",
+                "1,2,4",
+                "--horizons",
+                "1,2,4",
+                "--frames",
+                "2",
+                "--out",
+                str(out),
+                *FAST,
+            ]
+        )
+        == 0
+    )
     result = json.loads((out / "context_horizon.json").read_text())
     assert result["window"] == 6 and result["metric"] == "arm_mse" and len(result["cells"]) == 9
     cells = {(x["context"], x["horizon"]): x for x in result["cells"]}
     assert not cells[4, 4]["run"] and "c + h = 8 exceeds the trained window of 6" in cells[4, 4]["reason"]
     assert all(x["run"] for key, x in cells.items() if key != (4, 4))
-    assert all(set(x["model"]) == {"arm_mse", "mse", "moving_mse"} and len(x["per_frame"]["arm_mse"]) == 2
-               for x in cells.values() if x["run"])
+    assert all(
+        set(x["model"]) == {"arm_mse", "mse", "moving_mse"} and len(x["per_frame"]["arm_mse"]) == 2
+        for x in cells.values()
+        if x["run"]
+    )
     baselines = {json.dumps(x["baseline"]) for x in cells.values() if x["run"]}
     assert len(baselines) == 1  # every cell scores the same frames
     table = (out / "context_horizon.md").read_text()
@@ -169,12 +192,12 @@ def test_context_horizon_grid_marks_cells_outside_the_window(grid_run, tmp_path,
 
 def test_sweep_compares_each_direction_with_the_simulator(mw_run, tmp_path, capsys):
     out = tmp_path / "sw"
-    assert main(["study", "sweep", "--run", str(mw_run), "--seeds", "0", "--frames", "2", "--out", str(out),
-                 *FAST]) == 0
+    assert (
+        main(["study", "sweep", "--run", str(mw_run), "--seeds", "0", "--frames", "2", "--out", str(out), *FAST]) == 0
+    )
     result = json.loads((out / "sweep.json").read_text())
     sweeps = result["sweeps"]
-    assert [x["label"] for x in sweeps] == ["dx+", "dx-", "dy+", "dy-", "dz+", "dz-", "gripper close",
-                                            "gripper open"]
+    assert [x["label"] for x in sweeps] == ["dx+", "dx-", "dy+", "dy-", "dz+", "dz-", "gripper close", "gripper open"]
     for x in sweeps:
         assert x["follows"] == (x["same"] < x["opposite"]) and isinstance(x["follows"], bool)
         assert len(x["per_seed"]) == 1 and x["per_seed"][0]["arm_pixels"] > 0
@@ -234,7 +257,8 @@ def test_swap_reference_replays_the_swaps_in_the_simulator(mw_run):
     np.testing.assert_allclose(matched["per_frame"]["blurred_following_blur_sigma"], 1.5, atol=0.1)
     assert matched["blurred_following_model/moving_mse"] == pytest.approx(matched["model/moving_mse"], rel=0.02)
     assert matched["blurred_following_model/action_sensitivity"] == pytest.approx(
-        blurry.summary()["action_sensitivity"], rel=0.02)
+        blurry.summary()["action_sensitivity"], rel=0.02
+    )
     assert report.partners == [1, 0]
     # The replayed actions are the per-step form of the frame actions fidelity gives the model:
     # the episode's own for the context frames, the partner's after.
@@ -248,16 +272,23 @@ def test_swap_reference_replays_the_swaps_in_the_simulator(mw_run):
     # An episode "swapped" with itself replays its own frames exactly; with another, the frames
     # part only after the context.
     own = simulated_swaps(wm, episodes, [(0, 0), (0, 1)], cfg)
-    assert np.array_equal(own["swapped"][0], own["own"][0, cfg.context:])
-    assert (own["swapped"][1] != own["own"][1, cfg.context:]).any()
+    assert np.array_equal(own["swapped"][0], own["own"][0, cfg.context :])
+    assert (own["swapped"][1] != own["own"][1, cfg.context :]).any()
     # The state check also covers a one-frame context (the switch at the reset).
-    assert simulated_swaps(wm, episodes, [(0, 1)], FidelityConfig(frames=3, sampler=SamplerConfig(context=1, horizon=1)))["state_error"][0] == 0
+    assert (
+        simulated_swaps(wm, episodes, [(0, 1)], FidelityConfig(frames=3, sampler=SamplerConfig(context=1, horizon=1)))[
+            "state_error"
+        ][0]
+        == 0
+    )
     # A recording the simulator does not reproduce (here: the wrong seed) is refused by name.
     wrong = [episodes[0].__class__(**{**vars(episodes[0]), "seed": episodes[0].seed + 1}), episodes[1]]
     with pytest.raises(SwapReferenceError, match=f"does not reproduce episode {episodes[0].episode_id}"):
         swap_reference(wm, wrong, report)
     for c in (1, 2):  # also when the switch is the reset itself
-        bad = simulated_swaps(wm, wrong, [(0, 1)], FidelityConfig(frames=3, sampler=SamplerConfig(context=c, horizon=1)))["state_error"][0]
+        bad = simulated_swaps(
+            wm, wrong, [(0, 1)], FidelityConfig(frames=3, sampler=SamplerConfig(context=c, horizon=1))
+        )["state_error"][0]
         assert bad > 1e-3
 
 
@@ -292,7 +323,10 @@ def test_swapped_rollouts_share_the_sampling_noise_of_their_own(mw_run):
     first, second = (ds.load(i) for i in ds.episode_ids("train") + ds.episode_ids("test"))
     alone = replace(second, task="another-task")
     twin = replace(first, episode_id=first.episode_id + "-twin")
-    report = fidelity(wm, [alone, first, twin], FidelityConfig(frames=3, sampler=SamplerConfig(
-        context=2, horizon=1, ddim_steps=2, precision="fp32")))
+    report = fidelity(
+        wm,
+        [alone, first, twin],
+        FidelityConfig(frames=3, sampler=SamplerConfig(context=2, horizon=1, ddim_steps=2, precision="fp32")),
+    )
     assert report.paired == [1, 2] and report.partners == [2, 1]
     np.testing.assert_array_equal(report.swapped_generated, report.generated[[1, 2]])

@@ -14,8 +14,16 @@ from wpe.model.codecs import IdentityCodec
 def grid_data(tmp_path_factory) -> Path:
     """Gridworld, 32 px, 12 episodes of 25 frames (2 held out)."""
     out = tmp_path_factory.mktemp("grid")
-    cfg = CollectConfig(env="gridworld", tasks=("grid",), noise=(0.0, 0.5), episodes=6, max_steps=24,
-                        resolution=32, workers=1, test_fraction=0.2)
+    cfg = CollectConfig(
+        env="gridworld",
+        tasks=("grid",),
+        noise=(0.0, 0.5),
+        episodes=6,
+        max_steps=24,
+        resolution=32,
+        workers=1,
+        test_fraction=0.2,
+    )
     collect(cfg, out, progress=False)
     return out
 

@@ -36,8 +36,16 @@ def test_steps_are_counted_and_due_every_n_and_at_the_last():
 def test_update_is_the_hand_written_one():
     """AdamW, clipping and the schedule as the trainers wrote them by hand, to the bit."""
     a, b = _net(), _net()
-    loop = TrainLoop(a, 3, lr=0.1, weight_decay=0.01, betas=(0.9, 0.99), grad_clip=0.5, progress=False,
-                     schedule=lambda opt: LambdaLR(opt, lambda s: 1 / (1 + s)))
+    loop = TrainLoop(
+        a,
+        3,
+        lr=0.1,
+        weight_decay=0.01,
+        betas=(0.9, 0.99),
+        grad_clip=0.5,
+        progress=False,
+        schedule=lambda opt: LambdaLR(opt, lambda s: 1 / (1 + s)),
+    )
     opt = torch.optim.AdamW(b.parameters(), lr=0.1, weight_decay=0.01, betas=(0.9, 0.99))
     sched = LambdaLR(opt, lambda s: 1 / (1 + s))
     for _ in range(3):

@@ -12,25 +12,28 @@ import pytest
 import torch
 from safetensors.torch import load_file
 
+from tiny_runs import TINY, tiny_train_config
 from wpe.errors import WpeError
-from wpe.model.run import (
-    CheckpointError,
-    WorldModel,
-    latest_checkpoint,
-    load_world_model,
-)
+from wpe.model.run import CheckpointError, WorldModel, latest_checkpoint, load_world_model
 from wpe.studies.validation import FidelityValidation
 from wpe.training.checkpoint import export_run
 from wpe.training.config import TrainConfig, TrainingError
 from wpe.training.world_model import train
 
-TINY = {"dim": 32, "depth": 1, "num_heads": 2, "patch_size": 4}
-
 
 def _cfg(**kw) -> TrainConfig:
-    base = dict(steps=4, batch_size=2, clip_length=4, frame_skip=2, precision="fp32", model_overrides=TINY,
-                val_every=4, val_context=2, val_frames=2, ckpt_every=2, log_every=1)
-    return TrainConfig(**{**base, **kw})
+    return tiny_train_config(
+        **{
+            "steps": 4,
+            "clip_length": 4,
+            "frame_skip": 2,
+            "val_every": 4,
+            "val_context": 2,
+            "val_frames": 2,
+            "val_episodes": TrainConfig.val_episodes,
+            **kw,
+        }  # fmt: skip
+    )
 
 
 def _weights(run: Path) -> dict[str, torch.Tensor]:
@@ -39,8 +42,15 @@ def _weights(run: Path) -> dict[str, torch.Tensor]:
 
 def test_train_writes_a_loadable_run(grid_data, identity_codec, tmp_path):
     run = tmp_path / "run"
-    metrics = train(grid_data, identity_codec, run, _cfg(), cache_dir=tmp_path / "cache", progress=False,
-                    validate=FidelityValidation(grid_data))
+    metrics = train(
+        grid_data,
+        identity_codec,
+        run,
+        _cfg(),
+        cache_dir=tmp_path / "cache",
+        progress=False,
+        validate=FidelityValidation(grid_data),
+    )
     assert {"train/loss", "val/mse", "val/mse_repeat_last"} <= set(metrics)
     cfg = json.loads((run / "config.json").read_text())
     assert cfg["data"]["frame_skip"] == 2 and cfg["model"]["action_dim"] == 4 and cfg["model"]["max_frames"] == 4
@@ -89,20 +99,30 @@ class Recording:
         return self.scores
 
 
-def test_validation_is_injected_and_called_every_val_every_steps_and_at_the_end(grid_data, identity_codec, tmp_path,
-                                                                                 capsys):
+def test_validation_is_injected_and_called_every_val_every_steps_and_at_the_end(
+    grid_data, identity_codec, tmp_path, capsys
+):
     run = tmp_path / "run"
     validate = Recording({"val/score": 0.25})
-    metrics = train(grid_data, identity_codec, run, _cfg(steps=5, val_every=2), cache_dir=None, progress=False,
-                    validate=validate)
+    metrics = train(
+        grid_data, identity_codec, run, _cfg(steps=5, val_every=2), cache_dir=None, progress=False, validate=validate
+    )
     # with the EMA weights (a frozen eval-mode copy) at that step and the run's recipe
     assert validate.calls == [(s, run, s, False, 2) for s in (2, 4, 5)]
     assert metrics["val/score"] == 0.25 and "train/loss" in metrics
     assert capsys.readouterr().out.splitlines().count("step 4: val/score 0.25000") == 1
     # A resume validates on the same schedule; the recipe in force is the run's own.
     resumed = Recording({})
-    metrics = train(grid_data, identity_codec, run, _cfg(steps=8, val_every=3), resume=True, cache_dir=None,
-                    progress=False, validate=resumed)
+    metrics = train(
+        grid_data,
+        identity_codec,
+        run,
+        _cfg(steps=8, val_every=3),
+        resume=True,
+        cache_dir=None,
+        progress=False,
+        validate=resumed,
+    )
     assert [c[0] for c in resumed.calls] == [6, 8] and resumed.calls[0][4] == 2
     assert "val/score" not in metrics and "step 6:" not in capsys.readouterr().out  # nothing scored, nothing logged
     assert not (run / "samples").exists(), "samples are the validation's to write"
@@ -110,9 +130,17 @@ def test_validation_is_injected_and_called_every_val_every_steps_and_at_the_end(
 
 def test_non_finite_loss_stops_and_keeps_the_last_good_checkpoint(grid_data, identity_codec, tmp_path):
     run = tmp_path / "run"
-    with pytest.raises(TrainingError, match=r"loss is .* at step \d+; stopped before the update; the last good checkpoint \(step \d+\)") as e:
-        train(grid_data, identity_codec, run, _cfg(steps=50, lr=1e30, ckpt_every=1, val_every=1000), cache_dir=None,
-              progress=False)
+    with pytest.raises(
+        TrainingError, match=r"loss is .* at step \d+; stopped before the update; the last good checkpoint \(step \d+\)"
+    ) as e:
+        train(
+            grid_data,
+            identity_codec,
+            run,
+            _cfg(steps=50, lr=1e30, ckpt_every=1, val_every=1000),
+            cache_dir=None,
+            progress=False,
+        )
     bad_step = int(str(e.value).split(" at step ")[1].split(";")[0])
     kept = latest_checkpoint(run)
     assert kept.name == f"step-{bad_step:08d}", "the checkpoint of the last finite step is kept"
@@ -136,8 +164,11 @@ def test_resume_refuses_data_of_another_resolution(grid_data, identity_codec, tm
     from wpe.collect import CollectConfig, collect
 
     other = tmp_path / "grid64"
-    collect(CollectConfig(env="gridworld", tasks=("g",), episodes=2, max_steps=12, resolution=64, workers=1), other,
-            progress=False)
+    collect(
+        CollectConfig(env="gridworld", tasks=("g",), episodes=2, max_steps=12, resolution=64, workers=1),
+        other,
+        progress=False,
+    )
     run = tmp_path / "run"
     train(grid_data, identity_codec, run, _cfg(steps=1), cache_dir=None, progress=False)
     with pytest.raises(CheckpointError, match="dataset height is 64, but the run was trained with 32"):
@@ -147,10 +178,39 @@ def test_resume_refuses_data_of_another_resolution(grid_data, identity_codec, tm
 @pytest.mark.slow
 def test_two_process_ddp_on_cpu_stays_in_sync(grid_data, identity_codec, tmp_path):
     run = tmp_path / "ddp"
-    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port", "29517",
-           "-m", "wpe.cli.main", "train", "--data", str(grid_data), "--codec", str(identity_codec), "--out", str(run),
-           "--steps", "3", "--batch-size", "2", "--clip-length", "4", "--precision", "fp32", "--ckpt-every", "1",
-           "--val-every", "100", "--model", json.dumps(TINY), "--no-cache"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "torch.distributed.run",
+        "--nproc_per_node",
+        "2",
+        "--master_port",
+        "29517",
+        "-m",
+        "wpe.cli.main",
+        "train",
+        "--data",
+        str(grid_data),
+        "--codec",
+        str(identity_codec),
+        "--out",
+        str(run),
+        "--steps",
+        "3",
+        "--batch-size",
+        "2",
+        "--clip-length",
+        "4",
+        "--precision",
+        "fp32",
+        "--ckpt-every",
+        "1",
+        "--val-every",
+        "100",
+        "--model",
+        json.dumps(TINY),
+        "--no-cache",
+    ]
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr[-3000:]
@@ -165,16 +225,28 @@ def test_fine_tune_starts_from_another_run_on_several_datasets(grid_data, identi
     train(grid_data, identity_codec, base, _cfg(), cache_dir=None, progress=False)
     tuned = tmp_path / "tuned"
     # lr 0: the fine-tuned weights stay exactly the ones it started from.
-    train([grid_data, grid_data], identity_codec, tuned, _cfg(steps=2, lr=0.0, init_from=str(base), val_every=100),
-          cache_dir=tmp_path / "cache", progress=False)
+    train(
+        [grid_data, grid_data],
+        identity_codec,
+        tuned,
+        _cfg(steps=2, lr=0.0, init_from=str(base), val_every=100),
+        cache_dir=tmp_path / "cache",
+        progress=False,
+    )
     a, b = json.loads((base / "config.json").read_text()), json.loads((tuned / "config.json").read_text())
     assert b["model"] == a["model"] and b["data"]["action_norm"] == a["data"]["action_norm"]
     assert len(b["data"]["paths"]) == 2
     for name, w in _weights(base).items():
         assert torch.equal(_weights(tuned)[name], w), name
     with pytest.raises(WpeError, match="do not fit the model"):
-        train(grid_data, identity_codec, tmp_path / "bad", _cfg(clip_length=3, init_from=str(base)),
-              cache_dir=None, progress=False)
+        train(
+            grid_data,
+            identity_codec,
+            tmp_path / "bad",
+            _cfg(clip_length=3, init_from=str(base)),
+            cache_dir=None,
+            progress=False,
+        )
 
 
 def test_action_dropout_withholds_that_share_of_frame_actions(grid_data, identity_codec, tmp_path, monkeypatch):
@@ -189,8 +261,14 @@ def test_action_dropout_withholds_that_share_of_frame_actions(grid_data, identit
         return forward(self, x, t, actions, action_mask)
 
     monkeypatch.setattr(DiT, "forward", recording)
-    train(grid_data, identity_codec, tmp_path / "run", _cfg(steps=30, batch_size=4, val_every=100, action_dropout=0.4),
-          cache_dir=None, progress=False)
+    train(
+        grid_data,
+        identity_codec,
+        tmp_path / "run",
+        _cfg(steps=30, batch_size=4, val_every=100, action_dropout=0.4),
+        cache_dir=None,
+        progress=False,
+    )
     share = 1 - torch.cat(kept).float().mean().item()
     assert len(kept) == 30 and 0.25 < share < 0.55  # 480 frames drawn at p = 0.4
 
@@ -201,8 +279,14 @@ def test_action_guidance_needs_a_model_trained_with_action_dropout(grid_data, id
 
     plain, dropped = tmp_path / "plain", tmp_path / "dropped"
     train(grid_data, identity_codec, plain, _cfg(steps=2, val_every=100), cache_dir=None, progress=False)
-    train(grid_data, identity_codec, dropped, _cfg(steps=2, val_every=100, action_dropout=0.2), cache_dir=None,
-          progress=False)
+    train(
+        grid_data,
+        identity_codec,
+        dropped,
+        _cfg(steps=2, val_every=100, action_dropout=0.2),
+        cache_dir=None,
+        progress=False,
+    )
     guided = SamplerConfig(context=2, horizon=1, action_guidance=2.0)
     assert json.loads((dropped / "config.json").read_text())["train"]["action_dropout"] == 0.2
     assert WindowSampler.for_world_model(load_world_model(dropped), guided).guided

@@ -22,8 +22,9 @@ def comma_list(cast: Callable[[str], Any] = str) -> Callable[[str], tuple]:
         try:
             return tuple(cast(x.strip()) for x in text.split(",") if x.strip())
         except ValueError:
-            raise argparse.ArgumentTypeError(f"expected comma-separated {_NAMES.get(cast, 'values')}, "
-                                             f"got '{text}'") from None
+            raise argparse.ArgumentTypeError(
+                f"expected comma-separated {_NAMES.get(cast, 'values')}, got '{text}'"
+            ) from None
 
     return parse
 
@@ -31,8 +32,11 @@ def comma_list(cast: Callable[[str], Any] = str) -> Callable[[str], tuple]:
 SAMPLER = "sampler."  # argparse dest prefix of the SamplerConfig flags
 
 
-def add_sampler_args(parser: argparse.ArgumentParser | argparse._ArgumentGroup, base: SamplerConfig = SamplerConfig(),
-                     exclude: Sequence[str] = ()) -> None:
+def add_sampler_args(
+    parser: argparse.ArgumentParser | argparse._ArgumentGroup,
+    base: SamplerConfig = SamplerConfig(),
+    exclude: Sequence[str] = (),
+) -> None:
     """A flag per `SamplerConfig` field (``--ddim-steps``, ``--rolling-cache/--no-rolling-cache``,
     ...), defaults from ``base``, help from the field's metadata; `sampler_config` reads them back.
     ``exclude``: fields the command sets itself (e.g. a study that sweeps the context)."""
@@ -42,19 +46,29 @@ def add_sampler_args(parser: argparse.ArgumentParser | argparse._ArgumentGroup, 
             continue
         default, meta = getattr(base, f.name), f.metadata
         kind = hints[f.name]
-        extra: dict[str, Any] = {"action": argparse.BooleanOptionalAction} if kind is bool else {
-            "type": next(t for t in (int, float, str) if t is kind or t in typing.get_args(kind)),
-            "metavar": meta.get("metavar", "N")}
+        extra: dict[str, Any] = (
+            {"action": argparse.BooleanOptionalAction}
+            if kind is bool
+            else {
+                "type": next(t for t in (int, float, str) if t is kind or t in typing.get_args(kind)),
+                "metavar": meta.get("metavar", "N"),
+            }
+        )
         if "choices" in meta:
             extra.update(choices=meta["choices"], metavar=None)
         shown = meta["none"] if default is None else default
-        parser.add_argument("--" + f.name.replace("_", "-"), dest=SAMPLER + f.name, default=default,
-                            help=f"{meta['help']} (default {shown})", **extra)
+        parser.add_argument(
+            "--" + f.name.replace("_", "-"),
+            dest=SAMPLER + f.name,
+            default=default,
+            help=f"{meta['help']} (default {shown})",
+            **extra,
+        )
 
 
 def sampler_config(args: argparse.Namespace, base: SamplerConfig = SamplerConfig()) -> SamplerConfig:
     """``base`` with the settings of the `add_sampler_args` flags parsed into ``args``."""
-    given = {k[len(SAMPLER):]: v for k, v in vars(args).items() if k.startswith(SAMPLER)}
+    given = {k[len(SAMPLER) :]: v for k, v in vars(args).items() if k.startswith(SAMPLER)}
     try:
         return dataclasses.replace(base, **given)
     except ValueError as exc:  # e.g. --rolling-cache with --no-use-cache

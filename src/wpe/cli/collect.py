@@ -13,7 +13,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("collect", help="collect episodes from Meta-World or the gridworld")
     p.add_argument("--env", choices=["metaworld", "gridworld"], default="metaworld")
     p.add_argument("--tasks", default="reach-v3", help="comma-separated Meta-World tasks (gridworld: any name)")
-    p.add_argument("--noise", type=comma_list(float), default=(0.0,), help="comma-separated Gaussian action-noise sigmas")
+    p.add_argument(
+        "--noise", type=comma_list(float), default=(0.0,), help="comma-separated Gaussian action-noise sigmas"
+    )
     p.add_argument("--episodes", type=int, default=10, help="episodes per (task, noise)")
     p.add_argument("--max-steps", type=int, default=150)
     p.add_argument("--policy", choices=["expert", "random"], default="expert")

@@ -21,8 +21,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     conv = dsub.add_parser("convert", help="write any supported dataset in the native format")
     conv.add_argument("src", help="source dataset directory or HDF5 file")
     conv.add_argument("dst", help="output directory (re-running resumes)")
-    conv.add_argument("--size", type=int, help="resize frames (and masks) to SIZE x SIZE pixels, e.g. 64 for the "
-                                               "cpu world-model preset")
+    conv.add_argument(
+        "--size",
+        type=int,
+        help="resize frames (and masks) to SIZE x SIZE pixels, e.g. 64 for the cpu world-model preset",
+    )
     conv.set_defaults(func=run_convert)
 
 
@@ -45,7 +48,8 @@ def format_summary(s: dict) -> str:
             lines.append(f"  {name:<14}" + "".join(f"{v:>9.3f}" for v in vals))
     rate = s["success_rate"]
     lines.append(
-        "success     " + ("unlabelled" if rate is None else f"{rate:.3f} over {s['labelled_episodes']} labelled episodes")
+        "success     "
+        + ("unlabelled" if rate is None else f"{rate:.3f} over {s['labelled_episodes']} labelled episodes")
     )
     lines.append("tasks")
     for task, t in sorted(s["tasks"].items()):

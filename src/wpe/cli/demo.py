@@ -14,8 +14,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--tasks", type=comma_list(), help="a subset of the suite's tasks (comma-separated)")
     p.add_argument("--policies", type=comma_list(), help="a subset of the suite's policy names (comma-separated)")
     p.add_argument("--batch-size", type=int, default=14, help="world-model rollouts advanced together")
-    p.add_argument("--verify-truth", action="store_true",
-                   help="measure the true values in Meta-World instead of reading the shipped ones (use a fresh --out)")
+    p.add_argument(
+        "--verify-truth",
+        action="store_true",
+        help="measure the true values in Meta-World instead of reading the shipped ones (use a fresh --out)",
+    )
     p.add_argument("--suite", help="suite directory (default: the repository's artifacts/metaworld-5)")
     p.set_defaults(func=run)
 
@@ -30,8 +33,15 @@ def run(args: argparse.Namespace) -> int:
     from wpe.demo import run_demo
     from wpe.policies.suite import SUITE_DIR
 
-    run_demo(args.out, args.episodes, args.tasks, list(args.policies) if args.policies else None,
-             args.verify_truth, args.batch_size, args.suite or SUITE_DIR)
+    run_demo(
+        args.out,
+        args.episodes,
+        args.tasks,
+        list(args.policies) if args.policies else None,
+        args.verify_truth,
+        args.batch_size,
+        args.suite or SUITE_DIR,
+    )
     return 0
 
 
@@ -42,6 +52,9 @@ def run_reproduce(args: argparse.Namespace) -> int:
     if args.stages and (unknown := sorted(set(args.stages) - set(STAGES))):
         raise SuiteError(f"unknown stages {unknown}; stages are {list(STAGES)}")
     out = reproduce(args.work, args.out, list(args.stages) if args.stages else None)
-    print(f"suite packed in {out}; run `wpe demo --suite {out}`" if out else
-          f"stages done; the suite is packed once all stages are complete ({', '.join(STAGES)})")
+    print(
+        f"suite packed in {out}; run `wpe demo --suite {out}`"
+        if out
+        else f"stages done; the suite is packed once all stages are complete ({', '.join(STAGES)})"
+    )
     return 0

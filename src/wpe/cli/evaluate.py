@@ -15,13 +15,23 @@ from wpe.evaluation.evaluate import SIM_REWARD, EvalConfig
 def register(sub: argparse._SubParsersAction) -> None:
     d = EvalConfig(policies=("x",), tasks=("x",))
     e = sub.add_parser("evaluate", help="success rates of policies by Monte Carlo rollouts (resumable)")
-    e.add_argument("--policy", required=True, action="append", dest="policies",
-                   help="policy spec (repeat for several), e.g. bc:runs/bc/final.safetensors, noise(0.3):bc:...")
+    e.add_argument(
+        "--policy",
+        required=True,
+        action="append",
+        dest="policies",
+        help="policy spec (repeat for several), e.g. bc:runs/bc/final.safetensors, noise(0.3):bc:...",
+    )
     e.add_argument("--env", required=True, help="'metaworld' (the true simulator) or 'worldmodel:RUN'")
-    e.add_argument("--tasks", required=True, type=comma_list(), help="comma-separated Meta-World tasks, e.g. reach-v3,push-v3")
+    e.add_argument(
+        "--tasks", required=True, type=comma_list(), help="comma-separated Meta-World tasks, e.g. reach-v3,push-v3"
+    )
     e.add_argument("--episodes", type=int, default=d.episodes, help="rollouts per (policy, task)")
-    e.add_argument("--reward", default=SIM_REWARD,
-                   help="'sim' (simulator success; metaworld only), classifier:PATH or vlm[:MODEL[@URL]]")
+    e.add_argument(
+        "--reward",
+        default=SIM_REWARD,
+        help="'sim' (simulator success; metaworld only), classifier:PATH or vlm[:MODEL[@URL]]",
+    )
     e.add_argument("--store", required=True, help="results store (SQLite); videos go beside it")
     e.add_argument("--run-id", default=d.run_id, help="name of this evaluation inside the store")
     e.add_argument("--seed", type=int, default=d.seed, help="episode i starts from scene seed + i")
@@ -30,8 +40,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     e.add_argument("--shard", help="i/n: run this share of the plan (default under torchrun: RANK/WORLD_SIZE)")
     e.add_argument("--retry-errors", action="store_true", help="run errored episodes again")
     e.add_argument("--no-videos", action="store_true", help="do not store rollout videos (no re-scoring later)")
-    e.add_argument("--record", help="metaworld only: also write the episodes (raw frames, actions, success) "
-                                    "into this native dataset, e.g. to train a reward classifier")
+    e.add_argument(
+        "--record",
+        help="metaworld only: also write the episodes (raw frames, actions, success) "
+        "into this native dataset, e.g. to train a reward classifier",
+    )
     s = e.add_argument_group("simulator (a world model's data settings take precedence)")
     s.add_argument("--resolution", type=int, default=d.resolution)
     s.add_argument("--camera", default=d.camera)
@@ -90,12 +103,21 @@ def _device(arg: str | None) -> str | None:
 def run_evaluate(args: argparse.Namespace) -> int:
     from wpe.evaluation.evaluate import evaluate
 
-    cfg = config_from_args(EvalConfig, args, policies=tuple(args.policies), shard=args.shard or _torchrun_shard(),
-                           save_videos=not args.no_videos, sampler=sampler_config(args), device=_device(args.device))
+    cfg = config_from_args(
+        EvalConfig,
+        args,
+        policies=tuple(args.policies),
+        shard=args.shard or _torchrun_shard(),
+        save_videos=not args.no_videos,
+        sampler=sampler_config(args),
+        device=_device(args.device),
+    )
     summary = evaluate(cfg, args.store)
     print(summary.table())
-    print(f"ran {summary.ran} episodes in {summary.seconds:.1f} s; errors {summary.errors}"
-          + (f" ({summary.error_reasons})" if summary.error_reasons else ""))
+    print(
+        f"ran {summary.ran} episodes in {summary.seconds:.1f} s; errors {summary.errors}"
+        + (f" ({summary.error_reasons})" if summary.error_reasons else "")
+    )
     return 0
 
 
@@ -104,18 +126,15 @@ def _outcomes(stores: list[str], env: str, reward: str, run_id: str | None) -> d
 
     out = pooled_outcomes(stores, env, reward, run_id)
     if not out:
-        raise StoreError(f"{', '.join(stores)}: no episodes of env {env!r} with reward {reward!r}"
-                         + (f" in run {run_id!r}" if run_id else ""))
+        raise StoreError(
+            f"{', '.join(stores)}: no episodes of env {env!r} with reward {reward!r}"
+            + (f" in run {run_id!r}" if run_id else "")
+        )
     return out
 
 
 def run_compare(args: argparse.Namespace) -> int:
-    from wpe.evaluation.agreement import (
-        agreement,
-        format_table,
-        scatter_plot,
-        write_table,
-    )
+    from wpe.evaluation.agreement import agreement, format_table, scatter_plot, write_table
     from wpe.io import write_json
 
     wpe = _outcomes(args.stores, args.wpe_env, args.wpe_reward, args.run_id)
@@ -146,4 +165,3 @@ def run_merge(args: argparse.Namespace) -> int:
         added = store.merge(args.sources)
     print(f"{args.into}: {added} episode rows added from {len(args.sources)} store(s)")
     return 0
-

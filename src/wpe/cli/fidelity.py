@@ -11,9 +11,23 @@ from pathlib import Path
 
 from wpe.cli.args import add_sampler_args, comma_list, config_from_args, sampler_config
 from wpe.rollout.config import OPEN_LOOP
+from wpe.training.config import TrainConfig
 
 
 def register(sub: argparse._SubParsersAction) -> None:
+    run, data = _shared_parents()
+    _register_fidelity(sub, run, data)
+    _register_replay(sub)
+    s = sub.add_parser("study", help="world-model studies: context-horizon grid, action sweeps")
+    studies = s.add_subparsers(dest="study", required=True, metavar="STUDY")
+    _register_context_horizon(studies, run, data)
+    _register_sweep(studies, run)
+    _register_action_encoding(studies)
+    _register_data_size(studies)
+
+
+def _shared_parents() -> tuple[argparse.ArgumentParser, argparse.ArgumentParser]:
+    """The flags naming a run, and those picking its held-out episodes."""
     run = argparse.ArgumentParser(add_help=False)
     run.add_argument("--run", required=True, help="world-model run directory")
     run.add_argument("--weights", choices=["ema", "model"], default="ema")
@@ -22,25 +36,47 @@ def register(sub: argparse._SubParsersAction) -> None:
     data.add_argument("--data", required=True, help="dataset the episodes come from (same resolution and actions)")
     data.add_argument("--split", default="test")
     data.add_argument("--episodes-per-task", type=int, default=4)
-    data.add_argument("--masks-dir", help="segmentation masks for real data: one <episode id>.npz per episode "
-                                          "holding 'masks', ints (T, H, W): 0 background, 1 robot, 2 object")
+    data.add_argument(
+        "--masks-dir",
+        help="segmentation masks for real data: one <episode id>.npz per episode "
+        "holding 'masks', ints (T, H, W): 0 background, 1 robot, 2 object",
+    )
+    return run, data
 
-    p = sub.add_parser("fidelity", parents=[run, data], help="open-loop rollouts of held-out episodes vs the truth; "
-                                                            "--context: the true frames each rollout starts from")
+
+def _register_fidelity(
+    sub: argparse._SubParsersAction, run: argparse.ArgumentParser, data: argparse.ArgumentParser
+) -> None:
+    p = sub.add_parser(
+        "fidelity",
+        parents=[run, data],
+        help="open-loop rollouts of held-out episodes vs the truth; "
+        "--context: the true frames each rollout starts from",
+    )
     p.add_argument("--frames", type=int, default=32, help="frames generated open-loop")
     add_sampler_args(p.add_argument_group("sampling"), OPEN_LOOP)
-    p.add_argument("--sim-reference", action="store_true",
-                   help="Meta-World data: replay the swapped actions in the simulator, for what a perfect or a "
-                        "fully action-following model would score (wpe.studies.swap_reference)")
+    p.add_argument(
+        "--sim-reference",
+        action="store_true",
+        help="Meta-World data: replay the swapped actions in the simulator, for what a perfect or a "
+        "fully action-following model would score (wpe.studies.swap_reference)",
+    )
     p.add_argument("--videos", type=int, default=4, help="write true | generated | difference videos of N episodes")
-    p.add_argument("--lpips", action="store_true",
-                   help="also LPIPS (AlexNet), from local weights in $TORCH_HOME/hub/checkpoints "
-                        "(see wpe.studies.lpips)")
+    p.add_argument(
+        "--lpips",
+        action="store_true",
+        help="also LPIPS (AlexNet), from local weights in $TORCH_HOME/hub/checkpoints (see wpe.studies.lpips)",
+    )
     p.add_argument("--out", help="output directory (default RUN/fidelity)")
     p.set_defaults(func=run_fidelity)
 
-    g = sub.add_parser("replay", help="world-model videos of recorded episodes under their actions, as a labelled "
-                                      "dataset (validate a reward on them: the paper's WPE accuracy)")
+
+def _register_replay(sub: argparse._SubParsersAction) -> None:
+    g = sub.add_parser(
+        "replay",
+        help="world-model videos of recorded episodes under their actions, as a labelled "
+        "dataset (validate a reward on them: the paper's WPE accuracy)",
+    )
     g.add_argument("--run", required=True, help="world-model run directory")
     g.add_argument("--data", required=True, help="labelled dataset to replay")
     g.add_argument("--split", default="test")
@@ -50,8 +86,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     add_sampler_args(g.add_argument_group("sampling"))
     g.set_defaults(func=run_replay)
 
-    s = sub.add_parser("study", help="world-model studies: context-horizon grid, action sweeps")
-    ssub = s.add_subparsers(dest="study", required=True, metavar="STUDY")
+
+def _register_context_horizon(
+    ssub: argparse._SubParsersAction, run: argparse.ArgumentParser, data: argparse.ArgumentParser
+) -> None:
     ch = ssub.add_parser("context-horizon", parents=[run, data], help="open-loop error per context c and horizon h")
     ch.add_argument("--contexts", type=comma_list(int), default=(1, 2, 4))
     ch.add_argument("--horizons", type=comma_list(int), default=(1, 2, 4))
@@ -59,6 +97,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     ch.add_argument("--out", required=True, help="output directory")
     add_sampler_args(ch.add_argument_group("sampling"), OPEN_LOOP, exclude=("context", "horizon"))
     ch.set_defaults(func=run_context_horizon)
+
+
+def _register_sweep(ssub: argparse._SubParsersAction, run: argparse.ArgumentParser) -> None:
     sw = ssub.add_parser("sweep", parents=[run], help="drive each action dim both ways: world model vs Meta-World")
     sw.add_argument("--task", default="reach-v3")
     sw.add_argument("--seeds", type=comma_list(int), default=(0, 1), help="simulator seeds of the start frames")
@@ -67,14 +108,24 @@ def register(sub: argparse._SubParsersAction) -> None:
     sw.add_argument("--out", required=True, help="output directory")
     add_sampler_args(sw.add_argument_group("sampling"))
     sw.set_defaults(func=run_sweep)
-    ae = ssub.add_parser("action-encoding", help="gridworld: train a small model per action encoding (linear, "
-                                                 "bins, digits) and n squares, score square positions")
+
+
+def _register_action_encoding(ssub: argparse._SubParsersAction) -> None:
+    ae = ssub.add_parser(
+        "action-encoding",
+        help="gridworld: train a small model per action encoding (linear, "
+        "bins, digits) and n squares, score square positions",
+    )
     ae.add_argument("--squares", type=comma_list(int), default=(1, 3), help="numbers of squares n")
     ae.add_argument("--encodings", type=comma_list(str), default=("linear", "bins", "digits"))
     ae.add_argument("--episodes", type=int, default=40, help="scenes per (policy, noise); every 5th is a test scene")
     ae.add_argument("--max-steps", type=int, default=30, help="steps per episode")
-    ae.add_argument("--noise", type=comma_list(float), default=(0.3, 1.0), help="expert action-noise sigmas "
-                                                                                "(a random-policy set is added)")
+    ae.add_argument(
+        "--noise",
+        type=comma_list(float),
+        default=(0.3, 1.0),
+        help="expert action-noise sigmas (a random-policy set is added)",
+    )
     ae.add_argument("--resolution", type=int, default=64, help="frame size, pixels")
     ae.add_argument("--steps", type=int, default=800, help="training steps per model")
     ae.add_argument("--batch-size", type=int, default=16)
@@ -86,8 +137,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     ae.add_argument("--lr", type=float, default=5e-4)
     ae.add_argument("--warmup-steps", type=int, default=100)
     ae.add_argument("--action-bins", type=int, default=21, help="bins: bins per action dim")
-    ae.add_argument("--action-range", type=float, default=3.0,
-                    help="bins, digits: normalised actions are clipped to [-range, range]")
+    ae.add_argument(
+        "--action-range",
+        type=float,
+        default=3.0,
+        help="bins, digits: normalised actions are clipped to [-range, range]",
+    )
     ae.add_argument("--action-decimals", type=int, default=2, help="digits: decimals per value")
     ae.add_argument("--context", type=int, default=1, help="true frames before the generated ones")
     ae.add_argument("--frames", type=int, default=20, help="frames generated open-loop per test episode")
@@ -99,19 +154,25 @@ def register(sub: argparse._SubParsersAction) -> None:
     ae.add_argument("--device", default=None, help="torch device for scoring (default: cuda if available, else cpu)")
     ae.add_argument("--out", required=True, help="output directory: data, runs and the report (re-running resumes)")
     ae.set_defaults(func=run_action_encoding)
-    ds = ssub.add_parser("data-size", help="one training recipe on fractions of a dataset, scored on the same "
-                                           "held-out episodes (Table 2)")
+
+
+def _register_data_size(ssub: argparse._SubParsersAction) -> None:
+    ds = ssub.add_parser(
+        "data-size",
+        help="one training recipe on fractions of a dataset, scored on the same held-out episodes (Table 2)",
+    )
     ds.add_argument("--data", required=True, help="dataset with train and test splits")
     ds.add_argument("--codec", required=True, help="codec directory (from train-codec), shared by every run")
-    ds.add_argument("--fractions", type=comma_list(float), default=(0.1, 1.0),
-                    help="shares of each task's training episodes")
+    ds.add_argument(
+        "--fractions", type=comma_list(float), default=(0.1, 1.0), help="shares of each task's training episodes"
+    )
     ds.add_argument("--preset", default="cpu")
-    ds.add_argument("--model", default="{}", help='JSON overrides of the preset, e.g. \'{"dim": 192}\'')
+    ds.add_argument("--model", default="{}", help="JSON overrides of the preset, e.g. '{\"dim\": 192}'")
     ds.add_argument("--steps", type=int, default=1500, help="training steps of every run")
     ds.add_argument("--batch-size", type=int, default=8)
     ds.add_argument("--clip-length", type=int, help="frames per training clip (default: the preset's window)")
     ds.add_argument("--frame-skip", type=int, default=1, help="dataset steps per world-model frame")
-    ds.add_argument("--lr", type=float, help="learning rate (default: wpe train's)")
+    ds.add_argument("--lr", type=float, default=TrainConfig.lr, help="learning rate")
     ds.add_argument("--precision", choices=["bf16", "fp32"], default="bf16")
     ds.add_argument("--seed", type=int, default=0)
     ds.add_argument("--episodes-per-task", type=int, default=4, help="held-out test episodes per task")
@@ -126,8 +187,9 @@ def register(sub: argparse._SubParsersAction) -> None:
 def run_replay(args: argparse.Namespace) -> int:
     from wpe.rollout.replay import replay_dataset
 
-    n = replay_dataset(args.run, args.data, args.out, args.split, args.episodes_per_task, args.batch_size,
-                       sampler_config(args))
+    n = replay_dataset(
+        args.run, args.data, args.out, args.split, args.episodes_per_task, args.batch_size, sampler_config(args)
+    )
     print(f"{args.out}: {n} episodes replayed in the world model {args.run}")
     return 0
 
@@ -137,6 +199,16 @@ def _load(args: argparse.Namespace):
     from wpe.torch_utils import resolve_device
 
     return load_world_model(args.run, device=resolve_device(args.device), weights=args.weights)
+
+
+def _publish(out: str, name: str, result: dict, table: str, plot) -> int:
+    """Write a study's report files (`wpe.studies.common.write_study`) and print its table."""
+    from wpe.studies.common import write_study
+
+    paths = write_study(out, name, result, table, plot)
+    print(table)
+    print("wrote " + ", ".join(str(p) for p in paths))
+    return 0
 
 
 def _run_info(args: argparse.Namespace, wm) -> dict:
@@ -158,17 +230,25 @@ def run_fidelity(args: argparse.Namespace) -> int:
     cfg = FidelityConfig(frames=args.frames, sampler=sampler_config(args, OPEN_LOOP), lpips=args.lpips)
     wm = _load(args)
     out = Path(args.out) if args.out else Path(args.run) / "fidelity"
-    episodes = heldout_episodes(wm, args.data, args.split, args.episodes_per_task, frames_needed(cfg, wm.frame_skip),
-                                args.masks_dir)
+    episodes = heldout_episodes(
+        wm, args.data, args.split, args.episodes_per_task, frames_needed(cfg, wm.frame_skip), args.masks_dir
+    )
     if args.sim_reference:  # (imports the simulator)
         from wpe.studies.swap_reference import check_replayable, swap_reference
 
         check_replayable(episodes)
     start = time.perf_counter()
     report = fidelity(wm, episodes, cfg)
-    result = {**_run_info(args, wm), "data": str(args.data), "split": args.split, "masks_dir": args.masks_dir,
-              "config": asdict(cfg), **report.to_json(), "codec_floor": codec_floor(wm, report.true),
-              "seconds": time.perf_counter() - start}
+    result = {
+        **_run_info(args, wm),
+        "data": str(args.data),
+        "split": args.split,
+        "masks_dir": args.masks_dir,
+        "config": asdict(cfg),
+        **report.to_json(),
+        "codec_floor": codec_floor(wm, report.true),
+        "seconds": time.perf_counter() - start,
+    }
     if args.sim_reference:
         result["swap_reference"] = swap_reference(wm, episodes, report)
     write_json(out / "fidelity.json", result)
@@ -183,28 +263,21 @@ def run_fidelity(args: argparse.Namespace) -> int:
 
 
 def run_context_horizon(args: argparse.Namespace) -> int:
-    from wpe.studies.common import write_study
-    from wpe.studies.context_horizon import (
-        ContextHorizonConfig,
-        context_horizon,
-        format_table,
-        heatmap,
-    )
+    from wpe.studies.context_horizon import ContextHorizonConfig, context_horizon, format_table, heatmap
     from wpe.studies.fidelity import FidelityConfig, frames_needed
     from wpe.studies.heldout import heldout_episodes
 
-    cfg = ContextHorizonConfig(contexts=args.contexts, horizons=args.horizons, base=FidelityConfig(
-        frames=args.frames, sampler=sampler_config(args, OPEN_LOOP)))
+    cfg = ContextHorizonConfig(
+        contexts=args.contexts,
+        horizons=args.horizons,
+        base=FidelityConfig(frames=args.frames, sampler=sampler_config(args, OPEN_LOOP)),
+    )
     wm = _load(args)
     window = wm.model.config.max_frames
     need = frames_needed(cfg.cell_config(cfg.max_context(window), 1, window), wm.frame_skip)
     episodes = heldout_episodes(wm, args.data, args.split, args.episodes_per_task, need, args.masks_dir)
-    result = {**_run_info(args, wm), "data": str(args.data), "split": args.split,
-              **context_horizon(wm, episodes, cfg)}
-    paths = write_study(args.out, "context_horizon", result, format_table(result), heatmap)
-    print(format_table(result))
-    print("wrote " + ", ".join(str(p) for p in paths))
-    return 0
+    result = {**_run_info(args, wm), "data": str(args.data), "split": args.split, **context_horizon(wm, episodes, cfg)}
+    return _publish(args.out, "context_horizon", result, format_table(result), heatmap)
 
 
 def run_sweep(args: argparse.Namespace) -> int:
@@ -224,46 +297,27 @@ def run_sweep(args: argparse.Namespace) -> int:
 
 
 def run_action_encoding(args: argparse.Namespace) -> int:
-    from wpe.studies.action_encoding import (
-        ActionEncodingStudyConfig,
-        action_encoding_study,
-        format_table,
-        plot,
-    )
-    from wpe.studies.common import write_study
+    from wpe.studies.action_encoding import ActionEncodingStudyConfig, action_encoding_study, format_table, plot
     from wpe.torch_utils import resolve_device
 
     cfg = config_from_args(ActionEncodingStudyConfig, args)
     result = action_encoding_study(cfg, args.out, device=resolve_device(args.device))
-    paths = write_study(args.out, "action_encoding", result, format_table(result), plot)
-    print(format_table(result))
-    print("wrote " + ", ".join(str(p) for p in paths))
-    return 0
+    return _publish(args.out, "action_encoding", result, format_table(result), plot)
 
 
 def run_data_size(args: argparse.Namespace) -> int:
-    from wpe.studies.common import write_study
-    from wpe.studies.data_size import (
-        DataSizeConfig,
-        data_size_study,
-        format_table,
-        plot,
-    )
+    from wpe.studies.data_size import DataSizeConfig, data_size_study, format_table, plot
     from wpe.studies.fidelity import FidelityConfig
     from wpe.torch_utils import resolve_device
-    from wpe.training.config import TrainConfig
 
     cfg = DataSizeConfig(
         fractions=args.fractions,
-        train=TrainConfig(preset=args.preset, steps=args.steps, batch_size=args.batch_size,
-                          clip_length=args.clip_length, frame_skip=args.frame_skip,
-                          precision=args.precision, seed=args.seed, model_overrides=json.loads(args.model),
-                          **({"lr": args.lr} if args.lr else {})),
-        fidelity=FidelityConfig(frames=args.frames, sampler=replace(
-            OPEN_LOOP, context=args.context, ddim_steps=args.ddim_steps, precision=args.precision)),
-        episodes_per_task=args.episodes_per_task)
+        train=config_from_args(TrainConfig, args, model_overrides=json.loads(args.model)),
+        fidelity=FidelityConfig(
+            frames=args.frames,
+            sampler=replace(OPEN_LOOP, context=args.context, ddim_steps=args.ddim_steps, precision=args.precision),
+        ),
+        episodes_per_task=args.episodes_per_task,
+    )
     result = data_size_study(args.data, args.codec, args.out, cfg, device=resolve_device(args.device))
-    paths = write_study(args.out, "data_size", result, format_table(result), plot)
-    print(format_table(result))
-    print("wrote " + ", ".join(str(p) for p in paths))
-    return 0
+    return _publish(args.out, "data_size", result, format_table(result), plot)

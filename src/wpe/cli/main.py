@@ -6,17 +6,7 @@ import argparse
 import sys
 
 from wpe import __version__
-from wpe.cli import (
-    collect,
-    data,
-    demo,
-    evaluate,
-    fidelity,
-    policy,
-    report,
-    reward,
-    train,
-)
+from wpe.cli import collect, data, demo, evaluate, fidelity, policy, report, reward, train
 from wpe.errors import WpeError
 from wpe.secrets import scrub_spec
 

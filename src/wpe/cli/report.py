@@ -20,7 +20,17 @@ def run_report(args: argparse.Namespace) -> int:
     from wpe.report import write_report
 
     title = {"title": args.title} if args.title else {}
-    path = write_report(args.out, args.stores, args.wpe_env, args.wpe_reward, args.true_env, args.true_reward,
-                        args.run_id, args.videos_per_task, n_boot=args.n_boot, **title)
+    path = write_report(
+        args.out,
+        args.stores,
+        args.wpe_env,
+        args.wpe_reward,
+        args.true_env,
+        args.true_reward,
+        args.run_id,
+        args.videos_per_task,
+        n_boot=args.n_boot,
+        **title,
+    )
     print(f"wrote {path}")
     return 0

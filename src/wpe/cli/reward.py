@@ -21,7 +21,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     d = ClassifierConfig()
     t = sub.add_parser("train-reward", help="train the offline success classifier on labelled episodes")
     t.add_argument(
-        "--data", required=True, action="append",
+        "--data",
+        required=True,
+        action="append",
         help="labelled dataset (repeat to train on several); trains on 'train', validates on 'val' or a hold-out",
     )
     t.add_argument("--out", required=True, help="checkpoint file to write (.safetensors)")

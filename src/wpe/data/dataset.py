@@ -148,8 +148,11 @@ class ConcatDataset(Dataset):
         for part in parts[1:]:
             for name in ("height", "width", "action_dim", "fps", "camera"):
                 if getattr(part.info, name) != getattr(first, name):
-                    raise DatasetError(part.path, f"{name}={getattr(part.info, name)} differs from "
-                                                  f"{getattr(first, name)} in {parts[0].path}", name)
+                    raise DatasetError(
+                        part.path,
+                        f"{name}={getattr(part.info, name)} differs from {getattr(first, name)} in {parts[0].path}",
+                        name,
+                    )
         super().__init__(parts[0].path)
         self._parts = list(parts)
         self.complete = all(p.complete for p in parts)
@@ -186,6 +189,11 @@ def _pool_stats(parts: Sequence[Dataset]) -> dict[str, list[float]]:
     var = np.array([s["std"] for s in stats]) ** 2
     pooled = (n * mean).sum(0) / n.sum()
     std = np.sqrt(np.maximum((n * (var + mean**2)).sum(0) / n.sum() - pooled**2, 0.0))
-    return {"mean": pooled.tolist(), "std": std.tolist(),
-            "min": np.min([s["min"] for s in stats], 0).tolist(), "max": np.max([s["max"] for s in stats], 0).tolist(),
-            "q01": np.min([s["q01"] for s in stats], 0).tolist(), "q99": np.max([s["q99"] for s in stats], 0).tolist()}
+    return {
+        "mean": pooled.tolist(),
+        "std": std.tolist(),
+        "min": np.min([s["min"] for s in stats], 0).tolist(),
+        "max": np.max([s["max"] for s in stats], 0).tolist(),
+        "q01": np.min([s["q01"] for s in stats], 0).tolist(),
+        "q99": np.max([s["q99"] for s in stats], 0).tolist(),
+    }

@@ -18,11 +18,7 @@ def open_dataset(path: str | Path, camera: str | None = None) -> Dataset:
 
     ``camera`` picks the video stream of multi-camera formats (LeRobot, HDF5).
     """
-    from wpe.data import (  # on first use: the readers load h5py and pyarrow
-        hdf5,
-        lerobot,
-        native,
-    )
+    from wpe.data import hdf5, lerobot, native  # on first use: the readers load h5py and pyarrow
 
     path = Path(path)
     if not path.exists():

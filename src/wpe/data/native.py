@@ -66,8 +66,9 @@ def _load_npz(path: Path) -> dict[str, np.ndarray]:
     except Exception as e:  # zipfile/ValueError/OSError: all mean a damaged file
         raise DatasetError(path, f"corrupt npz: {e}") from e
     if ACTIONS_KEY not in data:
-        raise DatasetError(path, f"missing key '{ACTIONS_KEY}' (float (T, A) actions); keys: {sorted(data)}",
-                           ACTIONS_KEY)
+        raise DatasetError(
+            path, f"missing key '{ACTIONS_KEY}' (float (T, A) actions); keys: {sorted(data)}", ACTIONS_KEY
+        )
     a = data[ACTIONS_KEY]
     if a.ndim != 2 or not np.issubdtype(a.dtype, np.number):
         raise DatasetError(path, f"expected numeric actions of shape (T, A), got {a.dtype} {a.shape}", ACTIONS_KEY)
@@ -139,9 +140,7 @@ class NativeDataset(Dataset):
         if len(set(dims.values())) > 1:
             first = next(iter(dims.items()))
             odd = next(p for p, v in dims.items() if v != first[1])
-            raise DatasetError(
-                odd, f"action dim {dims[odd]} differs from {first[1]} in {first[0]}", ACTIONS_KEY
-            )
+            raise DatasetError(odd, f"action dim {dims[odd]} differs from {first[1]} in {first[0]}", ACTIONS_KEY)
         v = video_info(first_video)
         info = DatasetInfo(
             fps=v["fps"],
@@ -292,8 +291,11 @@ def convert(src: Dataset, dst: str | Path, progress: bool = False, size: int | N
         if size < 2 or size % 2:
             raise DatasetError(dst, f"size must be an even number of pixels >= 2 (H.264), got {size}", "size")
         if base["height"] != base["width"]:
-            raise DatasetError(src.path, f"frames are {base['height']}x{base['width']}; resizing to {size}x{size} "
-                                         "would distort them", "size")
+            raise DatasetError(
+                src.path,
+                f"frames are {base['height']}x{base['width']}; resizing to {size}x{size} would distort them",
+                "size",
+            )
         base.update(height=size, width=size)
     writer = NativeWriter(dst, DatasetInfo(**{**base, "action_stats": {}}))
     for rec in tqdm(src.records(), desc="convert", unit="ep", disable=not progress):
@@ -301,7 +303,10 @@ def convert(src: Dataset, dst: str | Path, progress: bool = False, size: int | N
         if not writer.has(eid):
             episode = src.load(rec.episode_id)
             if size is not None:
-                episode = replace(episode, frames=resize_image(episode.frames, (size, size)),
-                                  masks=None if episode.masks is None else resize_masks(episode.masks, (size, size)))
+                episode = replace(
+                    episode,
+                    frames=resize_image(episode.frames, (size, size)),
+                    masks=None if episode.masks is None else resize_masks(episode.masks, (size, size)),
+                )
             writer.add(eid, episode)
     return writer.finalize()

@@ -186,8 +186,7 @@ def agreement(
 
     def resample(cells: list[list[np.ndarray]]) -> np.ndarray:
         return np.stack(
-            [np.stack([c[rng.integers(0, len(c), size=(n_boot, len(c)))].mean(1) for c in row], -1) for row in cells],
-            1,
+            [np.stack([c[rng.integers(0, len(c), size=(n_boot, len(c)))].mean(1) for c in row], -1) for row in cells], 1
         )
 
     boot = _all_metrics(resample(cw), resample(ct))
@@ -257,9 +256,7 @@ def write_table(result: Agreement, path: str | Path) -> None:
 def scatter_plot(result: Agreement, path: str | Path, title: str = "WPE vs true success") -> None:
     """PNG of WPE (y) against true (x) values, one colour per task, grouped-SE error bars,
     and the y = x line that perfect agreement would sit on."""
-    from matplotlib.figure import (
-        Figure,  # no pyplot: no global state, no display needed
-    )
+    from matplotlib.figure import Figure  # no pyplot: no global state, no display needed
 
     fig = Figure(figsize=(5, 5), dpi=120)
     ax = fig.add_subplot()

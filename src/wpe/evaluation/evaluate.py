@@ -28,13 +28,7 @@ from tqdm import tqdm
 from wpe.data.video import write_video
 from wpe.errors import WpeError
 from wpe.evaluation.stats import SuccessEstimate, success_rate
-from wpe.evaluation.store import (
-    EpisodeKey,
-    EpisodeResult,
-    ResultStore,
-    plan_grid,
-    select_shard,
-)
+from wpe.evaluation.store import EpisodeKey, EpisodeResult, ResultStore, plan_grid, select_shard
 from wpe.policies.base import RAISED, WRONG_SHAPE, Policy, PolicyError, validate_actions
 from wpe.policies.factory import make_policy
 from wpe.rollout.config import SamplerConfig
@@ -84,13 +78,16 @@ class EvalConfig:
         if not self.policies or not self.tasks:
             raise EvaluationError("evaluation needs at least one policy and one task")
         if self.episodes < 1 or self.batch_size < 1 or self.history < 1:
-            raise EvaluationError(f"episodes, batch_size and history must be >= 1, got {self.episodes}, "
-                                  f"{self.batch_size}, {self.history}")
+            raise EvaluationError(
+                f"episodes, batch_size and history must be >= 1, got {self.episodes}, {self.batch_size}, {self.history}"
+            )
         if self.env != "metaworld" and not (self.env.startswith(WORLD_MODEL) and len(self.env) > len(WORLD_MODEL)):
             raise EvaluationError(f"env must be 'metaworld' or 'worldmodel:RUN', got {self.env!r}")
         if self.env != "metaworld" and self.reward == SIM_REWARD:
-            raise EvaluationError("reward 'sim' reads the simulator's success flag, which a world model does not "
-                                  "have: pass a reward model (classifier:PATH, vlm[:MODEL[@URL]])")
+            raise EvaluationError(
+                "reward 'sim' reads the simulator's success flag, which a world model does not "
+                "have: pass a reward model (classifier:PATH, vlm[:MODEL[@URL]])"
+            )
         if self.record and self.env != "metaworld":
             raise EvaluationError(f"record: only true-simulator episodes are recorded as data, not {self.env!r}")
         if self.record and self.shard:
@@ -98,7 +95,7 @@ class EvalConfig:
 
     @property
     def world_model_run(self) -> str | None:
-        return self.env[len(WORLD_MODEL):] if self.env.startswith(WORLD_MODEL) else None
+        return self.env[len(WORLD_MODEL) :] if self.env.startswith(WORLD_MODEL) else None
 
     @property
     def seeds(self) -> list[int]:
@@ -118,12 +115,17 @@ class Summary:
     error_reasons: dict[str, int] = field(default_factory=dict)
 
     def table(self) -> str:
-        lines = [f"{self.env}, reward {self.reward}: success rate ± SE (over groups of 8 episodes; per episode "
-                 "with fewer than 16) [95% bootstrap]", "",
-                 "| policy | task | n | success | errors or no verdict |", "|---|---|---|---|---|"]
+        lines = [
+            f"{self.env}, reward {self.reward}: success rate ± SE (over groups of 8 episodes; per episode "
+            "with fewer than 16) [95% bootstrap]",
+            "",
+            "| policy | task | n | success | errors or no verdict |",
+            "|---|---|---|---|---|",
+        ]
         for (p, t), e in sorted(self.estimates.items()):
-            lines.append(f"| {p} | {t} | {e.n} | {e.mean:.3f} ± {e.se:.3f} [{e.low:.3f}, {e.high:.3f}] | "
-                         f"{e.n_errors} |")
+            lines.append(
+                f"| {p} | {t} | {e.n} | {e.mean:.3f} ± {e.se:.3f} [{e.low:.3f}, {e.high:.3f}] | {e.n_errors} |"
+            )
         return "\n".join(lines) + "\n"
 
 
@@ -188,8 +190,15 @@ class Evaluator:
             if self._wm is not None:
                 env = MetaWorldVectorEnv.from_world_model(self._wm, n, task, max_steps=c.max_steps, fovy=c.fovy)
             else:
-                env = MetaWorldVectorEnv(n, task, frame_skip=c.frame_skip, max_steps=c.max_steps,
-                                         camera=c.camera, resolution=c.resolution, fovy=c.fovy)
+                env = MetaWorldVectorEnv(
+                    n,
+                    task,
+                    frame_skip=c.frame_skip,
+                    max_steps=c.max_steps,
+                    camera=c.camera,
+                    resolution=c.resolution,
+                    fovy=c.fovy,
+                )
             self._sims[key] = env
         return self._sims[key]
 
@@ -221,8 +230,11 @@ class Evaluator:
             n += len(a)
             if n % k == 0:
                 return np.concatenate(parts)
-        raise PolicyError(policy.name, WRONG_SHAPE, f"{self.cfg.max_calls} calls gave {n} actions, not a multiple "
-                                                    f"of the frame skip {k}")
+        raise PolicyError(
+            policy.name,
+            WRONG_SHAPE,
+            f"{self.cfg.max_calls} calls gave {n} actions, not a multiple of the frame skip {k}",
+        )
 
     def run_batch(self, task: str, entries: list[tuple[EpisodeKey, int]]) -> Iterator[EpisodeResult]:
         """Roll out one batch of episodes of ``task`` together (they end together) and yield each
@@ -252,7 +264,7 @@ class Evaluator:
                 for i in np.flatnonzero(~env.done):
                     start = time.perf_counter()
                     try:
-                        frames = np.stack(history[i][-self.cfg.history:])
+                        frames = np.stack(history[i][-self.cfg.history :])
                         chunks[i] = self._chunk(policies[i], frames, instructions[i], k)
                     except Exception as exc:
                         errors[i] = _reason(exc)
@@ -275,8 +287,13 @@ class Evaluator:
             try:
                 yield self._finish(env, info, i, key, index, errors[i], timings, executed[i])
             except Exception as exc:  # e.g. disk full writing the video: this episode errs, the rest are kept
-                yield EpisodeResult(key, index, "error", timings=timings,
-                                    error=f"{RAISED}: storing the episode failed: {type(exc).__name__}: {exc}")
+                yield EpisodeResult(
+                    key,
+                    index,
+                    "error",
+                    timings=timings,
+                    error=f"{RAISED}: storing the episode failed: {type(exc).__name__}: {exc}",
+                )
 
     def _record(self, env, i: int, key: EpisodeKey, success: bool, executed: list[np.ndarray]) -> None:
         """Write a finished simulator episode to the ``record`` dataset, one action per frame."""
@@ -287,10 +304,22 @@ class Evaluator:
         sim = env.sims[i]
         if self._writer is None:
             c = self.cfg
-            info = DatasetInfo(fps=sim.fps, height=env.height, width=env.width, action_dim=env.action_dim,
-                               action_names=list(sim.action_names), camera=c.camera, source="metaworld")
-            provenance = {"writer": "wpe evaluate", "env": "metaworld", "resolution": env.height,
-                          "camera": c.camera, "fovy": c.fovy}
+            info = DatasetInfo(
+                fps=sim.fps,
+                height=env.height,
+                width=env.width,
+                action_dim=env.action_dim,
+                action_names=list(sim.action_names),
+                camera=c.camera,
+                source="metaworld",
+            )
+            provenance = {
+                "writer": "wpe evaluate",
+                "env": "metaworld",
+                "resolution": env.height,
+                "camera": c.camera,
+                "fovy": c.fovy,
+            }
             self._writer = NativeWriter(c.record, info, provenance)
         episode_id = f"train/{key.task}__{_slug(key.policy)}__{key.seed:06d}"
         if self._writer.has(episode_id):
@@ -299,12 +328,30 @@ class Evaluator:
         actions = np.concatenate(executed)[: len(frames) - 1]
         # The last frame's action was never executed; repeat the one before, as a placeholder.
         actions = np.concatenate([actions, actions[-1:]]).astype(np.float32)
-        self._writer.add(episode_id, Episode(frames=frames, actions=actions, instruction=sim.instruction,
-                                             success=success, task=key.task, source=f"wpe evaluate: {key.policy}",
-                                             seed=key.seed))
+        self._writer.add(
+            episode_id,
+            Episode(
+                frames=frames,
+                actions=actions,
+                instruction=sim.instruction,
+                success=success,
+                task=key.task,
+                source=f"wpe evaluate: {key.policy}",
+                seed=key.seed,
+            ),
+        )
 
-    def _finish(self, env, info: dict, i: int, key: EpisodeKey, index: int, error: str | None,
-                timings: dict[str, float], executed: list[np.ndarray]) -> EpisodeResult:
+    def _finish(
+        self,
+        env,
+        info: dict,
+        i: int,
+        key: EpisodeKey,
+        index: int,
+        error: str | None,
+        timings: dict[str, float],
+        executed: list[np.ndarray],
+    ) -> EpisodeResult:
         if error is not None:
             return EpisodeResult(key, index, "error", error=error, timings=timings)
         if self.cfg.record:
@@ -324,16 +371,16 @@ class Evaluator:
             verdict = self._reward.judge(video, str(info["instruction"][i]), key.task)
         except Exception as exc:  # the reward model failed on this video: no verdict, not a failure
             timings["reward_s"] = time.perf_counter() - start
-            return EpisodeResult(key, index, "error", video=path, timings=timings,
-                                 error=f"reward_error: {type(exc).__name__}: {exc}")
+            return EpisodeResult(
+                key, index, "error", video=path, timings=timings, error=f"reward_error: {type(exc).__name__}: {exc}"
+            )
         timings["reward_s"] = time.perf_counter() - start
         return EpisodeResult(key, index, "ok", verdict.success, verdict.score, path, timings)
 
     def settings(self) -> dict[str, Any]:
         """What shapes an episode's outcome besides its key; a resumed run must match them."""
         c = self.cfg
-        out: dict[str, Any] = {"max_steps": c.max_steps, "history": c.history, "max_calls": c.max_calls,
-                               "fovy": c.fovy}
+        out: dict[str, Any] = {"max_steps": c.max_steps, "history": c.history, "max_calls": c.max_calls, "fovy": c.fovy}
         if self._wm is None:
             out.update(resolution=c.resolution, camera=c.camera, frame_skip=c.frame_skip)
         else:
@@ -343,8 +390,13 @@ class Evaluator:
     def run(self) -> Summary:
         start = time.perf_counter()
         # A sampler setting added since a store was written counts as recorded at its default.
-        self.store.check_settings(self.cfg.run_id, self.cfg.env, self.cfg.reward, self.settings(),
-                                  defaults=asdict(SamplerConfig()) if self._wm else {})
+        self.store.check_settings(
+            self.cfg.run_id,
+            self.cfg.env,
+            self.cfg.reward,
+            self.settings(),
+            defaults=asdict(SamplerConfig()) if self._wm else {},
+        )
         plan = self.plan()
         self.store.plan(plan)
         mine = {key for key, _ in plan}
@@ -361,8 +413,9 @@ class Evaluator:
                         reason = (result.error or "").split(":", 1)[0]
                         reasons[reason] = reasons.get(reason, 0) + 1
                     bar.update()
-        return Summary(self.cfg.env, self.cfg.reward, self.estimates(), ran, errors,
-                       time.perf_counter() - start, reasons)
+        return Summary(
+            self.cfg.env, self.cfg.reward, self.estimates(), ran, errors, time.perf_counter() - start, reasons
+        )
 
     def _batches(self, pending: list[tuple[EpisodeKey, int]]) -> Iterable[tuple[str, list[tuple[EpisodeKey, int]]]]:
         """Batches of one task each (a Meta-World env holds one scene per rollout), near-equal in size."""
@@ -411,8 +464,9 @@ def evaluate(cfg: EvalConfig, store_path: str | Path, progress: bool = True) -> 
         return summary
 
 
-def rescore(store_path: str | Path, reward: str, from_reward: str, env: str | None = None,
-            run_id: str | None = None) -> int:
+def rescore(
+    store_path: str | Path, reward: str, from_reward: str, env: str | None = None, run_id: str | None = None
+) -> int:
     """Judge the stored videos of ``from_reward`` episodes with the reward model ``reward`` and
     store the verdicts under it (resumable: judged episodes are skipped). Returns rows added."""
     from wpe.data.video import read_video

@@ -165,8 +165,9 @@ class ResultStore:
             self._db.executemany(f"INSERT OR IGNORE INTO plan VALUES ({', '.join('?' * 7)})", rows)
             return self._db.total_changes - before
 
-    def check_settings(self, run_id: str, env: str, reward: str, settings: dict[str, Any],
-                       defaults: dict[str, Any] | None = None) -> None:
+    def check_settings(
+        self, run_id: str, env: str, reward: str, settings: dict[str, Any], defaults: dict[str, Any] | None = None
+    ) -> None:
         """Record the settings that shape a run's episodes (episode length, sampler, ...), or check
         they match what the run was started with: resuming with other settings would mix two
         experiments in one cell. A setting in ``defaults`` that the stored record lacks (it was
@@ -175,13 +176,20 @@ class ResultStore:
         value = json.dumps(settings, sort_keys=True)
         with self._db:
             self._db.execute("INSERT OR IGNORE INTO settings VALUES (?, ?, ?, ?)", (run_id, env, reward, value))
-        row = self._db.execute("SELECT value FROM settings WHERE run_id = ? AND env = ? AND reward = ?",
-                               (run_id, env, reward)).fetchone()
+        row = self._db.execute(
+            "SELECT value FROM settings WHERE run_id = ? AND env = ? AND reward = ?", (run_id, env, reward)
+        ).fetchone()
         old = {**json.loads(json.dumps(defaults or {})), **json.loads(row["value"])}
         if old != settings:
-            diff = {k: (old.get(k), settings.get(k)) for k in sorted(set(old) | set(settings)) if old.get(k) != settings.get(k)}
-            raise StoreError(f"{self.path}: run {run_id!r} ({env}, {reward}) was started with other settings "
-                             f"(stored, now): {diff}; use another --run-id or store")
+            diff = {
+                k: (old.get(k), settings.get(k))
+                for k in sorted(set(old) | set(settings))
+                if old.get(k) != settings.get(k)
+            }
+            raise StoreError(
+                f"{self.path}: run {run_id!r} ({env}, {reward}) was started with other settings "
+                f"(stored, now): {diff}; use another --run-id or store"
+            )
 
     def planned(self, run_id: str) -> list[tuple[EpisodeKey, int]]:
         rows = self._db.execute(
@@ -285,8 +293,9 @@ class ResultStore:
         return added
 
 
-def pooled_outcomes(stores: Iterable[str | Path], env: str, reward: str,
-                    run_id: str | None = None) -> dict[tuple[str, str], list[float | None]]:
+def pooled_outcomes(
+    stores: Iterable[str | Path], env: str, reward: str, run_id: str | None = None
+) -> dict[tuple[str, str], list[float | None]]:
     """`ResultStore.outcomes` over several stores, one outcome per episode key: a merged store
     passed beside its shards counts each episode once."""
     where: dict[str, Any] = {"env": env, "reward": reward} | ({"run_id": run_id} if run_id else {})

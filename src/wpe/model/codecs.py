@@ -145,8 +145,12 @@ class ResBlock(nn.Module):
     def __init__(self, in_ch: int, out_ch: int) -> None:
         super().__init__()
         self.body = nn.Sequential(
-            group_norm(in_ch), nn.SiLU(), nn.Conv2d(in_ch, out_ch, 3, padding=1),
-            group_norm(out_ch), nn.SiLU(), nn.Conv2d(out_ch, out_ch, 3, padding=1),
+            group_norm(in_ch),
+            nn.SiLU(),
+            nn.Conv2d(in_ch, out_ch, 3, padding=1),
+            group_norm(out_ch),
+            nn.SiLU(),
+            nn.Conv2d(out_ch, out_ch, 3, padding=1),
         )
         self.skip = nn.Identity() if in_ch == out_ch else nn.Conv2d(in_ch, out_ch, 1)
 
@@ -184,14 +188,21 @@ class ConvAutoencoder(FrameCodec):
         enc: list[nn.Module] = [nn.Conv2d(3, widths[0], 3, padding=1)]
         for i in range(levels):
             enc += [ResBlock(widths[i], widths[i]), nn.Conv2d(widths[i], widths[i + 1], 3, stride=2, padding=1)]
-        enc += [ResBlock(widths[-1], widths[-1]), group_norm(widths[-1]), nn.SiLU(),
-                nn.Conv2d(widths[-1], latent_channels, 3, padding=1)]
+        enc += [
+            ResBlock(widths[-1], widths[-1]),
+            group_norm(widths[-1]),
+            nn.SiLU(),
+            nn.Conv2d(widths[-1], latent_channels, 3, padding=1),
+        ]
         self.encoder = nn.Sequential(*enc)
 
         dec: list[nn.Module] = [nn.Conv2d(latent_channels, widths[-1], 3, padding=1), ResBlock(widths[-1], widths[-1])]
         for i in reversed(range(levels)):
-            dec += [nn.Upsample(scale_factor=2, mode="nearest"), nn.Conv2d(widths[i + 1], widths[i], 3, padding=1),
-                    ResBlock(widths[i], widths[i])]
+            dec += [
+                nn.Upsample(scale_factor=2, mode="nearest"),
+                nn.Conv2d(widths[i + 1], widths[i], 3, padding=1),
+                ResBlock(widths[i], widths[i]),
+            ]
         dec += [group_norm(widths[0]), nn.SiLU(), nn.Conv2d(widths[0], 3, 3, padding=1)]
         self.decoder = nn.Sequential(*dec)
 

@@ -83,8 +83,9 @@ class Diffusion:
         alpha, sigma = self.coefficients(t, x_t)
         return sigma * x_t + alpha * v
 
-    def sample_timesteps(self, batch: int, frames: int, device: torch.device | str = "cpu",
-                         generator: torch.Generator | None = None) -> Tensor:
+    def sample_timesteps(
+        self, batch: int, frames: int, device: torch.device | str = "cpu", generator: torch.Generator | None = None
+    ) -> Tensor:
         """Independent uniform timesteps per frame (diffusion forcing)."""
         return torch.randint(0, self.num_timesteps, (batch, frames), device=device, generator=generator)
 
@@ -151,7 +152,9 @@ def stabilize(diffusion: Diffusion, x: Tensor, t: Tensor, level: int) -> tuple[T
     WorldGym uses level 14."""
     clean = t == CLEAN
     t_in = torch.where(clean, torch.full_like(t, level), t)
-    x_in = torch.where(clean.view(*t.shape, *([1] * (x.dim() - t.dim()))), diffusion.q_sample(x, t_in, torch.zeros_like(x)), x)
+    x_in = torch.where(
+        clean.view(*t.shape, *([1] * (x.dim() - t.dim()))), diffusion.q_sample(x, t_in, torch.zeros_like(x)), x
+    )
     return x_in, t_in
 
 
@@ -166,13 +169,7 @@ def ddim_step(diffusion: Diffusion, x: Tensor, t: Tensor, t_next: Tensor, v: Ten
 
 
 @torch.no_grad()
-def ddim_sample(
-    model: ModelFn,
-    diffusion: Diffusion,
-    x: Tensor,
-    schedule: Tensor,
-    stabilization_t: int = 14,
-) -> Tensor:
+def ddim_sample(model: ModelFn, diffusion: Diffusion, x: Tensor, schedule: Tensor, stabilization_t: int = 14) -> Tensor:
     """Deterministic DDIM (eta 0) with a timestep per frame and per step.
 
     ``x`` (B, T, C, H, W): context frames clean, frames to generate at the noise level of the

@@ -243,8 +243,7 @@ class DiT(nn.Module):
         return self.forward_with_cache(x, t, actions, action_mask=action_mask)[0]
 
     def forward_with_cache(
-        self, x: Tensor, t: Tensor, actions: Tensor, past_kv: KVCache | None = None,
-        action_mask: Tensor | None = None,
+        self, x: Tensor, t: Tensor, actions: Tensor, past_kv: KVCache | None = None, action_mask: Tensor | None = None
     ) -> tuple[Tensor, KVCache]:
         """v-prediction for T new frames that follow the P frames cached in ``past_kv``
         (``action_mask``: see `condition`).

@@ -65,15 +65,21 @@ class KVCache:
 
     def then(self, later: KVCache, keep: int) -> KVCache:
         """These frames followed by ``later``'s, keeping the last ``keep`` (a copy)."""
-        return KVCache(tuple((torch.cat([k, lk], 2)[:, :, -keep:], torch.cat([v, lv], 2)[:, :, -keep:])
-                             for (k, v), (lk, lv) in zip(self.layers, later.layers)), self.tokens)
+        return KVCache(
+            tuple(
+                (torch.cat([k, lk], 2)[:, :, -keep:], torch.cat([v, lv], 2)[:, :, -keep:])
+                for (k, v), (lk, lv) in zip(self.layers, later.layers)
+            ),
+            self.tokens,
+        )
 
     @staticmethod
     def join(caches: Sequence[KVCache]) -> KVCache:
         """Caches of the same frames for different batch elements, as one batch."""
         layers = zip(*(c.layers for c in caches))
-        return KVCache(tuple((torch.cat([k for k, _ in kvs]), torch.cat([v for _, v in kvs])) for kvs in layers),
-                       caches[0].tokens)
+        return KVCache(
+            tuple((torch.cat([k for k, _ in kvs]), torch.cat([v for _, v in kvs])) for kvs in layers), caches[0].tokens
+        )
 
     def positioned(self, start: int, sign: int) -> KVCache:
         """Keys rotated by ``sign`` x their temporal positions start, start+1, ... (values unchanged):

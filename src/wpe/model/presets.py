@@ -80,16 +80,7 @@ SMALL = DiTConfig(dim=512, depth=8, num_heads=8)
 # layers: 9.7M parameters, 0.83 GFLOP per frame; a training step on 8 clips x 8 frames measured
 # ~0.75-0.8 s with bf16 autocast (~1.3 s fp32), so about 4.5k steps an hour. Width 192 would take
 # ~0.55 s. Meta-World actions are 4-dim (xyz delta + gripper); the window is 8 frames.
-CPU = DiTConfig(
-    in_channels=8,
-    latent_size=16,
-    patch_size=2,
-    dim=256,
-    depth=4,
-    num_heads=4,
-    action_dim=4,
-    max_frames=8,
-)
+CPU = DiTConfig(in_channels=8, latent_size=16, patch_size=2, dim=256, depth=4, num_heads=4, action_dim=4, max_frames=8)
 
 PRESETS: dict[str, DiTConfig] = {"paper": PAPER, "small": SMALL, "cpu": CPU}
 

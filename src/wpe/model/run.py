@@ -91,17 +91,23 @@ class RunConfig:
     def from_json(cls, raw: dict[str, Any], source: str | Path = "<config>") -> RunConfig:
         """A config as any version-1 run wrote it (older runs lack the newer optional keys)."""
         if raw.get("format", FORMAT) != FORMAT or raw.get("version", VERSION) != VERSION:
-            raise CheckpointError(f"{source}: format {raw.get('format')!r} version {raw.get('version')!r}; "
-                                  f"this wpe reads {FORMAT!r} version {VERSION}")
+            raise CheckpointError(
+                f"{source}: format {raw.get('format')!r} version {raw.get('version')!r}; "
+                f"this wpe reads {FORMAT!r} version {VERSION}"
+            )
         try:
             data = dict(raw["data"])
             data["action_norm"] = ActionNormalizer.from_json(data["action_norm"])
             for key in ("action_names", "action_low", "action_high", "paths"):
                 if data.get(key) is not None:
                     data[key] = tuple(data[key])
-            return cls(model=DiTConfig(**raw["model"]), data=RunData(**data),
-                       schedule=ScheduleConfig(**raw.get("schedule", {})), train=dict(raw.get("train", {})),
-                       codec=raw.get("codec", "codec"))
+            return cls(
+                model=DiTConfig(**raw["model"]),
+                data=RunData(**data),
+                schedule=ScheduleConfig(**raw.get("schedule", {})),
+                train=dict(raw.get("train", {})),
+                codec=raw.get("codec", "codec"),
+            )
         except KeyError as exc:
             raise CheckpointError(f"{source}: missing field {exc.args[0]!r}") from None
         except (TypeError, ValueError) as exc:  # unknown or mistyped fields
@@ -168,8 +174,9 @@ def load_world_model(run: str | Path, device: str | torch.device = "cpu", weight
     model = DiT(cfg.model)
     if not (ckpt / f"{weights}.safetensors").is_file():
         have = sorted(p.stem for p in ckpt.glob("*.safetensors"))
-        raise CheckpointError(f"{ckpt}: no {weights!r} weights (this checkpoint holds {have}; an exported run "
-                              "keeps only 'ema')")
+        raise CheckpointError(
+            f"{ckpt}: no {weights!r} weights (this checkpoint holds {have}; an exported run keeps only 'ema')"
+        )
     load_weights(model, ckpt / f"{weights}.safetensors")
     return WorldModel(
         model=model.to(device).eval(),

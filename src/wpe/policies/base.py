@@ -58,7 +58,7 @@ class Policy(abc.ABC):
     def act(self, frames: np.ndarray, instruction: str, state: np.ndarray | None = None) -> np.ndarray:
         """Return float32 actions of shape (k, A) for uint8 ``frames`` (n, H, W, 3)."""
 
-    def close(self) -> None:
+    def close(self) -> None:  # noqa: B027 (optional: most policies hold nothing)
         """Release connections; the default holds none."""
 
     def __enter__(self) -> Policy:

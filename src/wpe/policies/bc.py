@@ -212,8 +212,12 @@ class Samples:
 
 
 def load_samples(
-    ds: Dataset, recs: Sequence[EpisodeRecord], vocab: dict[str, int], normalizer: ActionNormalizer,
-    cfg: BCConfig, progress: bool = False,
+    ds: Dataset,
+    recs: Sequence[EpisodeRecord],
+    vocab: dict[str, int],
+    normalizer: ActionNormalizer,
+    cfg: BCConfig,
+    progress: bool = False,
 ) -> Samples:
     """Every start step t whose chunk t .. t+chunk-1 lies inside its episode, with the frames
     t - (history-1)*stride .. t (clamped at 0)."""
@@ -225,8 +229,11 @@ def load_samples(
         ep = ds.load(r.episode_id)
         key = task_key(ep.task, ep.instruction)
         if key not in vocab:
-            raise DatasetError(ep.path, f"task '{key}' of episode {r.episode_id} is not among the training tasks "
-                                        f"{sorted(vocab)}", "task")
+            raise DatasetError(
+                ep.path,
+                f"task '{key}' of episode {r.episode_id} is not among the training tasks {sorted(vocab)}",
+                "task",
+            )
         if ep.resolution != size:
             raise DatasetError(ep.path, f"episode {r.episode_id} is {ep.resolution}, the dataset {size}", "frames")
         t = np.arange(len(ep) - cfg.chunk + 1)
@@ -240,8 +247,10 @@ def load_samples(
         offset += len(ep)
     if not action_rows:
         raise DatasetError(ds.path, f"none of {len(recs)} episodes is as long as one chunk of {cfg.chunk} actions")
-    return Samples(*(torch.from_numpy(np.concatenate(x)) for x in (frames, actions, frame_rows, action_rows, tasks)),
-                   chunk=cfg.chunk)
+    return Samples(
+        *(torch.from_numpy(np.concatenate(x)) for x in (frames, actions, frame_rows, action_rows, tasks)),
+        chunk=cfg.chunk,
+    )
 
 
 # --- training ---------------------------------------------------------------------------
@@ -284,8 +293,9 @@ def _train(data: str | Path, out: Path, cfg: BCConfig, progress: bool) -> list[d
     ds = open_dataset(data)
     info = ds.info
     if not info.action_stats:
-        raise DatasetError(ds.path, "dataset has no action statistics (an unfinished collection? re-run it)",
-                           "action_stats")
+        raise DatasetError(
+            ds.path, "dataset has no action statistics (an unfinished collection? re-run it)", "action_stats"
+        )
     normalizer = ActionNormalizer.from_stats(info.action_stats)
     train_recs = select_episodes(ds, "train", cfg, training=True)
     test_recs = select_episodes(ds, "test", cfg, training=False)
@@ -305,8 +315,12 @@ def _train(data: str | Path, out: Path, cfg: BCConfig, progress: bool) -> list[d
         "tasks": list(vocab),
         "instructions": instructions,
         "action_dim": info.action_dim,
-        "actions": {"mean": list(normalizer.mean), "std": list(normalizer.std),
-                    "low": info.action_stats["min"], "high": info.action_stats["max"]},
+        "actions": {
+            "mean": list(normalizer.mean),
+            "std": list(normalizer.std),
+            "low": info.action_stats["min"],
+            "high": info.action_stats["max"],
+        },
         "resolution": [info.height, info.width],
         "data": str(ds.path),
         "demos": len(train_recs),
@@ -316,8 +330,15 @@ def _train(data: str | Path, out: Path, cfg: BCConfig, progress: bool) -> list[d
         "config": {**asdict(cfg), "save_at": list(cfg.save_at)},  # as JSON reads it back
     }
     saved, losses = [], []
-    with TrainLoop(net, cfg.steps, lr=cfg.lr, weight_decay=cfg.weight_decay, bf16=cfg.bf16, progress=progress,
-                   schedule=lambda opt: LambdaLR(opt, functools.partial(_lr_factor, cfg))) as loop:
+    with TrainLoop(
+        net,
+        cfg.steps,
+        lr=cfg.lr,
+        weight_decay=cfg.weight_decay,
+        bf16=cfg.bf16,
+        progress=progress,
+        schedule=lambda opt: LambdaLR(opt, functools.partial(_lr_factor, cfg)),
+    ) as loop:
         while not loop.done:
             frames, tasks, target = train.get(torch.randint(len(train), (cfg.batch_size,), generator=gen))
             with loop.forward():
@@ -329,10 +350,13 @@ def _train(data: str | Path, out: Path, cfg: BCConfig, progress: bool) -> list[d
                 loop.postfix(loss=f"{np.mean(losses[-10:]):.4f}")
             names = ([f"step-{loop.step:06d}"] if loop.step in cfg.save_at else []) + ([FINAL] if loop.done else [])
             if names:
-                meta = {**base, "step": loop.step,
-                        "train_loss": float(np.mean(losses)),  # augmented batches since the previous checkpoint
-                        "test_loss": _mse(net, test, cfg.bf16) if test else None,
-                        "seconds": round(time.time() - t0, 1)}
+                meta = {
+                    **base,
+                    "step": loop.step,
+                    "train_loss": float(np.mean(losses)),  # augmented batches since the previous checkpoint
+                    "test_loss": _mse(net, test, cfg.bf16) if test else None,
+                    "seconds": round(time.time() - t0, 1),
+                }
                 for name in names:
                     saved.append({**meta, "name": name})
                     _save(out, name, net, saved[-1])
@@ -364,14 +388,21 @@ def load_checkpoint(path: str | Path, device: str = "cpu", name: str = "bc") -> 
     if path.is_dir():
         path = path / f"{FINAL}.safetensors"
     if not path.is_file():
-        raise PolicyError(name, BAD_SPEC, f"{path}: checkpoint not found (expected a .safetensors file written by "
-                                          "`wpe train-policy`, or its output directory)")
+        raise PolicyError(
+            name,
+            BAD_SPEC,
+            f"{path}: checkpoint not found (expected a .safetensors file written by "
+            "`wpe train-policy`, or its output directory)",
+        )
     st = path.stat()
     try:
         return _load(str(path.resolve()), st.st_mtime_ns, st.st_size, device)
     except (SafetensorError, OSError, KeyError, TypeError, ValueError, RuntimeError) as e:
-        raise PolicyError(name, BAD_SPEC, f"{path}: not a {FORMAT} checkpoint (safetensors with '{META_KEY}' "
-                                          f"metadata): {type(e).__name__}: {e}") from None
+        raise PolicyError(
+            name,
+            BAD_SPEC,
+            f"{path}: not a {FORMAT} checkpoint (safetensors with '{META_KEY}' metadata): {type(e).__name__}: {e}",
+        ) from None
 
 
 @dataclass
@@ -399,15 +430,19 @@ class BCPolicy(Policy):
         self.resolution = tuple(self.meta["resolution"])
         self._vocab = {t: i for i, t in enumerate(self.meta["tasks"])}
         a = self.meta["actions"]
-        self._mean, self._std, self._low, self._high = (np.asarray(a[k], np.float32)
-                                                        for k in ("mean", "std", "low", "high"))
+        self._mean, self._std, self._low, self._high = (
+            np.asarray(a[k], np.float32) for k in ("mean", "std", "low", "high")
+        )
 
     def task_id(self, instruction: str) -> int:
         key = instruction if instruction in self._vocab else self.meta["instructions"].get(instruction)
         if key not in self._vocab:
             known = sorted({*self._vocab, *self.meta["instructions"]})
-            raise PolicyError(self.name, BAD_SPEC, f"unknown task or instruction {instruction!r}; this checkpoint "
-                                                   f"was trained on {known}")
+            raise PolicyError(
+                self.name,
+                BAD_SPEC,
+                f"unknown task or instruction {instruction!r}; this checkpoint was trained on {known}",
+            )
         return self._vocab[key]
 
     def reset(self, instruction: str, seed: int | None = None) -> None:
@@ -417,8 +452,9 @@ class BCPolicy(Policy):
         task = self.task_id(instruction)
         f = np.asarray(frames)
         if f.ndim != 4 or f.shape[0] == 0 or f.shape[-1] != 3 or f.dtype != np.uint8:
-            raise PolicyError(self.name, WRONG_SHAPE, f"expected uint8 frames of shape (n >= 1, H, W, 3), "
-                                                      f"got {f.dtype} {f.shape}")
+            raise PolicyError(
+                self.name, WRONG_SHAPE, f"expected uint8 frames of shape (n >= 1, H, W, 3), got {f.dtype} {f.shape}"
+            )
         f = f[-self.history :]
         f = np.concatenate([np.repeat(f[:1], self.history - len(f), axis=0), f])
         x = torch.from_numpy(np.ascontiguousarray(f)).to(self.device).permute(0, 3, 1, 2)
@@ -437,6 +473,7 @@ def build(spec: str, path: str, opts: dict[str, Any], ctx: dict[str, Any]) -> BC
     cfg = configure(BCPolicyConfig, opts, spec)
     policy = BCPolicy(path, cfg.device, scrub_spec(spec))
     if ctx.get("action_dim") not in (None, policy.action_dim):
-        raise PolicyError(spec, BAD_SPEC, f"{path} gives {policy.action_dim}-dim actions; "
-                                          f"the environment wants {ctx['action_dim']}")
+        raise PolicyError(
+            spec, BAD_SPEC, f"{path} gives {policy.action_dim}-dim actions; the environment wants {ctx['action_dim']}"
+        )
     return policy

@@ -17,21 +17,23 @@ import numpy as np
 import scipy.stats
 
 from wpe import __version__
-from wpe.evaluation.agreement import (
-    METRICS,
-    Agreement,
-    Estimate,
-    agreement,
-    scatter_plot,
-)
+from wpe.evaluation.agreement import METRICS, Agreement, Estimate, agreement, scatter_plot
 from wpe.evaluation.evaluate import SIM_REWARD
 from wpe.evaluation.stats import GROUP_SIZE
 from wpe.io import write_bytes
 from wpe.report.media import transcode
 from wpe.report.sources import ReportError, Row, Source, Start, load_rows, load_source
 
-LABELS = {"pearson": "Pearson r", "spearman": "Spearman ρ", "kendall": "Kendall τ", "mmrv": "MMRV",
-          "regret@1": "regret@1", "mae": "MAE", "nmae": "normalised MAE", "bias": "bias (WPE − true)"}
+LABELS = {
+    "pearson": "Pearson r",
+    "spearman": "Spearman ρ",
+    "kendall": "Kendall τ",
+    "mmrv": "MMRV",
+    "regret@1": "regret@1",
+    "mae": "MAE",
+    "nmae": "normalised MAE",
+    "bias": "bias (WPE − true)",
+}
 _CSS = """
 body { font: 14px/1.45 system-ui, sans-serif; margin: 2em auto; max-width: 72em; padding: 0 1em; color: #222; }
 h1 { font-size: 1.6em; } h2 { margin-top: 2em; border-bottom: 1px solid #ccc; }
@@ -117,9 +119,11 @@ def _sources(result: Agreement, sources: Sequence[Source]) -> str:
                      ", ".join(f"<code>{_e(r)}</code>" for r in s.runs), per_cell, str(errors),
                      f"{_e(_ranges(s.seeds))} ({len(s.seeds)})"])  # fmt: skip
     head = ["values", "env", "reward source", "store(s)", "run(s)", "episodes per cell", "no verdict", "seeds"]
-    note = ("Episodes per (policy, task) cell that have a verdict; episodes that errored or got no verdict "
-            "are left out of every number and counted under “no verdict”. Episode <i>i</i> of every env starts "
-            "from the same scene seed, and policies draw the same noise from it.")
+    note = (
+        "Episodes per (policy, task) cell that have a verdict; episodes that errored or got no verdict "
+        "are left out of every number and counted under “no verdict”. Episode <i>i</i> of every env starts "
+        "from the same scene seed, and policies draw the same noise from it."
+    )
     return "<h2>Where the numbers come from</h2>" + _table(head, rows) + f'<p class="note">{note}</p>'
 
 
@@ -147,8 +151,10 @@ def _summary(result: Agreement) -> str:
              _est(result.bias_per_policy[p])] for p in order]  # fmt: skip
     attrs = [f' data-policy="{_e(p)}"' for p in order]
     head = ["policy", "true ± SE", "WPE ± SE", "true rank", "WPE rank", "bias (WPE − true)"]
-    note = (f"Per policy, the mean over the {T} task(s) of its success rates; SE combines the cells' "
-            "grouped SEs. Rank 1 is the best; tied values share a rank.")
+    note = (
+        f"Per policy, the mean over the {T} task(s) of its success rates; SE combines the cells' "
+        "grouped SEs. Rank 1 is the best; tied values share a rank."
+    )
     return "<h2>Policies</h2>" + _table(head, rows, note, attrs)
 
 
@@ -157,10 +163,12 @@ def _metrics(result: Agreement) -> str:
     rows = [[f"<b>{_e(s)}</b>" if s == "pooled" else f"<code>{_e(s)}</code>", *(_est(m[k]) for k in METRICS)]
             for s, m in scopes]  # fmt: skip
     pct = round(100 * result.confidence)
-    note = (f"Value [{pct}% percentile bootstrap interval: {result.n_boot} resamples of every cell's "
-            f"episodes, seed {result.seed}]. Pooled: correlations, MAE and bias over all (policy, task) "
-            "points, MMRV and regret@1 as the mean over tasks; normalised MAE divides by each task's "
-            "range of true values (n/a when all policies tie).")
+    note = (
+        f"Value [{pct}% percentile bootstrap interval: {result.n_boot} resamples of every cell's "
+        f"episodes, seed {result.seed}]. Pooled: correlations, MAE and bias over all (policy, task) "
+        "points, MMRV and regret@1 as the mean over tasks; normalised MAE divides by each task's "
+        "range of true values (n/a when all policies tie)."
+    )
     return "<h2>Agreement</h2>" + _table(["scope", *(_e(LABELS.get(m, m)) for m in METRICS)], rows, note)
 
 
@@ -169,12 +177,16 @@ def _breakdown(result: Agreement, wpe: Source, true: Source) -> str:
         k = (p, t)
         (nw, ew), (nt, et) = wpe.counts(k), true.counts(k)
         missing = f' <span class="bad">({ew} / {et} no verdict)</span>' if ew or et else ""
-        return (f"WPE {result.wpe[k]:.3f} ± {_num(result.wpe_se[k])}<br>true {result.true[k]:.3f} ± "
-                f'{_num(result.true_se[k])}<span class="ci">n = {nw} / {nt}{missing}</span>')
+        return (
+            f"WPE {result.wpe[k]:.3f} ± {_num(result.wpe_se[k])}<br>true {result.true[k]:.3f} ± "
+            f'{_num(result.true_se[k])}<span class="ci">n = {nw} / {nt}{missing}</span>'
+        )
 
     rows = [[f"<code>{_e(p)}</code>", *(cell(p, t) for t in result.tasks)] for p in result.policies]
-    note = (f"Success rate ± grouped SE (groups of {GROUP_SIZE} episodes in episode order; with fewer "
-            "than two groups, the episode-level SE) per cell; n = WPE / true episodes with a verdict.")
+    note = (
+        f"Success rate ± grouped SE (groups of {GROUP_SIZE} episodes in episode order; with fewer "
+        "than two groups, the episode-level SE) per cell; n = WPE / true episodes with a verdict."
+    )
     return "<h2>Per task</h2>" + _table(["policy", *(f"<code>{_e(t)}</code>" for t in result.tasks)], rows, note)
 
 
@@ -233,9 +245,11 @@ def _clips(out: Path, wpe: Source, true: Source, judged: Source | None, tasks: S
         caption = f"<code>{_e(p)}</code> on <code>{_e(task)}</code>, seed {seed}"
         figures.append(f'<figure data-start="{_e(f"{p}|{task}|{seed}")}"><figcaption>{caption}</figcaption>'
                        f'<div class="pair">{"".join(panels)}</div></figure>')  # fmt: skip
-    note = ("The world-model rollout (left) starts from the simulator's first frame of the same scene seed as "
-            "the simulator rollout (right), with the same policy and policy seed. Under each: the verdict "
-            "its values count, and where the store has one, the reward model's verdict on the true video.")
+    note = (
+        "The world-model rollout (left) starts from the simulator's first frame of the same scene seed as "
+        "the simulator rollout (right), with the same policy and policy seed. Under each: the verdict "
+        "its values count, and where the store has one, the reward model's verdict on the true video."
+    )
     return head + f'<p class="note">{note}</p><div class="clips">{"".join(figures)}</div>'
 
 
@@ -279,8 +293,10 @@ def write_report(
         _breakdown(result, wpe, true),
         _clips(out, wpe, true, judged, result.tasks, videos_per_task),
     ])  # fmt: skip
-    page = (f'<!DOCTYPE html>\n<html lang="en"><head><meta charset="utf-8"><title>{_e(title)}</title>'
-            f"<style>{_CSS}</style></head><body>{body}<script>{_SCRIPT}</script></body></html>\n")
+    page = (
+        f'<!DOCTYPE html>\n<html lang="en"><head><meta charset="utf-8"><title>{_e(title)}</title>'
+        f"<style>{_CSS}</style></head><body>{body}<script>{_SCRIPT}</script></body></html>\n"
+    )
     path = out / "report.html"
     write_bytes(path, page.encode())
     return path

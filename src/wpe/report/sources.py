@@ -100,6 +100,9 @@ def load_source(label: str, stores: list[Path], env: str, reward: str, run_id: s
             with _open(path) as store:
                 held |= {(r.key.env, r.key.reward) for r in store.results(**({"run_id": run_id} if run_id else {}))}
         found = ", ".join(f"{e} / {r}" for e, r in sorted(held)) or "nothing"
-        raise ReportError(f"{', '.join(map(str, stores))}: no {label} episodes of env {env!r} with reward {reward!r}"
-                          + (f" in run {run_id!r}" if run_id else "") + f" (the stores hold env / reward: {found})")
+        raise ReportError(
+            f"{', '.join(map(str, stores))}: no {label} episodes of env {env!r} with reward {reward!r}"
+            + (f" in run {run_id!r}" if run_id else "")
+            + f" (the stores hold env / reward: {found})"
+        )
     return source

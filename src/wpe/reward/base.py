@@ -78,7 +78,7 @@ class RewardModel(abc.ABC):
         """Counters worth reporting (requests, tokens, unparsed answers); empty where none apply."""
         return {}
 
-    def close(self) -> None:
+    def close(self) -> None:  # noqa: B027 (optional: most rewards hold nothing)
         """Release connections and files; nothing to release by default."""
 
     def __enter__(self) -> RewardModel:

@@ -203,7 +203,9 @@ def _logits(
 
 
 def train_classifier(
-    data: str | Path | Sequence[str | Path], out: str | Path, config: ClassifierConfig | None = None,
+    data: str | Path | Sequence[str | Path],
+    out: str | Path,
+    config: ClassifierConfig | None = None,
     progress: bool = False,
 ) -> dict[str, Any]:
     """Train on a labelled dataset, calibrate and pick the threshold on validation, save to ``out``."""
@@ -212,8 +214,9 @@ def train_classifier(
         return _train(data, out, cfg, progress)
 
 
-def _train(data: str | Path | Sequence[str | Path], out: str | Path, cfg: ClassifierConfig,
-           progress: bool) -> dict[str, Any]:
+def _train(
+    data: str | Path | Sequence[str | Path], out: str | Path, cfg: ClassifierConfig, progress: bool
+) -> dict[str, Any]:
     torch.manual_seed(cfg.seed)
     ds = open_datasets(data)
     train, val = _split_train_val(ds, cfg)
@@ -250,8 +253,12 @@ def _train(data: str | Path | Sequence[str | Path], out: str | Path, cfg: Classi
         "max_fpr": cfg.max_fpr,
         "bf16": cfg.bf16,
         "validation": validation,
-        "train": {"data": [str(p.path) for p in ds.parts], "episodes": len(train),
-                  "seconds": round(time.time() - t0, 1), **asdict(cfg)},
+        "train": {
+            "data": [str(p.path) for p in ds.parts],
+            "episodes": len(train),
+            "seconds": round(time.time() - t0, 1),
+            **asdict(cfg),
+        },
     }
     with atomic_path(out, suffix=".safetensors") as tmp:
         save_file(
@@ -260,8 +267,13 @@ def _train(data: str | Path | Sequence[str | Path], out: str | Path, cfg: Classi
     return meta
 
 
-def _fit(net: VideoClassifier, train: tuple[torch.Tensor, ...], val: tuple[torch.Tensor, ...], cfg: ClassifierConfig,
-         progress: bool) -> tuple[float, int]:
+def _fit(
+    net: VideoClassifier,
+    train: tuple[torch.Tensor, ...],
+    val: tuple[torch.Tensor, ...],
+    cfg: ClassifierConfig,
+    progress: bool,
+) -> tuple[float, int]:
     """Train on shuffled epochs of ``train`` (videos, tasks, labels), validating every ``eval_every``
     steps; leaves ``net`` with the weights of the best validation loss and returns it and its step."""
     (xt, tt, yt), (xv, tv, yv) = train, val
@@ -269,8 +281,15 @@ def _fit(net: VideoClassifier, train: tuple[torch.Tensor, ...], val: tuple[torch
     best_loss, best_state, best_step = math.inf, copy.deepcopy(net.state_dict()), 0
     order = torch.randperm(len(xt), generator=gen)
     pos = 0
-    with TrainLoop(net, cfg.steps, lr=cfg.lr, weight_decay=cfg.weight_decay, bf16=cfg.bf16, progress=progress,
-                   schedule=lambda opt: OneCycleLR(opt, max_lr=cfg.lr, total_steps=cfg.steps, pct_start=0.1)) as loop:
+    with TrainLoop(
+        net,
+        cfg.steps,
+        lr=cfg.lr,
+        weight_decay=cfg.weight_decay,
+        bf16=cfg.bf16,
+        progress=progress,
+        schedule=lambda opt: OneCycleLR(opt, max_lr=cfg.lr, total_steps=cfg.steps, pct_start=0.1),
+    ) as loop:
         while not loop.done:
             if pos + cfg.batch_size > len(order):  # a fresh shuffle each epoch
                 order, pos = torch.randperm(len(xt), generator=gen), 0

@@ -17,8 +17,10 @@ def register_envs() -> None:
     """Register both environments with gymnasium (idempotent)."""
     import gymnasium
 
-    for env_id, entry in ((WORLD_MODEL_ENV_ID, "wpe.rollout.env:make_env"),
-                          (METAWORLD_ENV_ID, "wpe.sim.vector:make_env")):
+    for env_id, entry in (
+        (WORLD_MODEL_ENV_ID, "wpe.rollout.env:make_env"),
+        (METAWORLD_ENV_ID, "wpe.sim.vector:make_env"),
+    ):
         if env_id not in gymnasium.registry:
             gymnasium.register(env_id, vector_entry_point=entry)
 

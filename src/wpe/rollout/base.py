@@ -84,8 +84,11 @@ def per_rollout(value: Any, indices: Sequence[int], num_envs: int, env: str, wha
         return [value[i] for i in indices]
     if n == len(indices):
         return list(value)
-    raise RolloutError(env, None, f"{what}: expected {num_envs} rows (one per rollout) or {len(indices)} "
-                                  f"(one per rollout being reset), got {n}")
+    raise RolloutError(
+        env,
+        None,
+        f"{what}: expected {num_envs} rows (one per rollout) or {len(indices)} (one per rollout being reset), got {n}",
+    )
 
 
 class RolloutVectorEnv(VectorEnv):
@@ -95,23 +98,39 @@ class RolloutVectorEnv(VectorEnv):
     metadata: dict[str, Any] = {"autoreset_mode": AutoresetMode.DISABLED, "render_modes": []}
     name = "RolloutVectorEnv"
 
-    def _setup(self, num_envs: int, height: int, width: int, action_dim: int, frame_skip: int, max_steps: int,
-               action_low: Sequence[float] | None, action_high: Sequence[float] | None, fps: float) -> None:
+    def _setup(
+        self,
+        num_envs: int,
+        height: int,
+        width: int,
+        action_dim: int,
+        frame_skip: int,
+        max_steps: int,
+        action_low: Sequence[float] | None,
+        action_high: Sequence[float] | None,
+        fps: float,
+    ) -> None:
         if num_envs < 1:
             raise RolloutError(self.name, None, f"num_envs must be >= 1, got {num_envs}")
         if frame_skip < 1:
             raise RolloutError(self.name, None, f"frame_skip must be >= 1, got {frame_skip}")
         if max_steps < frame_skip:
-            raise RolloutError(self.name, None, f"max_steps={max_steps} is shorter than one world-model frame "
-                                                f"(frame skip {frame_skip})")
+            raise RolloutError(
+                self.name,
+                None,
+                f"max_steps={max_steps} is shorter than one world-model frame (frame skip {frame_skip})",
+            )
         self.num_envs, self.frame_skip, self.max_steps = int(num_envs), int(frame_skip), int(max_steps)
         self.height, self.width, self.action_dim = int(height), int(width), int(action_dim)
         self.max_frames = self.max_steps // self.frame_skip
         low = np.full(action_dim, -np.inf) if action_low is None else np.asarray(action_low, np.float64)
         high = np.full(action_dim, np.inf) if action_high is None else np.asarray(action_high, np.float64)
         if low.shape != (action_dim,) or high.shape != (action_dim,) or (low > high).any():
-            raise RolloutError(self.name, None, f"action range must be two ({action_dim},) bounds with low <= high, "
-                                                f"got {low} and {high}")
+            raise RolloutError(
+                self.name,
+                None,
+                f"action range must be two ({action_dim},) bounds with low <= high, got {low} and {high}",
+            )
         self.action_low, self.action_high = low.astype(np.float32), high.astype(np.float32)
         self.metadata = {**type(self).metadata, "render_fps": fps / self.frame_skip}
         self.render_mode = None
@@ -134,7 +153,9 @@ class RolloutVectorEnv(VectorEnv):
 
     # --- hooks -----------------------------------------------------------------------------
 
-    def _start(self, indices: list[int], seeds: list[int], options: dict[str, Any]) -> dict[int, tuple[np.ndarray, str]]:
+    def _start(
+        self, indices: list[int], seeds: list[int], options: dict[str, Any]
+    ) -> dict[int, tuple[np.ndarray, str]]:
         """Start the given rollouts; return index -> (first observation (H, W, 3), instruction)."""
         raise NotImplementedError
 
@@ -150,8 +171,10 @@ class RolloutVectorEnv(VectorEnv):
         raise NotImplementedError
 
     def videos(self) -> list[np.ndarray]:
-        return [self.video(i) if self._started[i] else np.zeros((0, self.height, self.width, 3), np.uint8)
-                for i in range(self.num_envs)]
+        return [
+            self.video(i) if self._started[i] else np.zeros((0, self.height, self.width, 3), np.uint8)
+            for i in range(self.num_envs)
+        ]
 
     # --- gymnasium API ---------------------------------------------------------------------
 
@@ -174,8 +197,12 @@ class RolloutVectorEnv(VectorEnv):
             mask = np.ones(self.num_envs, bool)
         mask = np.asarray(mask)
         if mask.shape != (self.num_envs,) or mask.dtype != np.bool_ or not mask.any():
-            raise RolloutError(self.name, None, f"options['reset_mask'] must be a ({self.num_envs},) bool array "
-                                                f"with at least one True, got {mask.dtype} {mask.shape}")
+            raise RolloutError(
+                self.name,
+                None,
+                f"options['reset_mask'] must be a ({self.num_envs},) bool array "
+                f"with at least one True, got {mask.dtype} {mask.shape}",
+            )
         indices = [int(i) for i in np.flatnonzero(mask)]
         seeds = self._reset_seeds(seed, indices)
         started = self._start(indices, seeds, options)
@@ -205,8 +232,11 @@ class RolloutVectorEnv(VectorEnv):
 
     def step(self, actions: Any):
         if not self._started.all():
-            raise RolloutError(self.name, [int(i) for i in np.flatnonzero(~self._started)],
-                               "step() before reset(): reset every rollout first")
+            raise RolloutError(
+                self.name,
+                [int(i) for i in np.flatnonzero(~self._started)],
+                "step() before reset(): reset every rollout first",
+            )
         active = [int(i) for i in np.flatnonzero(~self._done)]
         chunks = self._check_actions(actions, active)
         self._clipped[:] = 0
@@ -240,13 +270,19 @@ class RolloutVectorEnv(VectorEnv):
             try:
                 arr = np.asarray(actions)
             except ValueError as exc:  # ragged nesting
-                raise RolloutError(self.name, None, f"actions are not an array ({exc}); pass a list of B arrays "
-                                                    "for chunks of different lengths") from None
+                raise RolloutError(
+                    self.name,
+                    None,
+                    f"actions are not an array ({exc}); pass a list of B arrays for chunks of different lengths",
+                ) from None
             if arr.ndim == 2 and k == 1 and arr.shape[1] == a_dim:
                 arr = arr[:, None]
             if arr.ndim != 3:
-                raise RolloutError(self.name, None, f"expected actions (B={b}, m, {a_dim}) or a list of B arrays "
-                                                    f"{want}, got shape {arr.shape}")
+                raise RolloutError(
+                    self.name,
+                    None,
+                    f"expected actions (B={b}, m, {a_dim}) or a list of B arrays {want}, got shape {arr.shape}",
+                )
             rows = arr
         if len(rows) != b:
             raise RolloutError(self.name, None, f"expected actions for {b} rollouts, got {len(rows)}")

@@ -19,32 +19,58 @@ DEFAULT_CONTEXT = 4
 @dataclass(frozen=True)
 class SamplerConfig:
     # None: min(DEFAULT_CONTEXT, the model's window - 1).
-    context: int | None = field(default=None, metadata={
-        "help": "c: context frames per block", "none": f"min({DEFAULT_CONTEXT}, the model's window - 1)"})
+    context: int | None = field(
+        default=None,
+        metadata={"help": "c: context frames per block", "none": f"min({DEFAULT_CONTEXT}, the model's window - 1)"},
+    )
     # None: as many frames per block as the actions given at once (a policy's chunk), up to the window.
-    horizon: int | None = field(default=None, metadata={
-        "help": "h: at most this many frames per block",
-        "none": "as many as the actions given at once, e.g. a policy's chunk, up to the window"})
+    horizon: int | None = field(
+        default=None,
+        metadata={
+            "help": "h: at most this many frames per block",
+            "none": "as many as the actions given at once, e.g. a policy's chunk, up to the window",
+        },
+    )
     ddim_steps: int = field(default=10, metadata={"help": "DDIM denoising steps per frame"})
-    lag: int = field(default=1, metadata={
-        "help": "pyramid schedule: frame j of a block starts j*lag steps after frame 0; 0 = all frames together"})
-    stabilization_t: int = field(default=14, metadata={
-        "help": "noise level at which clean context frames are shown to the network (diffusion forcing)"})
-    use_cache: bool = field(default=True, metadata={
-        "help": "compute context keys/values once per block (exact; off: every step re-runs the context)"})
-    rolling_cache: bool = field(default=False, metadata={
-        "help": "also keep context keys/values across blocks: fewer frame passes, approximate"})
-    precision: str = field(default="bf16", metadata={
-        "help": "network precision: bf16 autocast (CPU and CUDA) or fp32", "choices": PRECISIONS})
+    lag: int = field(
+        default=1,
+        metadata={
+            "help": "pyramid schedule: frame j of a block starts j*lag steps after frame 0; 0 = all frames together"
+        },
+    )
+    stabilization_t: int = field(
+        default=14,
+        metadata={"help": "noise level at which clean context frames are shown to the network (diffusion forcing)"},
+    )
+    use_cache: bool = field(
+        default=True,
+        metadata={"help": "compute context keys/values once per block (exact; off: every step re-runs the context)"},
+    )
+    rolling_cache: bool = field(
+        default=False, metadata={"help": "also keep context keys/values across blocks: fewer frame passes, approximate"}
+    )
+    precision: str = field(
+        default="bf16",
+        metadata={"help": "network precision: bf16 autocast (CPU and CUDA) or fp32", "choices": PRECISIONS},
+    )
     compile: bool = field(default=False, metadata={"help": "torch.compile the network (dynamic shapes)"})
     # Needs a model trained with action dropout; costs a second pass per step.
-    action_guidance: float = field(default=1.0, metadata={
-        "metavar": "W", "help": "classifier-free guidance on the actions, w > 1 follows them more (needs a model "
-                                "trained with --action-dropout; 2 network passes per step)"})
+    action_guidance: float = field(
+        default=1.0,
+        metadata={
+            "metavar": "W",
+            "help": "classifier-free guidance on the actions, w > 1 follows them more (needs a model "
+            "trained with --action-dropout; 2 network passes per step)",
+        },
+    )
 
     def __post_init__(self) -> None:
-        if ((self.context is not None and self.context < 1) or (self.horizon is not None and self.horizon < 1)
-                or self.ddim_steps < 1 or self.lag < 0):
+        if (
+            (self.context is not None and self.context < 1)
+            or (self.horizon is not None and self.horizon < 1)
+            or self.ddim_steps < 1
+            or self.lag < 0
+        ):
             raise ValueError(
                 f"need context >= 1, horizon >= 1, ddim_steps >= 1 and lag >= 0, got context={self.context}, "
                 f"horizon={self.horizon}, ddim_steps={self.ddim_steps}, lag={self.lag}"
@@ -62,8 +88,10 @@ class SamplerConfig:
         out = self if self.context is not None else replace(self, context=min(DEFAULT_CONTEXT, max_frames - 1))
         window = out.context + (out.horizon or 1)
         if window > max_frames:
-            raise ValueError(f"context {out.context} + horizon {out.horizon or 1} = {window} exceeds the model's "
-                             f"trained window of {max_frames} frames")
+            raise ValueError(
+                f"context {out.context} + horizon {out.horizon or 1} = {window} exceeds the model's "
+                f"trained window of {max_frames} frames"
+            )
         return out
 
 

@@ -77,8 +77,17 @@ class WorldModelEnv(RolloutVectorEnv):
             self.sampler = WindowSampler.for_world_model(world_model, sampler)
         except ValueError as exc:
             raise RolloutError(self.name, None, str(exc)) from None
-        self._setup(num_envs, data.height, data.width, data.action_dim, data.frame_skip,
-                    max_episode_steps or max_steps, data.action_low, data.action_high, float(data.fps or 10.0))
+        self._setup(
+            num_envs,
+            data.height,
+            data.width,
+            data.action_dim,
+            data.frame_skip,
+            max_episode_steps or max_steps,
+            data.action_low,
+            data.action_high,
+            float(data.fps or 10.0),
+        )
         self.rollouts = Rollouts(self.sampler, self.num_envs)
         self.default_instruction = instruction
         self._dataset = dataset
@@ -111,16 +120,21 @@ class WorldModelEnv(RolloutVectorEnv):
             f = f[None]
         hw = (self.height, self.width, 3)
         if f.dtype != np.uint8 or f.ndim != 4 or f.shape[1:] != hw or f.shape[0] < 1:
-            raise RolloutError(self.name, i, f"expected initial frames uint8 {hw} or (n0, *{hw}), got {f.dtype} "
-                                             f"{f.shape}")
+            raise RolloutError(
+                self.name, i, f"expected initial frames uint8 {hw} or (n0, *{hw}), got {f.dtype} {f.shape}"
+            )
         n0, d = f.shape[0], self.frame_skip * self.action_dim
         if raw_actions is None:
             return f, np.zeros((n0, d), np.float32)
         a = np.asarray(raw_actions, dtype=np.float32)
         if a.shape != (n0 * self.frame_skip, self.action_dim) or not np.isfinite(a).all():
-            raise RolloutError(self.name, i, f"context_actions: expected {n0 * self.frame_skip} finite raw actions "
-                                             f"({n0} frames x frame skip {self.frame_skip}, {self.action_dim} dims), "
-                                             f"got {a.shape}")
+            raise RolloutError(
+                self.name,
+                i,
+                f"context_actions: expected {n0 * self.frame_skip} finite raw actions "
+                f"({n0} frames x frame skip {self.frame_skip}, {self.action_dim} dims), "
+                f"got {a.shape}",
+            )
         return f, self._normalise(np.clip(a, self.action_low, self.action_high))
 
     def _from_episode(self, i: int, episode_id: str, start: int) -> tuple[np.ndarray, np.ndarray, str]:
@@ -132,20 +146,30 @@ class WorldModelEnv(RolloutVectorEnv):
         if not 0 <= start < len(ep):
             raise RolloutError(self.name, i, f"start {start} is outside episode {episode_id!r} of {len(ep)} frames")
         if ep.resolution != (self.height, self.width) or ep.action_dim != self.action_dim:
-            raise RolloutError(self.name, i, f"episode {episode_id!r} has {ep.resolution} frames and "
-                                             f"{ep.action_dim}-dim actions; the world model wants "
-                                             f"{(self.height, self.width)} and {self.action_dim}")
+            raise RolloutError(
+                self.name,
+                i,
+                f"episode {episode_id!r} has {ep.resolution} frames and "
+                f"{ep.action_dim}-dim actions; the world model wants "
+                f"{(self.height, self.width)} and {self.action_dim}",
+            )
         n0 = min(self.sampler.config.context, start // k + 1)
         idx = start - k * np.arange(n0 - 1, -1, -1)
         acts = frame_actions(self.wm.normalizer(ep.actions), k)[idx]
         return ep.frames[idx], acts, ep.instruction
 
-    def _start(self, indices: list[int], seeds: list[int], options: dict[str, Any]) -> dict[int, tuple[np.ndarray, str]]:
+    def _start(
+        self, indices: list[int], seeds: list[int], options: dict[str, Any]
+    ) -> dict[int, tuple[np.ndarray, str]]:
         frames, episodes = options.get("frames"), options.get("episodes")
         if frames is None and episodes is None:
-            raise RolloutError(self.name, indices, "reset needs initial frames: pass options={'frames': uint8 "
-                                                   "(B, H, W, 3)} (e.g. the simulator's first observations) or "
-                                                   "options={'episodes': [dataset episode ids]}")
+            raise RolloutError(
+                self.name,
+                indices,
+                "reset needs initial frames: pass options={'frames': uint8 "
+                "(B, H, W, 3)} (e.g. the simulator's first observations) or "
+                "options={'episodes': [dataset episode ids]}",
+            )
         if frames is not None and episodes is not None:
             raise RolloutError(self.name, None, "pass options 'frames' or 'episodes', not both")
         instructions = per_rollout(options.get("instruction"), indices, self.num_envs, self.name, "instruction")
@@ -157,8 +181,13 @@ class WorldModelEnv(RolloutVectorEnv):
                 f, za = self._from_frames(i, f, a)
                 starts.append((f, za, self.default_instruction if text is None else str(text), ""))
         else:
-            ids = per_rollout(list(episodes) if not isinstance(episodes, str) else episodes, indices,
-                              self.num_envs, self.name, "episodes")
+            ids = per_rollout(
+                list(episodes) if not isinstance(episodes, str) else episodes,
+                indices,
+                self.num_envs,
+                self.name,
+                "episodes",
+            )
             first = per_rollout(options.get("start", 0), indices, self.num_envs, self.name, "start")
             for i, eid, s, text in zip(indices, ids, first, instructions):
                 f, za, ep_text = self._from_episode(i, str(eid), int(s))
@@ -220,4 +249,3 @@ class WorldModelEnv(RolloutVectorEnv):
 def make_env(world_model: WorldModel | str | Path, num_envs: int = 1, **kwargs: Any) -> WorldModelEnv:
     """Vector entry point for ``gymnasium.make_vec("wpe/WorldModel-v0", num_envs, world_model=...)``."""
     return WorldModelEnv(world_model, num_envs, **kwargs)
-

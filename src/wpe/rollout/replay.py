@@ -26,9 +26,16 @@ from wpe.rollout.config import SamplerConfig
 from wpe.rollout.env import WorldModelEnv
 
 
-def replay_dataset(run: str | Path, data: str | Path, out: str | Path, split: str = "test",
-                   episodes_per_task: int | None = None, batch_size: int = 8, sampler: SamplerConfig = SamplerConfig(),
-                   progress: bool = True) -> int:
+def replay_dataset(
+    run: str | Path,
+    data: str | Path,
+    out: str | Path,
+    split: str = "test",
+    episodes_per_task: int | None = None,
+    batch_size: int = 8,
+    sampler: SamplerConfig = SamplerConfig(),
+    progress: bool = True,
+) -> int:
     """Replay the labelled ``split`` episodes of ``data`` in the world model ``run`` into the native
     dataset ``out`` (resumable: replayed episodes are kept). Returns episodes written now."""
     wm = load_world_model(run)
@@ -44,18 +51,37 @@ def replay_dataset(run: str | Path, data: str | Path, out: str | Path, split: st
         recs = kept
     if not recs:
         raise DatasetError(ds.path, f"no labelled episodes in split {split!r} (splits: {sorted(ds.splits())})", "split")
-    info = DatasetInfo(fps=ds.info.fps / k, height=ds.info.height, width=ds.info.width, action_dim=k * ds.info.action_dim,
-                       camera=ds.info.camera, source=f"world model {run}")
-    writer = NativeWriter(out, info, {"writer": "wpe replay", "run": str(Path(run).resolve()), "data": str(ds.path),
-                                      "split": split, "sampler": asdict(sampler)})
+    info = DatasetInfo(
+        fps=ds.info.fps / k,
+        height=ds.info.height,
+        width=ds.info.width,
+        action_dim=k * ds.info.action_dim,
+        camera=ds.info.camera,
+        source=f"world model {run}",
+    )
+    writer = NativeWriter(
+        out,
+        info,
+        {
+            "writer": "wpe replay",
+            "run": str(Path(run).resolve()),
+            "data": str(ds.path),
+            "split": split,
+            "sampler": asdict(sampler),
+        },
+    )
     todo = [r for r in recs if not writer.has(r.episode_id)]
     for start in tqdm(range(0, len(todo), batch_size), desc="replay", unit="batch", disable=not progress):
         batch = todo[start : start + batch_size]
         episodes = [ds.load(r.episode_id) for r in batch]
         steps = min(len(e) - 1 for e in episodes) // k * k
         if steps < k:
-            raise DatasetError(ds.path, f"episodes of {min(len(e) for e in episodes)} frames are shorter than one "
-                                        f"world-model frame ({k} steps)", "frames")
+            raise DatasetError(
+                ds.path,
+                f"episodes of {min(len(e) for e in episodes)} frames are shorter than one "
+                f"world-model frame ({k} steps)",
+                "frames",
+            )
         env = WorldModelEnv(wm, len(batch), max_steps=steps, sampler=sampler, dataset=ds)
         env.reset(seed=list(range(len(batch))), options={"episodes": [r.episode_id for r in batch]})
         for t in range(0, steps, k):
@@ -66,8 +92,17 @@ def replay_dataset(run: str | Path, data: str | Path, out: str | Path, split: st
             raw = ep.actions[: len(video) * k]
             raw = np.concatenate([raw, np.repeat(raw[-1:], len(video) * k - len(raw), 0)])
             actions = raw.reshape(len(video), k * ep.action_dim)
-            writer.add(rec.episode_id, Episode(frames=video, actions=actions, instruction=ep.instruction,
-                                               success=rec.success, task=ep.task, source=f"world model {run}",
-                                               seed=ep.seed))
+            writer.add(
+                rec.episode_id,
+                Episode(
+                    frames=video,
+                    actions=actions,
+                    instruction=ep.instruction,
+                    success=rec.success,
+                    task=ep.task,
+                    source=f"world model {run}",
+                    seed=ep.seed,
+                ),
+            )
     writer.finalize()
     return len(todo)

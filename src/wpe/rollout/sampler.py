@@ -49,14 +49,7 @@ from typing import TYPE_CHECKING
 import torch
 from torch import Tensor
 
-from wpe.model.diffusion import (
-    CLEAN,
-    Diffusion,
-    ddim_sample,
-    ddim_step,
-    rollout_schedule,
-    stabilize,
-)
+from wpe.model.diffusion import CLEAN, Diffusion, ddim_sample, ddim_step, rollout_schedule, stabilize
 from wpe.model.dit import DiT
 from wpe.model.kv_cache import KVCache
 from wpe.rollout.config import SamplerConfig
@@ -83,8 +76,10 @@ class WindowSampler:
         """The sampler of a loaded run, refusing guidance for a network that never learned to
         predict without actions (action guidance would contrast it with an input it never saw)."""
         if config.action_guidance != 1.0 and not wm.config.action_dropout:
-            raise ValueError(f"action_guidance {config.action_guidance} needs a world model trained with action "
-                             "dropout (wpe train --action-dropout); this one was not (use 1)")
+            raise ValueError(
+                f"action_guidance {config.action_guidance} needs a world model trained with action "
+                "dropout (wpe train --action-dropout); this one was not (use 1)"
+            )
         return cls(wm.model, wm.diffusion, config)
 
     @property
@@ -100,15 +95,22 @@ class WindowSampler:
             return torch.autocast(device.type, dtype=torch.bfloat16)
         return contextlib.nullcontext()
 
-    def network(self, x: Tensor, t: Tensor, actions: Tensor, past_kv: KVCache | None = None,
-                action_mask: Tensor | None = None) -> tuple[Tensor, KVCache]:
+    def network(
+        self, x: Tensor, t: Tensor, actions: Tensor, past_kv: KVCache | None = None, action_mask: Tensor | None = None
+    ) -> tuple[Tensor, KVCache]:
         """One counted pass of the network (`DiT.forward_with_cache`)."""
         self.frame_passes += x.shape[0] * x.shape[1]
         return self._net(x, t, actions, past_kv, action_mask)
 
     @torch.no_grad()
-    def block(self, context: Tensor, context_actions: Tensor, actions: Tensor, noise: Tensor | None = None,
-              past_kv: KVCache | None = None) -> tuple[Tensor, KVCache | None]:
+    def block(
+        self,
+        context: Tensor,
+        context_actions: Tensor,
+        actions: Tensor,
+        noise: Tensor | None = None,
+        past_kv: KVCache | None = None,
+    ) -> tuple[Tensor, KVCache | None]:
         """One block: ``context`` (B, u, C, h, w) clean latents with the actions that caused them,
         ``actions`` (B, n, A) for the n new frames; returns the n new latents and the context's
         temporal k/v (None without the cache).
@@ -122,8 +124,9 @@ class WindowSampler:
         b, n = actions.shape[:2]
         c = context.shape[1] + (0 if past_kv is None else past_kv.frames)
         if c + n > self.max_frames:
-            raise ValueError(f"block of {c} context + {n} new frames exceeds the model's trained window of "
-                             f"{self.max_frames} frames")
+            raise ValueError(
+                f"block of {c} context + {n} new frames exceeds the model's trained window of {self.max_frames} frames"
+            )
         noise = torch.randn(b, n, *context.shape[2:], device=context.device) if noise is None else noise
         schedule = rollout_schedule(context.shape[1], n, cfg.ddim_steps, cfg.lag, self.diffusion.num_timesteps)
         with self.autocast(context.device):
@@ -135,11 +138,13 @@ class WindowSampler:
 
                 x = torch.cat([context, noise], dim=1)
                 return ddim_sample(model_fn, self.diffusion, x, schedule, cfg.stabilization_t)[:, c:], None
-            return self._cached_block(context, context_actions, actions, noise, schedule[:, context.shape[1]:],
-                                      past_kv)
+            return self._cached_block(
+                context, context_actions, actions, noise, schedule[:, context.shape[1] :], past_kv
+            )
 
-    def _guided(self, x: Tensor, t: Tensor, actions: Tensor, past_kv: KVCache | None,
-                context: int) -> tuple[Tensor, KVCache]:
+    def _guided(
+        self, x: Tensor, t: Tensor, actions: Tensor, past_kv: KVCache | None, context: int
+    ) -> tuple[Tensor, KVCache]:
         """v for x (B, T) whose first ``context`` frames are context, with action guidance.
 
         Guided, the batch runs twice in one pass: as given, and with the new frames' actions
@@ -158,8 +163,15 @@ class WindowSampler:
         cond, free = out[:b].float(), out[b:].float()  # combined in fp32: under bf16 the difference is small
         return free + self.config.action_guidance * (cond - free), kv
 
-    def _cached_block(self, context: Tensor, context_actions: Tensor, actions: Tensor, x: Tensor,
-                      schedule: Tensor, past_kv: KVCache | None) -> tuple[Tensor, KVCache]:
+    def _cached_block(
+        self,
+        context: Tensor,
+        context_actions: Tensor,
+        actions: Tensor,
+        x: Tensor,
+        schedule: Tensor,
+        past_kv: KVCache | None,
+    ) -> tuple[Tensor, KVCache]:
         """DDIM over the new frames with the context (and finished new frames) in the KV cache.
 
         Exactly what ``ddim_sample`` computes on context + new frames (`block` without the
@@ -196,13 +208,18 @@ class WindowSampler:
             xs, ts, acts = x_in[:, lo:hi], t_in[:, lo:hi], actions[:, lo:hi]
             first = context_kv is None  # the first pass also computes the context's k/v
             if first:
-                xs, ts, acts = torch.cat([x_ctx, xs], 1), torch.cat([t_ctx, ts], 1), torch.cat([context_actions, acts], 1)
+                xs, ts, acts = (
+                    torch.cat([x_ctx, xs], 1),
+                    torch.cat([t_ctx, ts], 1),
+                    torch.cat([context_actions, acts], 1),
+                )
             out, kv = self._guided(xs, ts, acts, past_kv, u if first else 0)
             if first:
                 context_kv = kv.batch_range(0, b).frame_range(p, p + u)  # the conditional half
-            v = out[:, -(hi - lo):].to(x.dtype)
-            stepped = ddim_step(self.diffusion, x[:, lo:hi], t_dev[:, lo:hi],
-                                schedule_dev[step + 1, lo:hi].expand(b, hi - lo), v)
+            v = out[:, -(hi - lo) :].to(x.dtype)
+            stepped = ddim_step(
+                self.diffusion, x[:, lo:hi], t_dev[:, lo:hi], schedule_dev[step + 1, lo:hi].expand(b, hi - lo), v
+            )
             x = torch.cat([x[:, :lo], stepped, x[:, hi:]], 1)
             # Cache every new frame that was already finished in this pass: the cache grows to the
             # context and new frames [0, finished).
@@ -254,7 +271,9 @@ class Rollouts:
     def reset(self, index: int, latents: Tensor, actions: Tensor, seed: int | None = None) -> None:
         """Start rollout ``index`` from ``latents`` (n0, C, h, w) and their frame actions (n0, D)."""
         if latents.dim() != 4 or latents.shape[0] < 1:
-            raise ValueError(f"rollout {index}: expected context latents (n0 >= 1, C, h, w), got {tuple(latents.shape)}")
+            raise ValueError(
+                f"rollout {index}: expected context latents (n0 >= 1, C, h, w), got {tuple(latents.shape)}"
+            )
         if actions.shape[0] != latents.shape[0]:
             raise ValueError(f"rollout {index}: {latents.shape[0]} context frames but {actions.shape[0]} actions")
         self._latents[index] = list(latents.float().unbind(0))
@@ -303,8 +322,8 @@ class Rollouts:
                 kept = self._kept(i, c) if cfg.rolling_cache else 0
                 groups.setdefault((c, n, kept), []).append(i)
             for (c, n, kept), idx in groups.items():
-                ctx = torch.stack([torch.stack(self._latents[i][-(c - kept):]) for i in idx])
-                ctx_a = torch.stack([torch.stack(self._actions[i][-(c - kept):]) for i in idx])
+                ctx = torch.stack([torch.stack(self._latents[i][-(c - kept) :]) for i in idx])
+                ctx_a = torch.stack([torch.stack(self._actions[i][-(c - kept) :]) for i in idx])
                 new_a = torch.stack([todo[i][done[i] : done[i] + n] for i in idx]).to(ctx_a)
                 noise = torch.stack([self._noise(i, n, ctx[0, 0]) for i in idx])
                 past = self._gather_kv(idx, kept) if kept else None

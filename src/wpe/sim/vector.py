@@ -50,14 +50,28 @@ class MetaWorldVectorEnv(RolloutVectorEnv):
         if len(tasks) != num_envs:
             raise RolloutError(self.name, None, f"expected one task or {num_envs} (one per sub-env), got {len(tasks)}")
         max_steps = max_episode_steps or max_steps
-        self._setup(num_envs, resolution, resolution, MetaWorldSim.action_dim, frame_skip, max_steps,
-                    [-1.0] * MetaWorldSim.action_dim, [1.0] * MetaWorldSim.action_dim, fps=80.0)
+        self._setup(
+            num_envs,
+            resolution,
+            resolution,
+            MetaWorldSim.action_dim,
+            frame_skip,
+            max_steps,
+            [-1.0] * MetaWorldSim.action_dim,
+            [1.0] * MetaWorldSim.action_dim,
+            fps=80.0,
+        )
         self.tasks = tasks
         self.sims: list[MetaWorldSim] = []
         try:
             for t in tasks:
-                self.sims.append(MetaWorldSim(MetaWorldConfig(task=t, camera=camera, resolution=resolution,
-                                                              fovy=fovy, max_steps=max_steps, masks=masks)))
+                self.sims.append(
+                    MetaWorldSim(
+                        MetaWorldConfig(
+                            task=t, camera=camera, resolution=resolution, fovy=fovy, max_steps=max_steps, masks=masks
+                        )
+                    )
+                )
         except Exception:
             self.close_extras()
             raise
@@ -70,17 +84,21 @@ class MetaWorldVectorEnv(RolloutVectorEnv):
         self._masks: list[list[np.ndarray]] = [[] for _ in range(b)]
 
     @classmethod
-    def from_world_model(cls, world_model: WorldModel, num_envs: int = 1, task: str | Sequence[str] = "reach-v3",
-                         **kwargs: Any) -> MetaWorldVectorEnv:
+    def from_world_model(
+        cls, world_model: WorldModel, num_envs: int = 1, task: str | Sequence[str] = "reach-v3", **kwargs: Any
+    ) -> MetaWorldVectorEnv:
         """The simulator a world model was trained on: its resolution, camera and frame skip."""
         data = world_model.config.data
         if data.height != data.width:
-            raise RolloutError(cls.name, None, f"Meta-World renders square frames; the world model wants "
-                                               f"{data.height}x{data.width}")
+            raise RolloutError(
+                cls.name, None, f"Meta-World renders square frames; the world model wants {data.height}x{data.width}"
+            )
         kw = {"frame_skip": data.frame_skip, "resolution": data.height, "camera": data.camera or "corner2", **kwargs}
         return cls(num_envs, task, **kw)
 
-    def _start(self, indices: list[int], seeds: list[int], options: dict[str, Any]) -> dict[int, tuple[np.ndarray, str]]:
+    def _start(
+        self, indices: list[int], seeds: list[int], options: dict[str, Any]
+    ) -> dict[int, tuple[np.ndarray, str]]:
         out = {}
         for i, seed in zip(indices, seeds):
             obs = self.sims[i].reset(seed)
@@ -111,8 +129,12 @@ class MetaWorldVectorEnv(RolloutVectorEnv):
         return super().step(actions)
 
     def _extra_info(self) -> dict[str, np.ndarray]:
-        return {"success": self._success.copy(), "success_any": self._success_any.copy(),
-                "state": self._state.copy(), "task": np.array(self.tasks, dtype=object)}
+        return {
+            "success": self._success.copy(),
+            "success_any": self._success_any.copy(),
+            "state": self._state.copy(),
+            "task": np.array(self.tasks, dtype=object),
+        }
 
     def video(self, index: int, raw: bool = False) -> np.ndarray:
         """uint8 (T, H, W, 3): frames at world-model frame rate (every k-th raw step), or every

@@ -96,26 +96,38 @@ class ActionEncodingStudyConfig:
     def __post_init__(self) -> None:
         bad = [e for e in self.encodings if e not in ACTION_ENCODINGS]
         if not self.encodings or bad:
-            raise ActionEncodingStudyError(f"encodings must be a non-empty list of {list(ACTION_ENCODINGS)}, got "
-                                           f"{list(self.encodings)}")
+            raise ActionEncodingStudyError(
+                f"encodings must be a non-empty list of {list(ACTION_ENCODINGS)}, got {list(self.encodings)}"
+            )
         if not self.squares or not all(1 <= n <= len(PALETTE) for n in self.squares):
-            raise ActionEncodingStudyError(f"squares must be a non-empty list of ints in [1, {len(PALETTE)}], got "
-                                           f"{list(self.squares)}")
+            raise ActionEncodingStudyError(
+                f"squares must be a non-empty list of ints in [1, {len(PALETTE)}], got {list(self.squares)}"
+            )
         if min(self.context, self.frames, self.steps, self.episodes, self.test_episodes) < 1:
             raise ActionEncodingStudyError("context, frames, steps, episodes and test_episodes must be >= 1")
         if self.context + 1 > self.clip_length:
-            raise ActionEncodingStudyError(f"context {self.context} + 1 generated frame exceeds the training clip of "
-                                           f"{self.clip_length} frames")
+            raise ActionEncodingStudyError(
+                f"context {self.context} + 1 generated frame exceeds the training clip of {self.clip_length} frames"
+            )
         if self.context + self.frames > self.max_steps + 1:
-            raise ActionEncodingStudyError(f"context {self.context} + frames {self.frames} exceeds the episodes' "
-                                           f"{self.max_steps + 1} frames (max_steps + 1)")
+            raise ActionEncodingStudyError(
+                f"context {self.context} + frames {self.frames} exceeds the episodes' "
+                f"{self.max_steps + 1} frames (max_steps + 1)"
+            )
         # bins, range, decimals, heads, patch: fail before any work
         DiTConfig(in_channels=3, latent_size=self.resolution, **self.model_overrides("linear"))
 
     def model_overrides(self, encoding: str) -> dict:
-        return {"dim": self.dim, "depth": self.depth, "num_heads": self.num_heads, "patch_size": self.patch_size,
-                "action_encoding": encoding, "action_bins": self.action_bins, "action_range": self.action_range,
-                "action_decimals": self.action_decimals}
+        return {
+            "dim": self.dim,
+            "depth": self.depth,
+            "num_heads": self.num_heads,
+            "patch_size": self.patch_size,
+            "action_encoding": encoding,
+            "action_bins": self.action_bins,
+            "action_range": self.action_range,
+            "action_decimals": self.action_decimals,
+        }
 
     def fidelity_config(self) -> FidelityConfig:
         sampler = SamplerConfig(context=self.context, horizon=1, ddim_steps=self.ddim_steps, precision=self.precision)
@@ -125,8 +137,9 @@ class ActionEncodingStudyConfig:
 # --- scoring ---------------------------------------------------------------------------------
 
 
-def position_errors(frames: np.ndarray, true_positions: np.ndarray,
-                    grid: GridWorldConfig) -> tuple[np.ndarray, np.ndarray]:
+def position_errors(
+    frames: np.ndarray, true_positions: np.ndarray, grid: GridWorldConfig
+) -> tuple[np.ndarray, np.ndarray]:
     """uint8 frames (..., H, W, 3) and true top-left corners (..., n, 2) -> per-square errors (..., n)
     in pixels and misses (..., n); a missed square's error is the frame diagonal."""
     lead = frames.shape[:-3]
@@ -148,9 +161,13 @@ def score(frames: np.ndarray, true_positions: np.ndarray, grid: GridWorldConfig)
     per_episode = error.mean(axis=(1, 2))
     se = per_episode.std(ddof=1) / math.sqrt(len(per_episode)) if len(per_episode) > 1 else float("nan")
     found = error[~missed]
-    return {"position_error": float(per_episode.mean()), "position_error_se": float(se),
-            "per_frame": error.mean(axis=(0, 2)).tolist(), "miss_rate": float(missed.mean()),
-            "found_error": float(found.mean()) if found.size else float("nan")}
+    return {
+        "position_error": float(per_episode.mean()),
+        "position_error_se": float(se),
+        "per_frame": error.mean(axis=(0, 2)).tolist(),
+        "miss_rate": float(missed.mean()),
+        "found_error": float(found.mean()) if found.size else float("nan"),
+    }
 
 
 def true_positions(episodes: list[Episode], cfg: ActionEncodingStudyConfig, n: int) -> np.ndarray:
@@ -182,24 +199,50 @@ def collect_data(cfg: ActionEncodingStudyConfig, n: int, root: Path, progress: b
     paths = []
     for policy, noise in (("expert", cfg.noise), ("random", (0.0,))):
         path = root / f"n{n}-{policy}"
-        collect(CollectConfig(env="gridworld", tasks=("grid",), noise=noise, episodes=cfg.episodes,
-                              max_steps=cfg.max_steps, policy=policy, resolution=cfg.resolution, n_squares=n,
-                              seed=cfg.seed, workers=cfg.workers), path, progress=progress)
+        collect(
+            CollectConfig(
+                env="gridworld",
+                tasks=("grid",),
+                noise=noise,
+                episodes=cfg.episodes,
+                max_steps=cfg.max_steps,
+                policy=policy,
+                resolution=cfg.resolution,
+                n_squares=n,
+                seed=cfg.seed,
+                workers=cfg.workers,
+            ),
+            path,
+            progress=progress,
+        )
         paths.append(path)
     return paths
 
 
 def train_config(cfg: ActionEncodingStudyConfig, encoding: str) -> TrainConfig:
     """The study's recipe, the same for every encoding but the encoding."""
-    return TrainConfig(steps=cfg.steps, batch_size=cfg.batch_size, clip_length=cfg.clip_length, frame_skip=1,
-                       lr=cfg.lr, warmup_steps=cfg.warmup_steps, precision=cfg.precision,
-                       model_overrides=cfg.model_overrides(encoding), val_every=cfg.steps, val_episodes=2,
-                       val_context=cfg.context, val_frames=min(8, cfg.frames), ckpt_every=max(50, cfg.steps // 4),
-                       log_every=max(1, min(50, cfg.steps)), seed=cfg.seed)
+    return TrainConfig(
+        steps=cfg.steps,
+        batch_size=cfg.batch_size,
+        clip_length=cfg.clip_length,
+        frame_skip=1,
+        lr=cfg.lr,
+        warmup_steps=cfg.warmup_steps,
+        precision=cfg.precision,
+        model_overrides=cfg.model_overrides(encoding),
+        val_every=cfg.steps,
+        val_episodes=2,
+        val_context=cfg.context,
+        val_frames=min(8, cfg.frames),
+        ckpt_every=max(50, cfg.steps // 4),
+        log_every=max(1, min(50, cfg.steps)),
+        seed=cfg.seed,
+    )
 
 
-def action_encoding_study(cfg: ActionEncodingStudyConfig, out: str | Path, device: str = "cpu",
-                          progress: bool = True) -> dict:
+def action_encoding_study(
+    cfg: ActionEncodingStudyConfig, out: str | Path, device: str = "cpu", progress: bool = True
+) -> dict:
     """Collect, train every (n, encoding) model, score them; writes nothing but the data and runs
     under ``out`` (`wpe.studies.fidelity.write_study` writes the report files)."""
     out = Path(out)
@@ -213,8 +256,15 @@ def action_encoding_study(cfg: ActionEncodingStudyConfig, out: str | Path, devic
         episodes = None
         for encoding in cfg.encodings:
             run = out / "runs" / f"n{n}-{encoding}"
-            trained = ensure_trained(data, codec, run, train_config(cfg, encoding), out / "cache", progress,
-                                     validate=FidelityValidation(data))
+            trained = ensure_trained(
+                data,
+                codec,
+                run,
+                train_config(cfg, encoding),
+                out / "cache",
+                progress,
+                validate=FidelityValidation(data),
+            )
             wm = load_world_model(run, device=device)
             if episodes is None:
                 need = frames_needed(cfg.fidelity_config(), wm.frame_skip)
@@ -222,16 +272,28 @@ def action_encoding_study(cfg: ActionEncodingStudyConfig, out: str | Path, devic
             start = time.perf_counter()
             scored = evaluate(wm, episodes, cfg, n)
             entry["encodings"][encoding] = {
-                **scored["model"], "train_steps": trained["steps"], "train_seconds": trained["seconds"],
-                "eval_seconds": time.perf_counter() - start, "params": sum(p.numel() for p in wm.model.parameters()),
+                **scored["model"],
+                "train_steps": trained["steps"],
+                "train_seconds": trained["seconds"],
+                "eval_seconds": time.perf_counter() - start,
+                "params": sum(p.numel() for p in wm.model.parameters()),
                 "run": str(run),
             }
             # The references do not depend on the model: the same episodes and frames for every encoding.
-            entry.update(baseline=scored["baseline"], true_frames=scored["true_frames"],
-                         test_episodes=scored["episodes"])
+            entry.update(
+                baseline=scored["baseline"], true_frames=scored["true_frames"], test_episodes=scored["episodes"]
+            )
         squares.append(entry)
-    return jsonable({"study": "action-encoding", "config": asdict(cfg), "error": ERROR, "miss": MISS,
-                     "miss_error_px": miss_error(GridWorldConfig(size=cfg.resolution)), "squares": squares})
+    return jsonable(
+        {
+            "study": "action-encoding",
+            "config": asdict(cfg),
+            "error": ERROR,
+            "miss": MISS,
+            "miss_error_px": miss_error(GridWorldConfig(size=cfg.resolution)),
+            "squares": squares,
+        }
+    )
 
 
 # --- outputs ---------------------------------------------------------------------------------
@@ -245,22 +307,30 @@ def format_table(result: dict) -> str:
     """Markdown: per n, each encoding's position error (with SE), miss rate, error over found squares,
     whole-frame MSE, parameters and training; then the repeat-first-frame baseline and the true frames."""
     cfg = result["config"]
-    lines = [f"Square-position error over {cfg['frames']} frames generated open-loop from {cfg['context']} "
-             f"context frame(s) under the true actions. Error: {result['error']}; {result['miss']} "
-             f"({result['miss_error_px']:.1f} px). Mean over squares, frames and episodes, +- standard error over "
-             "episodes.", "",
-             "| n | encoding | position error (px) | miss rate | error of found squares (px) | mse | params | "
-             "steps | train s |", "|---|---|---|---|---|---|---|---|---|"]
+    lines = [
+        f"Square-position error over {cfg['frames']} frames generated open-loop from {cfg['context']} "
+        f"context frame(s) under the true actions. Error: {result['error']}; {result['miss']} "
+        f"({result['miss_error_px']:.1f} px). Mean over squares, frames and episodes, +- standard error over "
+        "episodes.",
+        "",
+        "| n | encoding | position error (px) | miss rate | error of found squares (px) | mse | params | "
+        "steps | train s |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
     for entry in result["squares"]:
         n = entry["n_squares"]
         for encoding, x in entry["encodings"].items():
-            lines.append(f"| {n} | {encoding} | {_num(x['position_error'])} +- {_num(x['position_error_se'], 2)} | "
-                         f"{x['miss_rate']:.1%} | {_num(x['found_error'])} | {_num(x['mse'])} | {x['params']:,} | "
-                         f"{x['train_steps']} | {x['train_seconds']:.0f} |")
+            lines.append(
+                f"| {n} | {encoding} | {_num(x['position_error'])} +- {_num(x['position_error_se'], 2)} | "
+                f"{x['miss_rate']:.1%} | {_num(x['found_error'])} | {_num(x['mse'])} | {x['params']:,} | "
+                f"{x['train_steps']} | {x['train_seconds']:.0f} |"
+            )
         for name, key in (("repeat first frame", "baseline"), ("true frames (floor)", "true_frames")):
             x = entry[key]
-            lines.append(f"| {n} | {name} | {_num(x['position_error'])} +- {_num(x['position_error_se'], 2)} | "
-                         f"{x['miss_rate']:.1%} | {_num(x['found_error'])} | | | | |")
+            lines.append(
+                f"| {n} | {name} | {_num(x['position_error'])} +- {_num(x['position_error_se'], 2)} | "
+                f"{x['miss_rate']:.1%} | {_num(x['found_error'])} | | | | |"
+            )
     episodes = ", ".join(f"n={e['n_squares']}: {len(e['test_episodes'])}" for e in result["squares"])
     lines += ["", f"test episodes: {episodes}"]
     return "\n".join(lines) + "\n"
@@ -268,9 +338,7 @@ def format_table(result: dict) -> str:
 
 def plot(result: dict, path: str | Path) -> None:
     """PNG: position error against the generated frame, per encoding and the baseline; a panel per n."""
-    from matplotlib.figure import (
-        Figure,  # no pyplot: no global state, no display needed
-    )
+    from matplotlib.figure import Figure  # no pyplot: no global state, no display needed
 
     entries = result["squares"]
     fig = Figure(figsize=(4.8 * len(entries), 3.8), dpi=100)
@@ -280,10 +348,12 @@ def plot(result: dict, path: str | Path) -> None:
         curves.append(("repeat first frame", "--", entry["baseline"]["per_frame"]))
         for label, style, ys in curves:
             ax.plot(np.arange(1, len(ys) + 1), [np.nan if y is None else y for y in ys], style, label=label)
-        ax.set(title=f"n = {entry['n_squares']} square{'s' if entry['n_squares'] > 1 else ''}",
-               xlabel="generated frame", ylabel="square-position error (px)")
+        ax.set(
+            title=f"n = {entry['n_squares']} square{'s' if entry['n_squares'] > 1 else ''}",
+            xlabel="generated frame",
+            ylabel="square-position error (px)",
+        )
         ax.legend(fontsize="small")
     fig.tight_layout()
     with atomic_path(path, suffix=".png") as tmp:
         fig.savefig(tmp, format="png")
-

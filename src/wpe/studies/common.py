@@ -34,8 +34,7 @@ def jsonable(obj: Any) -> Any:
     return obj
 
 
-def write_study(out: str | Path, name: str, result: dict, table: str,
-                plot: Callable[[dict, Path], None]) -> list[Path]:
+def write_study(out: str | Path, name: str, result: dict, table: str, plot: Callable[[dict, Path], None]) -> list[Path]:
     """A study's report files: OUT/NAME.json (``result``), NAME.md (``table``) and NAME.png (``plot``)."""
     paths = [Path(out) / f"{name}.{ext}" for ext in ("json", "md", "png")]
     write_json(paths[0], result)

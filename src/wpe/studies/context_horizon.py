@@ -34,8 +34,10 @@ class ContextHorizonConfig:
 
     def __post_init__(self) -> None:
         if not self.contexts or not self.horizons or min(self.contexts) < 1 or min(self.horizons) < 1:
-            raise FidelityError(f"contexts and horizons must be non-empty lists of ints >= 1, got contexts "
-                                f"{list(self.contexts)}, horizons {list(self.horizons)}")
+            raise FidelityError(
+                f"contexts and horizons must be non-empty lists of ints >= 1, got contexts "
+                f"{list(self.contexts)}, horizons {list(self.horizons)}"
+            )
 
     def skipped(self, c: int, h: int, window: int) -> str | None:
         """Why cell (c, h) cannot run with a trained window of ``window`` frames, or None."""
@@ -48,8 +50,9 @@ class ContextHorizonConfig:
         return max((c for c in self.contexts for h in self.horizons if self.skipped(c, h, window) is None), default=0)
 
     def cell_config(self, c: int, h: int, window: int) -> FidelityConfig:
-        return replace(self.base, sampler=replace(self.base.sampler, context=c, horizon=h),
-                       start=self.max_context(window) - c)
+        return replace(
+            self.base, sampler=replace(self.base.sampler, context=c, horizon=h), start=self.max_context(window) - c
+        )
 
 
 def context_horizon(wm: WorldModel, episodes: list[Episode], cfg: ContextHorizonConfig) -> dict:
@@ -89,8 +92,12 @@ def format_table(result: dict) -> str:
     """Markdown: rows c, columns h, each cell the model's headline metric / whole-frame MSE."""
     m = result["metric"]
     hs = result["horizons"]
-    lines = [f"{m} / mse of the model over the generated frames (rows: context c, columns: horizon h)", "",
-             "| c \\ h | " + " | ".join(str(h) for h in hs) + " |", "|---" * (len(hs) + 1) + "|"]
+    lines = [
+        f"{m} / mse of the model over the generated frames (rows: context c, columns: horizon h)",
+        "",
+        "| c \\ h | " + " | ".join(str(h) for h in hs) + " |",
+        "|---" * (len(hs) + 1) + "|",
+    ]
     for c in result["contexts"]:
         row = []
         for h in hs:
@@ -99,8 +106,10 @@ def format_table(result: dict) -> str:
         lines.append(f"| {c} | " + " | ".join(row) + " |")
     base = next((x["baseline"] for x in result["cells"] if x["run"]), None)
     if base:
-        lines += ["", f"repeat-last-frame baseline (same frames in every cell): {m} {_num(base.get(m))}, "
-                      f"mse {_num(base['mse'])}"]
+        lines += [
+            "",
+            f"repeat-last-frame baseline (same frames in every cell): {m} {_num(base.get(m))}, mse {_num(base['mse'])}",
+        ]
     lines += [f"c={x['context']} h={x['horizon']}: not run: {x['reason']}" for x in result["cells"] if not x["run"]]
     return "\n".join(lines) + "\n"
 
@@ -111,9 +120,7 @@ def _num(v: float | None) -> str:
 
 def heatmap(result: dict, path: str | Path) -> None:
     """PNG: the model's headline metric per (c, h); cells not run are blank and labelled."""
-    from matplotlib.figure import (
-        Figure,  # no pyplot: no global state, no display needed
-    )
+    from matplotlib.figure import Figure  # no pyplot: no global state, no display needed
 
     m, cs, hs = result["metric"], result["contexts"], result["horizons"]
     cells = [[_cell(result, c, h) for h in hs] for c in cs]
@@ -126,10 +133,16 @@ def heatmap(result: dict, path: str | Path) -> None:
             light = not x["run"] or image.norm(grid[i, j]) > 0.5  # viridis is bright at the top
             text = _num(x["model"].get(m)) if x["run"] else "not run"
             ax.text(j, i, text, ha="center", va="center", fontsize=8, color="black" if light else "white")
-    ax.set(xticks=range(len(hs)), xticklabels=hs, yticks=range(len(cs)), yticklabels=cs, xlabel="horizon h",
-           ylabel="context c", title=f"{m} over the generated frames")
+    ax.set(
+        xticks=range(len(hs)),
+        xticklabels=hs,
+        yticks=range(len(cs)),
+        yticklabels=cs,
+        xlabel="horizon h",
+        ylabel="context c",
+        title=f"{m} over the generated frames",
+    )
     fig.colorbar(image, ax=ax)
     fig.tight_layout()
     with atomic_path(path, suffix=".png") as tmp:
         fig.savefig(tmp, format="png")
-

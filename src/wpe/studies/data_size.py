@@ -30,9 +30,16 @@ from wpe.training.config import TrainConfig, subset_episodes
 from wpe.training.world_model import ensure_trained
 
 # Summary figures in the table and plot: (key in the fidelity summary, heading).
-COLUMNS = (("model/mse", "MSE"), ("baseline/mse", "MSE repeat-last"), ("model/psnr", "PSNR dB"),
-           ("model/ssim", "SSIM"), ("model/moving_mse", "moving MSE"), ("baseline/moving_mse", "moving repeat-last"),
-           ("model/arm_mse", "arm MSE"), ("action_sensitivity", "action sensitivity"))
+COLUMNS = (
+    ("model/mse", "MSE"),
+    ("baseline/mse", "MSE repeat-last"),
+    ("model/psnr", "PSNR dB"),
+    ("model/ssim", "SSIM"),
+    ("model/moving_mse", "moving MSE"),
+    ("baseline/moving_mse", "moving repeat-last"),
+    ("model/arm_mse", "arm MSE"),
+    ("action_sensitivity", "action sensitivity"),
+)
 
 
 @dataclass(frozen=True)
@@ -47,8 +54,14 @@ class DataSizeConfig:
             raise FidelityError(f"fractions must be a non-empty list of numbers in (0, 1], got {list(self.fractions)}")
 
 
-def data_size_study(data: str | Path, codec: str | Path, out: str | Path, cfg: DataSizeConfig,
-                    device: str = "cpu", progress: bool = True) -> dict:
+def data_size_study(
+    data: str | Path,
+    codec: str | Path,
+    out: str | Path,
+    cfg: DataSizeConfig,
+    device: str = "cpu",
+    progress: bool = True,
+) -> dict:
     """Train (or resume) one run per fraction under ``out``/runs and score each on the same episodes."""
     out = Path(out)
     dataset = open_datasets([Path(data)])
@@ -65,34 +78,57 @@ def data_size_study(data: str | Path, codec: str | Path, out: str | Path, cfg: D
         start = time.perf_counter()
         report = fidelity(wm, episodes, cfg.fidelity)
         ids = set(subset_episodes(dataset, all_train, fraction, tcfg.seed))
-        rows.append({"fraction": fraction, "run": str(run), "train_episodes": len(ids),
-                     "train_frames": sum(r.length for r in dataset.records() if r.episode_id in ids),
-                     "train_steps": trained["steps"], "train_seconds": trained["seconds"],
-                     "eval_seconds": time.perf_counter() - start, "summary": report.summary(),
-                     "per_frame": {f"{which}/{m}": report.per_frame(which, m).tolist()
-                                   for which, m in (("model", "mse"), ("baseline", "mse"), ("model", "moving_mse"))}})
-    return jsonable({"study": "data-size", "data": str(data), "codec": str(codec), "config": asdict(cfg),
-                     "test_episodes": [e.episode_id for e in episodes], "rows": rows})
+        rows.append(
+            {
+                "fraction": fraction,
+                "run": str(run),
+                "train_episodes": len(ids),
+                "train_frames": sum(r.length for r in dataset.records() if r.episode_id in ids),
+                "train_steps": trained["steps"],
+                "train_seconds": trained["seconds"],
+                "eval_seconds": time.perf_counter() - start,
+                "summary": report.summary(),
+                "per_frame": {
+                    f"{which}/{m}": report.per_frame(which, m).tolist()
+                    for which, m in (("model", "mse"), ("baseline", "mse"), ("model", "moving_mse"))
+                },
+            }
+        )
+    return jsonable(
+        {
+            "study": "data-size",
+            "data": str(data),
+            "codec": str(codec),
+            "config": asdict(cfg),
+            "test_episodes": [e.episode_id for e in episodes],
+            "rows": rows,
+        }
+    )
 
 
 def format_table(result: dict) -> str:
-    lines = [f"Open-loop fidelity on {len(result['test_episodes'])} held-out episodes of {result['data']} "
-             f"({result['config']['fidelity']['sampler']['context']} context frames, {result['config']['fidelity']['frames']} "
-             f"generated), one recipe ({result['config']['train']['steps']} steps) per training fraction.", "",
-             "| fraction | train episodes | train frames | " + " | ".join(h for _, h in COLUMNS) + " |",
-             "|---" * (3 + len(COLUMNS)) + "|"]
+    lines = [
+        f"Open-loop fidelity on {len(result['test_episodes'])} held-out episodes of {result['data']} "
+        f"({result['config']['fidelity']['sampler']['context']} context frames, "
+        f"{result['config']['fidelity']['frames']} "
+        f"generated), one recipe ({result['config']['train']['steps']} steps) per training fraction.",
+        "",
+        "| fraction | train episodes | train frames | " + " | ".join(h for _, h in COLUMNS) + " |",
+        "|---" * (3 + len(COLUMNS)) + "|",
+    ]
     for r in result["rows"]:
         cells = [r["summary"].get(k) for k, _ in COLUMNS]
-        lines.append(f"| {r['fraction']:g} | {r['train_episodes']} | {r['train_frames']} | "
-                     + " | ".join("-" if v is None else f"{v:.4g}" for v in cells) + " |")
+        lines.append(
+            f"| {r['fraction']:g} | {r['train_episodes']} | {r['train_frames']} | "
+            + " | ".join("-" if v is None else f"{v:.4g}" for v in cells)
+            + " |"
+        )
     return "\n".join(lines) + "\n"
 
 
 def plot(result: dict, path: str | Path) -> None:
     """PNG: whole-frame and moving-region MSE against the generated frame, one line per fraction."""
-    from matplotlib.figure import (
-        Figure,  # no pyplot: no global state, no display needed
-    )
+    from matplotlib.figure import Figure  # no pyplot: no global state, no display needed
 
     fig = Figure(figsize=(9.5, 3.6), dpi=100)
     for i, (metric, title) in enumerate((("mse", "whole-frame MSE"), ("moving_mse", "moving-region MSE"))):
@@ -108,4 +144,3 @@ def plot(result: dict, path: str | Path) -> None:
     fig.tight_layout()
     with atomic_path(path, suffix=".png") as tmp:
         fig.savefig(tmp, format="png")
-

@@ -87,8 +87,9 @@ def _sampler(wm: WorldModel, cfg: FidelityConfig) -> WindowSampler:
 
 
 @torch.no_grad()
-def generate(wm: WorldModel, sampler: WindowSampler, context: np.ndarray, actions: np.ndarray,
-             cfg: FidelityConfig) -> np.ndarray:
+def generate(
+    wm: WorldModel, sampler: WindowSampler, context: np.ndarray, actions: np.ndarray, cfg: FidelityConfig
+) -> np.ndarray:
     """uint8 context (B, c, H, W, 3) and actions (B, c + n, k*A) -> uint8 generated (B, n, H, W, 3)."""
     device = next(wm.model.parameters()).device
     g = torch.Generator(device=device).manual_seed(cfg.seed)
@@ -132,8 +133,11 @@ class FidelityReport:
 
     def to_json(self) -> dict:
         """Episodes, summary and per-frame means ("model/mse": [frame 1, ...]); NaN -> None."""
-        per_frame = {f"{which}/{m}": self.per_frame(which, m).tolist()
-                     for which in ("model", "baseline", "swapped") for m in getattr(self, which)}
+        per_frame = {
+            f"{which}/{m}": self.per_frame(which, m).tolist()
+            for which in ("model", "baseline", "swapped")
+            for m in getattr(self, which)
+        }
         return jsonable({"episodes": self.episodes, "summary": self.summary(), "per_frame": per_frame})
 
     def write_video(self, path, index: int = 0, fps: float = 10.0) -> None:
@@ -169,9 +173,11 @@ def fidelity(wm: WorldModel, episodes: list[Episode], cfg: FidelityConfig, swap:
     views = [v for v in (episode_view(wm, ep, cfg) for ep in episodes) if v is not None]
     if not views:
         longest = max((len(ep) for ep in episodes), default=0)
-        raise FidelityError(f"no episode has the {frames_needed(cfg, wm.frame_skip)} frames that {cfg.start}+"
-                            f"{cfg.context}+{cfg.frames} world-model frames at frame skip {wm.frame_skip} need "
-                            f"({len(episodes)} episodes, longest {longest} frames)")
+        raise FidelityError(
+            f"no episode has the {frames_needed(cfg, wm.frame_skip)} frames that {cfg.start}+"
+            f"{cfg.context}+{cfg.frames} world-model frames at frame skip {wm.frame_skip} need "
+            f"({len(episodes)} episodes, longest {longest} frames)"
+        )
     c = cfg.context
     frames = np.stack([v.frames for v in views])
     masks = None if any(v.masks is None for v in views) else np.stack([v.masks for v in views])
@@ -180,11 +186,14 @@ def fidelity(wm: WorldModel, episodes: list[Episode], cfg: FidelityConfig, swap:
     tm = None if masks is None else masks[:, c:]
     gen = generate(wm, sampler, frames[:, :c], actions, cfg)
     report = FidelityReport(
-        cfg, [v.episode.episode_id for v in views],
+        cfg,
+        [v.episode.episode_id for v in views],
         model=frame_metrics(gen, true, last, tm, cfg.moving_threshold, perceptual),
-        baseline=frame_metrics(np.repeat(last[:, None], cfg.frames, axis=1), true, last, tm, cfg.moving_threshold,
-                               perceptual),
-        generated=gen, true=true,
+        baseline=frame_metrics(
+            np.repeat(last[:, None], cfg.frames, axis=1), true, last, tm, cfg.moving_threshold, perceptual
+        ),
+        generated=gen,
+        true=true,
     )
     partners = _swap_partners([v.episode for v in views]) if swap else []
     paired = [i for i, j in enumerate(partners) if j is not None]
@@ -195,8 +204,9 @@ def fidelity(wm: WorldModel, episodes: list[Episode], cfg: FidelityConfig, swap:
         # All rows, as for the true actions, so each paired row gets the same sampling noise and
         # its two rollouts differ only by the actions (the unpaired rows repeat their own).
         report.swapped_generated = generate(wm, sampler, frames[:, :c], swapped, cfg)[paired]
-        report.swapped = frame_metrics(report.swapped_generated, true[paired], last[paired], sub, cfg.moving_threshold,
-                                       perceptual)
+        report.swapped = frame_metrics(
+            report.swapped_generated, true[paired], last[paired], sub, cfg.moving_threshold, perceptual
+        )
         report.paired, report.partners = paired, [partners[i] for i in paired]
     return report
 
@@ -208,8 +218,12 @@ def fidelity(wm: WorldModel, episodes: list[Episode], cfg: FidelityConfig, swap:
 def reconstruct(wm: WorldModel, frames: np.ndarray, batch: int = 16) -> np.ndarray:
     """uint8 frames (B, T, H, W, 3) through the run's codec, encode -> decode."""
     device = next(wm.model.parameters()).device
-    return np.concatenate([wm.codec.decode(wm.codec.encode(torch.from_numpy(frames[i : i + batch]).to(device))).cpu().numpy()
-                           for i in range(0, len(frames), batch)])
+    return np.concatenate(
+        [
+            wm.codec.decode(wm.codec.encode(torch.from_numpy(frames[i : i + batch]).to(device))).cpu().numpy()
+            for i in range(0, len(frames), batch)
+        ]
+    )
 
 
 def codec_floor(wm: WorldModel, frames: np.ndarray, batch: int = 16) -> dict[str, float]:
@@ -224,16 +238,17 @@ TABLE_METRICS = ("mse", "psnr", "ssim", "moving_mse", "arm_mse", "object_mse", "
 
 def plot_error_vs_time(per_frame: dict[str, list], path: str | Path) -> None:
     """PNG of each metric against the generated frame: model, repeat-last baseline, swapped actions."""
-    from matplotlib.figure import (
-        Figure,  # no pyplot: no global state, no display needed
-    )
+    from matplotlib.figure import Figure  # no pyplot: no global state, no display needed
 
     metrics = [m for m in ERROR_PLOTS if f"model/{m}" in per_frame]
     fig = Figure(figsize=(4.5 * len(metrics), 3.6), dpi=100)
     for i, metric in enumerate(metrics):
         ax = fig.add_subplot(1, len(metrics), i + 1)
-        for which, style, label in (("model", "-", "model"), ("baseline", "--", "repeat last frame"),
-                                    ("swapped", ":", "model, swapped actions")):
+        for which, style, label in (
+            ("model", "-", "model"),
+            ("baseline", "--", "repeat last frame"),
+            ("swapped", ":", "model, swapped actions"),
+        ):
             ys = per_frame.get(f"{which}/{metric}")
             if ys is not None:
                 ax.plot(np.arange(1, len(ys) + 1), [np.nan if y is None else y for y in ys], style, label=label)
@@ -252,8 +267,11 @@ def format_table(summary: dict) -> str:
         return "-" if v is None else f"{v:.4g}"
 
     lines = ["| metric | model | repeat last | swapped actions |", "|---|---|---|---|"]
-    lines += [f"| {m} | {cell(f'model/{m}')} | {cell(f'baseline/{m}')} | {cell(f'swapped/{m}')} |"
-              for m in TABLE_METRICS if f"model/{m}" in summary]
+    lines += [
+        f"| {m} | {cell(f'model/{m}')} | {cell(f'baseline/{m}')} | {cell(f'swapped/{m}')} |"
+        for m in TABLE_METRICS
+        if f"model/{m}" in summary
+    ]
     ratios = ("mse_ratio", "moving_mse_ratio", "action_sensitivity")
     lines.append("  ".join(f"{r} {cell(r)}" for r in ratios if r in summary))
     return "\n".join(lines)

@@ -41,8 +41,10 @@ def select_episodes(ds: Dataset, split: str, per_task: int, min_length: int = 1)
         if r.length >= min_length:
             by_task[r.task].append(r.episode_id)
     if not by_task:
-        raise FidelityError(f"{ds.path}: no episode of split {split!r} has the {min_length} frames the rollout needs "
-                            f"(longest: {max(r.length for r in records)}); lower --context or --frames")
+        raise FidelityError(
+            f"{ds.path}: no episode of split {split!r} has the {min_length} frames the rollout needs "
+            f"(longest: {max(r.length for r in records)}); lower --context or --frames"
+        )
     return [eid for task in sorted(by_task)
             for eid in by_task[task][:: max(1, len(by_task[task]) // per_task)][:per_task]]  # fmt: skip
 
@@ -51,24 +53,40 @@ def with_mask_file(ep: Episode, masks_dir: str | Path) -> Episode:
     """``ep`` with the masks of ``masks_dir/<episode id>.npz`` (format: module docstring)."""
     path = Path(masks_dir) / f"{ep.episode_id}.npz"
     if not path.is_file():
-        raise DatasetError(path, f"no mask file for episode {ep.episode_id!r}: the masks directory needs one "
-                                 f"<episode id>.npz per scored episode")
+        raise DatasetError(
+            path,
+            f"no mask file for episode {ep.episode_id!r}: the masks directory needs one "
+            f"<episode id>.npz per scored episode",
+        )
     with np.load(path) as z:
         if MASKS_KEY not in z.files:
             raise DatasetError(path, f"no array {MASKS_KEY!r} (found {z.files})", MASKS_KEY)
         masks = z[MASKS_KEY]
     want = (len(ep), *ep.resolution)
     if masks.shape != want:
-        raise DatasetError(path, f"masks of shape {masks.shape}, but episode {ep.episode_id!r} needs {want} "
-                                 f"(frames, height, width)", MASKS_KEY)
+        raise DatasetError(
+            path,
+            f"masks of shape {masks.shape}, but episode {ep.episode_id!r} needs {want} (frames, height, width)",
+            MASKS_KEY,
+        )
     if masks.dtype.kind not in "iub" or masks.min() < 0 or masks.max() > MASK_OBJECT:
-        raise DatasetError(path, f"mask values must be integers 0/1/2 (background/robot/object), got {masks.dtype} "
-                                 f"in [{masks.min()}, {masks.max()}]", MASKS_KEY)
+        raise DatasetError(
+            path,
+            f"mask values must be integers 0/1/2 (background/robot/object), got {masks.dtype} "
+            f"in [{masks.min()}, {masks.max()}]",
+            MASKS_KEY,
+        )
     return replace(ep, masks=masks.astype(np.uint8))
 
 
-def heldout_episodes(wm: WorldModel, data: str | Path, split: str = "test", per_task: int = 4, min_length: int = 1,
-                     masks_dir: str | Path | None = None) -> list[Episode]:
+def heldout_episodes(
+    wm: WorldModel,
+    data: str | Path,
+    split: str = "test",
+    per_task: int = 4,
+    min_length: int = 1,
+    masks_dir: str | Path | None = None,
+) -> list[Episode]:
     """Load the picked episodes of ``data``, after checking its resolution and action dim against the run."""
     ds = open_dataset(data)
     wm.config.data.check(ds.info, data)

@@ -40,8 +40,14 @@ def region_mse(a: np.ndarray, b: np.ndarray, region: np.ndarray) -> np.ndarray:
     return _masked_mse(_squared_error(a, b), region)
 
 
-def frame_metrics(pred: np.ndarray, true: np.ndarray, last: np.ndarray, masks: np.ndarray | None,
-                  moving_threshold: float, lpips: Callable | None = None) -> dict[str, np.ndarray]:
+def frame_metrics(
+    pred: np.ndarray,
+    true: np.ndarray,
+    last: np.ndarray,
+    masks: np.ndarray | None,
+    moving_threshold: float,
+    lpips: Callable | None = None,
+) -> dict[str, np.ndarray]:
     """Per-episode, per-frame metrics (B, T) of uint8 predictions against the truth; ``lpips``
     maps two (N, 3, H, W) batches in [0, 1] to (N,) distances."""
     p, t = pred.astype(np.float32) / 255, true.astype(np.float32) / 255

@@ -68,8 +68,9 @@ def swapped_actions(own: Episode, partner: Episode, cfg: FidelityConfig, frame_s
     return np.concatenate([own.actions[:switch], partner.actions[switch:end]])
 
 
-def simulated_swaps(wm: WorldModel, episodes: Sequence[Episode], pairs: Sequence[tuple[int, int]],
-                    cfg: FidelityConfig) -> dict[str, np.ndarray]:
+def simulated_swaps(
+    wm: WorldModel, episodes: Sequence[Episode], pairs: Sequence[tuple[int, int]], cfg: FidelityConfig
+) -> dict[str, np.ndarray]:
     """Each pair (i, j) replayed in the simulator from episode i's seed, at world-model frame rate:
     "own" frames (P, c + n, H, W, 3) under episode i's actions throughout, "swapped"
     frames (P, n, ...) under partner j's actions after the context, and "state_error" (P,): the
@@ -77,8 +78,11 @@ def simulated_swaps(wm: WorldModel, episodes: Sequence[Episode], pairs: Sequence
     k, c, n, s = wm.frame_skip, cfg.context, cfg.frames, cfg.start
     switch, end = _steps(cfg, k)
     h, w = episodes[0].frames.shape[1:3]
-    out = {"own": np.zeros((len(pairs), c + n, h, w, 3), np.uint8),
-           "swapped": np.zeros((len(pairs), n, h, w, 3), np.uint8), "state_error": np.zeros(len(pairs))}
+    out = {
+        "own": np.zeros((len(pairs), c + n, h, w, 3), np.uint8),
+        "swapped": np.zeros((len(pairs), n, h, w, 3), np.uint8),
+        "state_error": np.zeros(len(pairs)),
+    }
     check_replayable([episodes[i] for i, _ in pairs])
     by_task: dict[str, list[int]] = defaultdict(list)
     for row, (i, _) in enumerate(pairs):
@@ -87,8 +91,16 @@ def simulated_swaps(wm: WorldModel, episodes: Sequence[Episode], pairs: Sequence
         env = MetaWorldVectorEnv.from_world_model(wm, 2 * len(rows), task, max_steps=end)
         try:  # envs 2r: episode i's own actions; 2r + 1: the partner's after the context
             _, info = env.reset(seed=[int(episodes[pairs[r][0]].seed) for r in rows for _ in range(2)])
-            raw = np.stack([a for r in rows for a in (episodes[pairs[r][0]].actions[:end],
-                                                       swapped_actions(episodes[pairs[r][0]], episodes[pairs[r][1]], cfg, k))])
+            raw = np.stack(
+                [
+                    a
+                    for r in rows
+                    for a in (
+                        episodes[pairs[r][0]].actions[:end],
+                        swapped_actions(episodes[pairs[r][0]], episodes[pairs[r][1]], cfg, k),
+                    )
+                ]
+            )
             recorded = np.stack([episodes[pairs[r][0]].states[switch] for r in rows])
             for f in range(end // k + 1):  # f = 0: the reset
                 if f:
@@ -108,8 +120,10 @@ def check_replayable(episodes: Sequence[Episode]) -> None:
     """Refuse, before any work, episodes the simulator cannot replay."""
     for ep in episodes:
         if not (ep.source or "").startswith("metaworld"):
-            raise SwapReferenceError(f"episode {ep.episode_id} was not collected in Meta-World (source "
-                                     f"{ep.source!r}): only Meta-World episodes can be replayed")
+            raise SwapReferenceError(
+                f"episode {ep.episode_id} was not collected in Meta-World (source "
+                f"{ep.source!r}): only Meta-World episodes can be replayed"
+            )
         if ep.seed is None or ep.states is None:
             raise SwapReferenceError(f"episode {ep.episode_id} has no seed or states: it cannot be replayed")
 
@@ -119,7 +133,9 @@ def _report_pairs(episodes: Sequence[Episode], report: FidelityReport) -> tuple[
     by_id = {e.episode_id: e for e in episodes}
     pairs = list(zip(report.paired, report.partners))
     if not pairs:
-        raise SwapReferenceError("no swapped pairs in the report (fidelity ran without swaps, or no task has two episodes)")
+        raise SwapReferenceError(
+            "no swapped pairs in the report (fidelity ran without swaps, or no task has two episodes)"
+        )
     return [by_id[eid] for eid in report.episodes], pairs
 
 
@@ -129,8 +145,13 @@ def simulate_report(wm: WorldModel, episodes: Sequence[Episode], report: Fidelit
     return simulated_swaps(wm, eps, pairs, report.config)
 
 
-def swap_reference(wm: WorldModel, episodes: Sequence[Episode], report: FidelityReport,
-                   simulated: dict[str, np.ndarray] | None = None, target_sensitivity: float = 2.0) -> dict:
+def swap_reference(
+    wm: WorldModel,
+    episodes: Sequence[Episode],
+    report: FidelityReport,
+    simulated: dict[str, np.ndarray] | None = None,
+    target_sensitivity: float = 2.0,
+) -> dict:
     """The simulator's view of ``report``'s swaps (``episodes``: those `fidelity` scored).
     ``simulated``: `simulate_report` of a report with the same pairs (it does not depend on the
     model: pass it to score several models or guidance scales on one replay). ``target_sensitivity``:
@@ -140,9 +161,11 @@ def swap_reference(wm: WorldModel, episodes: Sequence[Episode], report: Fidelity
     sim = simulated_swaps(wm, eps, pairs, cfg) if simulated is None else simulated
     if sim["state_error"].max() > REPLAY_TOLERANCE:
         worst = int(sim["state_error"].argmax())
-        raise SwapReferenceError(f"the simulator does not reproduce episode {eps[pairs[worst][0]].episode_id} from its "
-                                 f"seed (state differs by {sim['state_error'].max():.2e} at the last context frame): "
-                                 "another task setup or simulator version than the recording's?")
+        raise SwapReferenceError(
+            f"the simulator does not reproduce episode {eps[pairs[worst][0]].episode_id} from its "
+            f"seed (state differs by {sim['state_error'].max():.2e} at the last context frame): "
+            "another task setup or simulator version than the recording's?"
+        )
     c, k, rows = cfg.context, wm.frame_skip, [i for i, _ in pairs]
     own = sim["own"][:, c:]
     # Errors are scored as `fidelity` scores the model: against the recordings, in their moving region.
@@ -152,19 +175,28 @@ def swap_reference(wm: WorldModel, episodes: Sequence[Episode], report: Fidelity
     rec_masks = None if any(eps[i].masks is None for i in rows) else np.stack([eps[i].masks[idx] for i in rows])
     region = moving_region(recorded, rec_last, rec_masks, cfg.moving_threshold)
     perfect_own, perfect_swapped = reconstruct(wm, own), reconstruct(wm, sim["swapped"])
-    perfect, perfect_sw = _mean(region_mse(perfect_own, recorded, region)), _mean(region_mse(perfect_swapped, recorded, region))
+    perfect, perfect_sw = (
+        _mean(region_mse(perfect_own, recorded, region)),
+        _mean(region_mse(perfect_swapped, recorded, region)),
+    )
     effect_per_frame = region_mse(sim["swapped"], own, region)  # render against render: the recordings are lossy
     effect = _mean(effect_per_frame)
     model_error = _mean(report.model["moving_mse"][rows])
     divergence_per_frame = region_mse(report.swapped_generated, report.generated[rows], region)
-    blur_own, blur_swapped, blurred = _blurred_following(perfect_own, perfect_swapped, recorded, region,
-                                                         nanmean(report.model["moving_mse"][rows], axis=0),
-                                                         target_sensitivity)
+    blur_own, blur_swapped, blurred = _blurred_following(
+        perfect_own,
+        perfect_swapped,
+        recorded,
+        region,
+        nanmean(report.model["moving_mse"][rows], axis=0),
+        target_sensitivity,
+    )
     # Which reality each rollout resembles, the episode's or the swap's (renders both, in the
     # pixels either moves): a model that ignores its actions stays with the episode's.
     own_last = sim["own"][:, c - 1]
-    either = (moving_region(own, own_last, rec_masks, cfg.moving_threshold)
-              | moving_region(sim["swapped"], own_last, None, cfg.moving_threshold))
+    either = moving_region(own, own_last, rec_masks, cfg.moving_threshold) | moving_region(
+        sim["swapped"], own_last, None, cfg.moving_threshold
+    )
 
     def nearer_swap(rollouts: np.ndarray) -> np.ndarray:
         """(P, n) 1.0 where a rollout frame is nearer the swapped reality than the episode's; NaN
@@ -192,11 +224,15 @@ def swap_reference(wm: WorldModel, episodes: Sequence[Episode], report: Fidelity
         "nearer_swap/model_own": _mean(nearer_swap(report.generated[rows])),
         "nearer_swap/blurred_following_swapped": _mean(nearer_swap(blur_swapped)),
         "nearer_swap/blurred_following_own": _mean(nearer_swap(blur_own)),
-        "per_frame": jsonable({"swap_effect": nanmean(effect_per_frame, axis=0).tolist(),
-                               "model_response": nanmean(response, axis=0).tolist(),
-                               "model_divergence": nanmean(divergence_per_frame, axis=0).tolist(),
-                               "model_swapped_nearer_swap": nanmean(model_nearer, axis=0).tolist(),
-                               **{f"blurred_following_{key}": v for key, v in blurred["per_frame"].items()}}),
+        "per_frame": jsonable(
+            {
+                "swap_effect": nanmean(effect_per_frame, axis=0).tolist(),
+                "model_response": nanmean(response, axis=0).tolist(),
+                "model_divergence": nanmean(divergence_per_frame, axis=0).tolist(),
+                "model_swapped_nearer_swap": nanmean(model_nearer, axis=0).tolist(),
+                **{f"blurred_following_{key}": v for key, v in blurred["per_frame"].items()},
+            }
+        ),
         "blur_curve": blurred["curve"],
     }
 
@@ -205,17 +241,26 @@ def _mean(v: np.ndarray) -> float:
     return float(nanmean(v))
 
 
-def _blurred_following(own: np.ndarray, swapped: np.ndarray, recorded: np.ndarray, region: np.ndarray,
-                       error_per_frame: np.ndarray, target_sensitivity: float) -> tuple[np.ndarray, np.ndarray, dict]:
+def _blurred_following(
+    own: np.ndarray,
+    swapped: np.ndarray,
+    recorded: np.ndarray,
+    region: np.ndarray,
+    error_per_frame: np.ndarray,
+    target_sensitivity: float,
+) -> tuple[np.ndarray, np.ndarray, dict]:
     """The perfect model's ``own`` and ``swapped`` frames (P, n, H, W, 3), blurred frame by
     frame until their error against ``recorded`` in ``region`` is ``error_per_frame`` (n,), the
     model's: those blurred frames and their scores. Also the one blur for all frames at
     which the sensitivity falls to ``target_sensitivity`` (NaN if no blur up to MAX_BLUR does),
     and a table of sensitivity against blur."""
+
     def errors(sigma: float | np.ndarray) -> tuple[float, float]:
         """Blurred by ``sigma`` (or per frame): the error under the true and the swapped actions."""
-        return (_mean(region_mse(_blur(own, sigma), recorded, region)),
-                _mean(region_mse(_blur(swapped, sigma), recorded, region)))
+        return (
+            _mean(region_mse(_blur(own, sigma), recorded, region)),
+            _mean(region_mse(_blur(swapped, sigma), recorded, region)),
+        )
 
     def sensitivity(sigma: float) -> float:
         error, swapped_error = errors(sigma)
@@ -223,8 +268,15 @@ def _blurred_following(own: np.ndarray, swapped: np.ndarray, recorded: np.ndarra
 
     # Blurring only loses detail, so the error grows with sigma; the sensitivity is assumed to
     # fall with it (checked: `curve`), so its negation is searched.
-    sigma = np.array([_first_sigma(lambda s: _mean(region_mse(_blur(own[:, f], s), recorded[:, f], region[:, f])),
-                                   error_per_frame[f]) for f in range(own.shape[1])])
+    sigma = np.array(
+        [
+            _first_sigma(
+                lambda s: _mean(region_mse(_blur(own[:, f], s), recorded[:, f], region[:, f])),  # noqa: B023
+                error_per_frame[f],
+            )
+            for f in range(own.shape[1])
+        ]
+    )
     blur_own, blur_swapped = _blur(own, sigma), _blur(swapped, sigma)
     error = _mean(region_mse(blur_own, recorded, region))
     swapped_error = _mean(region_mse(blur_swapped, recorded, region))
@@ -234,19 +286,24 @@ def _blurred_following(own: np.ndarray, swapped: np.ndarray, recorded: np.ndarra
     if not ratio(at_swapped_error, at_error) <= target_sensitivity:  # not reached within MAX_BLUR (or undefined)
         at_target = at_error = float("nan")
     curve = [dict(zip(("blur_sigma", "moving_mse", "swapped_moving_mse"), (s, *errors(s)))) for s in BLUR_CURVE]
-    return blur_own, blur_swapped, {
-        "blur_sigma": float(sigma.mean()),
-        "moving_mse": error,
-        "swapped_moving_mse": swapped_error,
-        "action_sensitivity": ratio(swapped_error, error),
-        "divergence": _mean(divergence),
-        "target_sensitivity": target_sensitivity,
-        "blur_sigma_at_target": at_target,
-        "moving_mse_at_target": at_error,
-        "per_frame": jsonable({"divergence": nanmean(divergence, axis=0).tolist(), "blur_sigma": sigma.tolist()}),
-        "curve": jsonable([{**row, "action_sensitivity": ratio(row["swapped_moving_mse"], row["moving_mse"])}
-                           for row in curve]),
-    }
+    return (
+        blur_own,
+        blur_swapped,
+        {
+            "blur_sigma": float(sigma.mean()),
+            "moving_mse": error,
+            "swapped_moving_mse": swapped_error,
+            "action_sensitivity": ratio(swapped_error, error),
+            "divergence": _mean(divergence),
+            "target_sensitivity": target_sensitivity,
+            "blur_sigma_at_target": at_target,
+            "moving_mse_at_target": at_error,
+            "per_frame": jsonable({"divergence": nanmean(divergence, axis=0).tolist(), "blur_sigma": sigma.tolist()}),
+            "curve": jsonable(
+                [{**row, "action_sensitivity": ratio(row["swapped_moving_mse"], row["moving_mse"])} for row in curve]
+            ),
+        },
+    )
 
 
 def _blur(frames: np.ndarray, sigma: float | np.ndarray) -> np.ndarray:
@@ -257,7 +314,9 @@ def _blur(frames: np.ndarray, sigma: float | np.ndarray) -> np.ndarray:
     if not sigma > 0:  # (NaN: a frame whose error is undefined is left as it is)
         return frames
     spatial = (0,) * (frames.ndim - 3) + (sigma, sigma, 0)
-    return np.clip(np.rint(gaussian_filter(frames.astype(np.float32), spatial, mode="nearest")), 0, 255).astype(np.uint8)
+    return np.clip(np.rint(gaussian_filter(frames.astype(np.float32), spatial, mode="nearest")), 0, 255).astype(
+        np.uint8
+    )
 
 
 def _first_sigma(f: Callable[[float], float], target: float, iters: int = 16) -> float:

@@ -38,8 +38,10 @@ from wpe.studies.common import jsonable
 
 SIGNS = (1, -1)
 DISTANCE = "arm-masked MSE over the union of the two true final frames' arm masks (whole-frame MSE where empty)"
-DISPLACEMENT = ("not reported: the centroid of changed pixels does not track the sweep direction even on the "
-                "simulator's frames (see wpe.studies.sweep)")
+DISPLACEMENT = (
+    "not reported: the centroid of changed pixels does not track the sweep direction even on the "
+    "simulator's frames (see wpe.studies.sweep)"
+)
 
 
 class SweepError(WpeError):
@@ -56,8 +58,10 @@ class SweepConfig:
 
     def __post_init__(self) -> None:
         if not self.seeds or self.frames < 1 or not self.amplitude > 0:
-            raise SweepError(f"need at least one seed, frames >= 1 and amplitude > 0, got seeds {list(self.seeds)}, "
-                             f"frames {self.frames}, amplitude {self.amplitude}")
+            raise SweepError(
+                f"need at least one seed, frames >= 1 and amplitude > 0, got seeds {list(self.seeds)}, "
+                f"frames {self.frames}, amplitude {self.amplitude}"
+            )
 
 
 def _label(name: str, sign: int) -> str:
@@ -124,8 +128,10 @@ def sweep(wm: WorldModel, cfg: SweepConfig) -> tuple[dict, np.ndarray, np.ndarra
     distances and decision, per seed and averaged over seeds) and the true and generated
     frames (S, D, 2, F + 1, H, W, 3)."""
     if wm.action_dim != MetaWorldSim.action_dim:
-        raise SweepError(f"the sweep study drives Meta-World's {MetaWorldSim.action_dim} action dims; this run was "
-                         f"trained on {wm.action_dim}-dim actions (config.json: data.action_dim)")
+        raise SweepError(
+            f"the sweep study drives Meta-World's {MetaWorldSim.action_dim} action dims; this run was "
+            f"trained on {wm.action_dim}-dim actions (config.json: data.action_dim)"
+        )
     true, masks = true_sweeps(wm, cfg)
     gen, clipped = generated_sweeps(wm, true[:, 0, 0, 0], cfg)
     names = MetaWorldSim.action_names
@@ -143,29 +149,47 @@ def sweep(wm: WorldModel, cfg: SweepConfig) -> tuple[dict, np.ndarray, np.ndarra
                     "clipped_world_model": int(clipped[s, dim, j]),
                 })  # fmt: skip
             mean = {k: float(np.mean([p[k] for p in per_seed])) for k in ("same", "opposite", "separation")}
-            sweeps.append({"dim": dim, "name": names[dim], "sign": sign, "label": _label(names[dim], sign), **mean,
-                           "follows": mean["same"] < mean["opposite"],
-                           "follows_fraction": float(np.mean([p["follows"] for p in per_seed])), "per_seed": per_seed})
-    result = {"config": asdict(cfg), "distance": DISTANCE, "displacement": DISPLACEMENT,
-              "followed": sum(x["follows"] for x in sweeps), "sweeps": sweeps}
+            sweeps.append(
+                {
+                    "dim": dim,
+                    "name": names[dim],
+                    "sign": sign,
+                    "label": _label(names[dim], sign),
+                    **mean,
+                    "follows": mean["same"] < mean["opposite"],
+                    "follows_fraction": float(np.mean([p["follows"] for p in per_seed])),
+                    "per_seed": per_seed,
+                }
+            )
+    result = {
+        "config": asdict(cfg),
+        "distance": DISTANCE,
+        "displacement": DISPLACEMENT,
+        "followed": sum(x["follows"] for x in sweeps),
+        "sweeps": sweeps,
+    }
     return jsonable(result), true, gen
 
 
 def format_table(result: dict) -> str:
-    lines = [f"distance: {result['distance']}", "",
-             "| sweep | to same true | to opposite true | true separation | follows (seeds) |", "|---|---|---|---|---|"]
+    lines = [
+        f"distance: {result['distance']}",
+        "",
+        "| sweep | to same true | to opposite true | true separation | follows (seeds) |",
+        "|---|---|---|---|---|",
+    ]
     for x in result["sweeps"]:
-        lines.append(f"| {x['label']} | {x['same']:.4g} | {x['opposite']:.4g} | {x['separation']:.4g} | "
-                     f"{'yes' if x['follows'] else 'no'} ({x['follows_fraction']:.0%}) |")
+        lines.append(
+            f"| {x['label']} | {x['same']:.4g} | {x['opposite']:.4g} | {x['separation']:.4g} | "
+            f"{'yes' if x['follows'] else 'no'} ({x['follows_fraction']:.0%}) |"
+        )
     lines.append(f"{result['followed']} of {len(result['sweeps'])} sweeps follow their direction")
     return "\n".join(lines) + "\n"
 
 
 def contact_sheet(result: dict, true: np.ndarray, gen: np.ndarray, path: str | Path, seed_index: int = 0) -> None:
     """PNG: for each sweep of one seed, a row of true frames and a row of generated frames over time."""
-    from matplotlib.figure import (
-        Figure,  # no pyplot: no global state, no display needed
-    )
+    from matplotlib.figure import Figure  # no pyplot: no global state, no display needed
 
     rows, labels = [], []
     for x in result["sweeps"]:
@@ -178,9 +202,13 @@ def contact_sheet(result: dict, true: np.ndarray, gen: np.ndarray, path: str | P
     fig = Figure(figsize=(sheet.shape[1] / 80 + 1.6, sheet.shape[0] / 80 + 0.6), dpi=100)
     ax = fig.add_subplot()
     ax.imshow(sheet)
-    ax.set(yticks=np.arange(len(rows)) * h + h / 2, xticks=np.arange(true.shape[3]) * w + w / 2,
-           xticklabels=range(true.shape[3]), xlabel="world-model frame",
-           title=f"{result['config']['task']}, seed {result['config']['seeds'][seed_index]}")
+    ax.set(
+        yticks=np.arange(len(rows)) * h + h / 2,
+        xticks=np.arange(true.shape[3]) * w + w / 2,
+        xticklabels=range(true.shape[3]),
+        xlabel="world-model frame",
+        title=f"{result['config']['task']}, seed {result['config']['seeds'][seed_index]}",
+    )
     ax.set_yticklabels(labels, fontsize=7)
     fig.tight_layout()
     with atomic_path(path, suffix=".png") as tmp:

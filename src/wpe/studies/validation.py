@@ -34,8 +34,9 @@ class FidelityValidation:
     def __call__(self, wm: WorldModel, step: int, run: Path) -> dict[str, float]:
         cfg = TrainConfig(**wm.config.train)  # the recipe in force: a resumed run's own
         context = min(cfg.val_context, wm.model.config.max_frames - 1)
-        val_cfg = FidelityConfig(frames=cfg.val_frames, sampler=replace(OPEN_LOOP, context=context,
-                                                                        precision=cfg.precision))
+        val_cfg = FidelityConfig(
+            frames=cfg.val_frames, sampler=replace(OPEN_LOOP, context=context, precision=cfg.precision)
+        )
         if self._episodes is None:
             dataset = open_datasets(self.paths)
             need = frames_needed(val_cfg, cfg.frame_skip)
@@ -46,5 +47,9 @@ class FidelityValidation:
         report = fidelity(wm, self._episodes, val_cfg, swap=False)
         report.write_video(run / "samples" / f"step-{step:08d}.mp4", fps=self._fps / cfg.frame_skip)
         s = report.summary()
-        return {"val/mse": s["model/mse"], "val/mse_repeat_last": s["baseline/mse"],
-                "val/mse_ratio": s["mse_ratio"], "val/moving_mse_ratio": s["moving_mse_ratio"]}
+        return {
+            "val/mse": s["model/mse"],
+            "val/mse_repeat_last": s["baseline/mse"],
+            "val/mse_ratio": s["mse_ratio"],
+            "val/moving_mse_ratio": s["moving_mse_ratio"],
+        }

@@ -16,22 +16,16 @@ import torch
 from safetensors.torch import load_file, save_file
 
 from wpe.io import atomic_path, write_json
-from wpe.model.run import (
-    CONFIG,
-    LATEST,
-    CheckpointError,
-    latest_checkpoint,
-    latest_step,
-    read_config,
-)
+from wpe.model.run import CONFIG, LATEST, CheckpointError, latest_checkpoint, latest_step, read_config
 
 
 def _tensors(module: torch.nn.Module) -> dict[str, torch.Tensor]:
     return {k: v.detach().cpu().contiguous() for k, v in module.state_dict().items()}
 
 
-def save_checkpoint(run: Path, step: int, model: torch.nn.Module, ema: torch.nn.Module, state: dict,
-                    keep: int = 2) -> Path:
+def save_checkpoint(
+    run: Path, step: int, model: torch.nn.Module, ema: torch.nn.Module, state: dict, keep: int = 2
+) -> Path:
     ckpt = run / "checkpoints" / f"step-{step:08d}"
     ckpt.mkdir(parents=True, exist_ok=True)
     for name, module in (("model", model), ("ema", ema)):
@@ -65,8 +59,9 @@ def export_run(run: str | Path, out: str | Path, dtype: str = "bf16") -> Path:
     ema = load_file(str(ckpt / "ema.safetensors"))
     tensors = {k: v.to(cast) if v.is_floating_point() else v for k, v in ema.items()}
     # This machine's data paths mean nothing where the export goes (episode-id resets need dataset=).
-    cfg = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, path=None, paths=()),
-                              train={**cfg.train, "steps": step})
+    cfg = dataclasses.replace(
+        cfg, data=dataclasses.replace(cfg.data, path=None, paths=()), train={**cfg.train, "steps": step}
+    )
     # Built beside the target and swapped in, so no stale files of an earlier export remain.
     tmp = out.with_name(out.name + ".partial")
     shutil.rmtree(tmp, ignore_errors=True)

@@ -76,9 +76,16 @@ def train_codec(data: str | Path, out: str | Path, cfg: CodecTrainConfig, progre
     codec.latent_shape(dataset.info.height, dataset.info.width)
     history = []
     start = time.perf_counter()
-    with TrainLoop(codec, cfg.steps, lr=cfg.lr, weight_decay=0.0, bf16=cfg.precision == "bf16",
-                   schedule=lambda opt: CosineAnnealingLR(opt, cfg.steps, eta_min=cfg.lr * 0.05),
-                   desc="train-codec", progress=progress) as loop:
+    with TrainLoop(
+        codec,
+        cfg.steps,
+        lr=cfg.lr,
+        weight_decay=0.0,
+        bf16=cfg.precision == "bf16",
+        schedule=lambda opt: CosineAnnealingLR(opt, cfg.steps, eta_min=cfg.lr * 0.05),
+        desc="train-codec",
+        progress=progress,
+    ) as loop:
         while not loop.done:
             x = frames_to_unit(torch.from_numpy(train[rng.integers(len(train), size=cfg.batch_size)]))
             with loop.forward():

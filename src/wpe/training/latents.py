@@ -55,8 +55,11 @@ def encode_episodes(
     """
     device = next(iter(codec.parameters()), torch.empty(0)).device
     # One key per dataset, computed before anything is read (keys hash every file's stat).
-    paths = {} if cache_dir is None else {
-        id(part): Path(cache_dir) / f"{_cache_key(part, Path(codec_dir))}.safetensors" for part in dataset.parts}
+    paths = (
+        {}
+        if cache_dir is None
+        else {id(part): Path(cache_dir) / f"{_cache_key(part, Path(codec_dir))}.safetensors" for part in dataset.parts}
+    )
     files: dict[Path, dict[str, Tensor]] = {}  # cache file -> its episodes (inner ids)
     fresh: set[Path] = set()
     latents, actions = [], []
@@ -71,13 +74,17 @@ def encode_episodes(
             z = files[path].get(inner)
             if z is not None:
                 if z.shape[0] != len(ep.actions):
-                    raise DatasetError(ep.path, f"cached latents have {z.shape[0]} frames, the episode "
-                                       f"{len(ep.actions)}; delete {path}", "frames")
+                    raise DatasetError(
+                        ep.path,
+                        f"cached latents have {z.shape[0]} frames, the episode {len(ep.actions)}; delete {path}",
+                        "frames",
+                    )
                 latents.append(z)
                 continue
         frames = torch.from_numpy(ep.frames)
-        z = torch.cat([codec.encode(frames[i : i + chunk][None].to(device))[0].cpu()
-                       for i in range(0, len(frames), chunk)]).to(torch.float16)
+        z = torch.cat(
+            [codec.encode(frames[i : i + chunk][None].to(device))[0].cpu() for i in range(0, len(frames), chunk)]
+        ).to(torch.float16)
         latents.append(z)
         if path is not None:
             files[path][inner] = z.contiguous()

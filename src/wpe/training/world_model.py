@@ -44,18 +44,13 @@ from wpe.train_loop import TrainLoop
 from wpe.training.checkpoint import load_state, save_checkpoint
 from wpe.training.clips import ClipSampler
 from wpe.training.config import TrainConfig, TrainingError, Validation, subset_episodes
-from wpe.training.distributed import (
-    Dist,
-    all_finite,
-    gather,
-    init_distributed,
-    sync_check,
-)
+from wpe.training.distributed import Dist, all_finite, gather, init_distributed, sync_check
 from wpe.training.latents import DEFAULT_CACHE, encode_episodes
 
 
-def _timesteps(cfg: TrainConfig, b: int, frames: int, n_t: int,
-               g: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
+def _timesteps(
+    cfg: TrainConfig, b: int, frames: int, n_t: int, g: torch.Generator
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Per-frame timesteps and loss mask: independent levels, or a near-clean context prefix."""
     t = torch.randint(0, n_t, (b, frames), generator=g)
     mask = torch.ones(b, frames)
@@ -70,9 +65,15 @@ TRAIN_LOG = "study_train.json"  # in a run trained by `ensure_trained`: steps an
 _SCHEDULE_ONLY = ("steps", "val_every", "ckpt_every", "log_every")  # follow the step budget; may differ on resume
 
 
-def ensure_trained(data: str | Path | Sequence[str | Path], codec_dir: str | Path, run: str | Path,
-                   cfg: TrainConfig, cache_dir: str | Path | None = DEFAULT_CACHE, progress: bool = True,
-                   validate: Validation | None = None) -> dict:
+def ensure_trained(
+    data: str | Path | Sequence[str | Path],
+    codec_dir: str | Path,
+    run: str | Path,
+    cfg: TrainConfig,
+    cache_dir: str | Path | None = DEFAULT_CACHE,
+    progress: bool = True,
+    validate: Validation | None = None,
+) -> dict:
     """Bring ``run`` to ``cfg.steps`` for a study: start it, resume it (only if it was started with
     this recipe, all but the step budget), or leave it if it has its steps; ``validate`` goes to
     `train`. Returns its steps and the seconds spent training it, summed over calls."""
@@ -82,8 +83,10 @@ def ensure_trained(data: str | Path | Sequence[str | Path], codec_dir: str | Pat
     seconds = json.loads(log_path.read_text())["seconds"] if resume and log_path.is_file() else 0.0
     if resume:
         # Through TrainConfig, so a setting added since the run was made counts at its default.
-        have, want = ({k: v for k, v in json.loads(json.dumps(asdict(c))).items() if k not in _SCHEDULE_ONLY}
-                      for c in (TrainConfig(**read_config(run).train), cfg))
+        have, want = (
+            {k: v for k, v in json.loads(json.dumps(asdict(c))).items() if k not in _SCHEDULE_ONLY}
+            for c in (TrainConfig(**read_config(run).train), cfg)
+        )
         differ = sorted(k for k in want.keys() | have.keys() if want.get(k) != have.get(k))
         if differ:
             was = ", ".join(f"{k} {have.get(k)!r}" for k in differ)
@@ -102,9 +105,16 @@ def _lr(cfg: TrainConfig, step: int) -> float:
     return cfg.lr * min(1.0, (step + 1) / cfg.warmup_steps) if cfg.warmup_steps else cfg.lr
 
 
-def train(data: str | Path | Sequence[str | Path], codec_dir: str | Path, run: str | Path, cfg: TrainConfig,
-          resume: bool = False, cache_dir: str | Path | None = DEFAULT_CACHE, progress: bool = True,
-          validate: Validation | None = None) -> dict:
+def train(
+    data: str | Path | Sequence[str | Path],
+    codec_dir: str | Path,
+    run: str | Path,
+    cfg: TrainConfig,
+    resume: bool = False,
+    cache_dir: str | Path | None = DEFAULT_CACHE,
+    progress: bool = True,
+    validate: Validation | None = None,
+) -> dict:
     """Train (or resume) a world model on one dataset or several; returns the last logged metrics."""
     run = Path(run)
     paths = [Path(data)] if isinstance(data, (str, Path)) else [Path(d) for d in data]
@@ -127,12 +137,18 @@ def train(data: str | Path | Sequence[str | Path], codec_dir: str | Path, run: s
     # Rank 0 encodes (and fills the cache) first; the others then read the cache.
     if not dd.main:
         dist.barrier()
-    latents, raw_actions = encode_episodes(dataset, train_ids, codec, start.codec_dir, cache_dir,
-                                           progress=progress and dd.main)
+    latents, raw_actions = encode_episodes(
+        dataset, train_ids, codec, start.codec_dir, cache_dir, progress=progress and dd.main
+    )
     if dd.main and dd.world > 1:
         dist.barrier()
-    sampler = ClipSampler(latents, [normalizer(a) for a in raw_actions], model_cfg.max_frames, cfg.frame_skip,
-                          seed=cfg.seed + 1000 * dd.rank)
+    sampler = ClipSampler(
+        latents,
+        [normalizer(a) for a in raw_actions],
+        model_cfg.max_frames,
+        cfg.frame_skip,
+        seed=cfg.seed + 1000 * dd.rank,
+    )
     run_config = start.base if start.resume else _run_config(cfg, model_cfg, info, normalizer, paths)
     return _Trainer(start, run_config, codec, sampler, run, dd, device, progress).fit(validate)
 
@@ -149,8 +165,9 @@ class _Start:
     resume: bool = False
 
 
-def _start_from(info: DatasetInfo, paths: list[Path], codec_dir: Path, run: Path, cfg: TrainConfig,
-                resume: bool) -> _Start:
+def _start_from(
+    info: DatasetInfo, paths: list[Path], codec_dir: Path, run: Path, cfg: TrainConfig, resume: bool
+) -> _Start:
     start = _Start(cfg, codec_dir)
     if cfg.init_from and not resume:
         init_cfg = read_config(Path(cfg.init_from))
@@ -164,8 +181,13 @@ def _start_from(info: DatasetInfo, paths: list[Path], codec_dir: Path, run: Path
             raise CheckpointError(f"{run}: nothing to resume (no checkpoint)")
         run_cfg = read_config(run)
         run_cfg.data.check(info, paths[0])
-        return _Start(TrainConfig(**{**run_cfg.train, "steps": cfg.steps}), run / "codec", run_cfg,
-                      latest_checkpoint(run), resume=True)
+        return _Start(
+            TrainConfig(**{**run_cfg.train, "steps": cfg.steps}),
+            run / "codec",
+            run_cfg,
+            latest_checkpoint(run),
+            resume=True,
+        )
     if latest_checkpoint(run) is not None:
         raise TrainingError(f"{run} already holds a run; pass --resume to continue it or choose another --out")
     # (a config without a checkpoint is a run killed before its first save: it starts afresh)
@@ -188,41 +210,79 @@ def _model_config(start: _Start, info: DatasetInfo, latent_shape: tuple[int, int
     if start.base:
         model_cfg = start.base.model
         if model_cfg.max_frames != length or model_cfg.action_dim != cfg.frame_skip * info.action_dim:
-            raise TrainingError(f"clip length {length} and frame skip {cfg.frame_skip} do not fit the model's "
-                                f"window {model_cfg.max_frames} and action input {model_cfg.action_dim}")
+            raise TrainingError(
+                f"clip length {length} and frame skip {cfg.frame_skip} do not fit the model's "
+                f"window {model_cfg.max_frames} and action input {model_cfg.action_dim}"
+            )
     else:
-        model_cfg = replace(preset, in_channels=c, latent_size=h, action_dim=cfg.frame_skip * info.action_dim,
-                            max_frames=length, **cfg.model_overrides)
+        model_cfg = replace(
+            preset,
+            in_channels=c,
+            latent_size=h,
+            action_dim=cfg.frame_skip * info.action_dim,
+            max_frames=length,
+            **cfg.model_overrides,
+        )
     if h != w:
         raise TrainingError(f"{data}: frames must be square, got {info.height}x{info.width}")
     return model_cfg
 
 
-def _run_config(cfg: TrainConfig, model_cfg: DiTConfig, info: DatasetInfo, normalizer: ActionNormalizer,
-                paths: list[Path]) -> RunConfig:
+def _run_config(
+    cfg: TrainConfig, model_cfg: DiTConfig, info: DatasetInfo, normalizer: ActionNormalizer, paths: list[Path]
+) -> RunConfig:
     low, high = info.action_stats.get("min"), info.action_stats.get("max")
     return RunConfig(
-        model=model_cfg, schedule=ScheduleConfig(), train=json.loads(json.dumps(asdict(cfg))),
-        data=RunData(height=info.height, width=info.width, action_dim=info.action_dim,
-                     frame_skip=cfg.frame_skip, action_norm=normalizer, fps=info.fps,
-                     action_names=tuple(info.action_names or ()),
-                     action_low=None if low is None else tuple(low), action_high=None if high is None else tuple(high),
-                     camera=info.camera, path=str(paths[0].resolve()), paths=tuple(str(p.resolve()) for p in paths)))
+        model=model_cfg,
+        schedule=ScheduleConfig(),
+        train=json.loads(json.dumps(asdict(cfg))),
+        data=RunData(
+            height=info.height,
+            width=info.width,
+            action_dim=info.action_dim,
+            frame_skip=cfg.frame_skip,
+            action_norm=normalizer,
+            fps=info.fps,
+            action_names=tuple(info.action_names or ()),
+            action_low=None if low is None else tuple(low),
+            action_high=None if high is None else tuple(high),
+            camera=info.camera,
+            path=str(paths[0].resolve()),
+            paths=tuple(str(p.resolve()) for p in paths),
+        ),
+    )
 
 
 class _Trainer:
     """One process's training run: the networks, the loop, its random streams, logging and checkpoints."""
 
-    def __init__(self, start: _Start, run_config: RunConfig, codec: FrameCodec, sampler: ClipSampler, run_dir: Path,
-                 dd: Dist, device: torch.device, progress: bool):
+    def __init__(
+        self,
+        start: _Start,
+        run_config: RunConfig,
+        codec: FrameCodec,
+        sampler: ClipSampler,
+        run_dir: Path,
+        dd: Dist,
+        device: torch.device,
+        progress: bool,
+    ):
         cfg = self.cfg = start.cfg
         self.run_config, self.codec, self.sampler = run_config, codec, sampler
         self.run_dir, self.dd, self.device = run_dir, dd, device
         self.model = DiT(run_config.model).to(device)
         self.diffusion = Diffusion(ScheduleConfig())
         self.ema = EMA(self.model, cfg.ema_decay)
-        self.loop = TrainLoop(self.model, cfg.steps, lr=cfg.lr, weight_decay=cfg.weight_decay, betas=cfg.betas,
-                              grad_clip=cfg.grad_clip, bf16=cfg.precision == "bf16", progress=progress and dd.main)
+        self.loop = TrainLoop(
+            self.model,
+            cfg.steps,
+            lr=cfg.lr,
+            weight_decay=cfg.weight_decay,
+            betas=cfg.betas,
+            grad_clip=cfg.grad_clip,
+            bf16=cfg.precision == "bf16",
+            progress=progress and dd.main,
+        )
         self.g = torch.Generator().manual_seed(cfg.seed + 7919 * dd.rank)
         self.last_saved = 0
         if start.resume:
@@ -241,8 +301,9 @@ class _Trainer:
         self.loop.resume(int(state["step"]), state["optimizer"])
         self.ema.updates = self.last_saved = self.loop.step
         if len(state["generators"]) != self.dd.world:
-            raise CheckpointError(f"{ckpt}: saved by {len(state['generators'])} processes, "
-                                  f"resumed with {self.dd.world}")
+            raise CheckpointError(
+                f"{ckpt}: saved by {len(state['generators'])} processes, resumed with {self.dd.world}"
+            )
         self.g.set_state(state["generators"][self.dd.rank])
         self.sampler.set_state(state["samplers"][self.dd.rank])
 
@@ -295,16 +356,20 @@ class _Trainer:
         for group in self.loop.opt.param_groups:
             group["lr"] = _lr(cfg, self.loop.step)
         with self.loop.forward():
-            loss = self.diffusion.training_loss(lambda x, tt: self.net(x, tt, actions, keep), x0, t.to(device), noise,
-                                                mask=mask.to(device))
+            loss = self.diffusion.training_loss(
+                lambda x, tt: self.net(x, tt, actions, keep), x0, t.to(device), noise, mask=mask.to(device)
+            )
         grad_norm = self.loop.update(loss, check=self._check_finite)
         self.ema.update(self.model)
         return loss, grad_norm
 
     def _check_finite(self, loss: torch.Tensor, grad_norm: torch.Tensor, step: int) -> None:
         if not all_finite(loss.detach() + grad_norm, self.dd):  # every rank stops together
-            kept = (f"the last good checkpoint (step {self.last_saved}) in {self.run_dir} is kept" if self.last_saved
-                    else "no checkpoint was written")
+            kept = (
+                f"the last good checkpoint (step {self.last_saved}) in {self.run_dir} is kept"
+                if self.last_saved
+                else "no checkpoint was written"
+            )
             raise TrainingError(
                 f"loss is {loss.item()} (gradient norm {float(grad_norm)}) at step {step}; stopped before "
                 f"the update; {kept}. Start a new run with a lower --lr or --precision fp32"
@@ -313,9 +378,12 @@ class _Trainer:
     def _log(self, loss: torch.Tensor, grad_norm: torch.Tensor) -> dict:
         step, (then, steps_then) = self.loop.step, self._timed
         now = time.perf_counter()
-        metrics = {"train/loss": loss.item(), "train/grad_norm": float(grad_norm),
-                   "train/tokens_per_s": self.tokens_per_step * (step - steps_then) / (now - then),
-                   "train/lr": _lr(self.cfg, step - 1)}
+        metrics = {
+            "train/loss": loss.item(),
+            "train/grad_norm": float(grad_norm),
+            "train/tokens_per_s": self.tokens_per_step * (step - steps_then) / (now - then),
+            "train/lr": _lr(self.cfg, step - 1),
+        }
         self._timed = (now, step)
         self.loop.postfix(loss=f"{metrics['train/loss']:.4f}", tok_s=f"{metrics['train/tokens_per_s']:.0f}")
         self._scalars(metrics)
@@ -339,16 +407,22 @@ class _Trainer:
         states = gather({"generator": self.g.get_state(), "sampler": self.sampler.state()}, self.dd)
         checksum = sync_check(self.model, self.dd)
         if self.dd.main:
-            save_checkpoint(self.run_dir, self.loop.step, self.model, self.ema.module, {
-                "step": self.loop.step, "optimizer": self.loop.opt.state_dict(),
-                "generators": [s["generator"] for s in states], "samplers": [s["sampler"] for s in states],
-                "param_checksum": checksum,
-            })
+            save_checkpoint(
+                self.run_dir,
+                self.loop.step,
+                self.model,
+                self.ema.module,
+                {
+                    "step": self.loop.step,
+                    "optimizer": self.loop.opt.state_dict(),
+                    "generators": [s["generator"] for s in states],
+                    "samplers": [s["sampler"] for s in states],
+                    "param_checksum": checksum,
+                },
+            )
 
 
 def _summary_writer(run: Path):
     from torch.utils.tensorboard import SummaryWriter
 
     return SummaryWriter(str(run / "tensorboard"))
-
-
