@@ -20,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
+from wpe.cli.args import add_sampler_args, sampler_config
 from wpe.io import write_json
 from wpe.model.run import load_world_model
 from wpe.rollout.config import OPEN_LOOP
@@ -36,9 +37,8 @@ def main() -> None:
     p.add_argument("--data", required=True)
     p.add_argument("--split", default="test")
     p.add_argument("--episodes-per-task", type=int, default=5)
-    p.add_argument("--context", type=int, default=4)
     p.add_argument("--frames", type=int, default=32)
-    p.add_argument("--precision", default="bf16")
+    add_sampler_args(p.add_argument_group("sampling"), OPEN_LOOP, exclude=("action_guidance",))
     p.add_argument("--weights", choices=["ema", "model"], default="ema")
     p.add_argument(
         "--action-guidance",
@@ -57,9 +57,7 @@ def main() -> None:
     args = p.parse_args()
 
     wm = load_world_model(args.run, weights=args.weights)
-    base = FidelityConfig(
-        frames=args.frames, sampler=replace(OPEN_LOOP, context=args.context, precision=args.precision)
-    )
+    base = FidelityConfig(frames=args.frames, sampler=sampler_config(args, OPEN_LOOP))
     episodes = heldout_episodes(wm, args.data, args.split, args.episodes_per_task, frames_needed(base, wm.frame_skip))
     if args.sim_reference:
         check_replayable(episodes)

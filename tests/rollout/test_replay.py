@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 
 from wpe.cli.main import main
@@ -14,6 +16,11 @@ def test_replay_writes_labelled_world_model_videos(grid_run, tmp_path, capsys):
     args = ["replay", "--run", str(grid_run), "--data", str(src.path), "--out", str(out)]
     assert main([*args, "--precision", "fp32", "--ddim-steps", "2"]) == 0
     assert "2 episodes replayed" in capsys.readouterr().out
+    # The provenance a resume must match: what replays have always recorded (sampler settings at
+    # their defaults add nothing), so outputs started by earlier versions resume.
+    provenance = json.loads((out / "meta.json").read_text())["provenance"]
+    assert provenance == {"writer": "wpe replay", "run": str(grid_run.resolve()), "data": str(src.path),
+                          "split": "test", "ddim_steps": 2, "precision": "fp32"}  # fmt: skip
     ds = open_dataset(out)
     truth = {r.episode_id: r for r in src.records() if r.split == "test"}
     assert {r.episode_id for r in ds.records()} == set(truth)

@@ -330,3 +330,12 @@ def test_swapped_rollouts_share_the_sampling_noise_of_their_own(mw_run):
     )
     assert report.paired == [1, 2] and report.partners == [2, 1]
     np.testing.assert_array_equal(report.swapped_generated, report.generated[[1, 2]])
+
+
+def test_fidelity_config_needs_the_true_context_and_block_length():
+    from wpe.studies.fidelity import FidelityConfig, FidelityError
+
+    assert FidelityConfig().context == 4 and FidelityConfig().sampler.horizon == 1  # open loop, a frame per block
+    for sampler in (SamplerConfig(horizon=1), SamplerConfig(context=2)):
+        with pytest.raises(FidelityError, match="explicit sampler context"):
+            FidelityConfig(sampler=sampler)

@@ -11,6 +11,7 @@ from pathlib import Path
 
 from wpe.cli.args import add_sampler_args, comma_list, config_from_args, sampler_config
 from wpe.rollout.config import OPEN_LOOP
+from wpe.studies.action_encoding import SCORING
 from wpe.training.config import TrainConfig
 
 
@@ -144,15 +145,15 @@ def _register_action_encoding(ssub: argparse._SubParsersAction) -> None:
         help="bins, digits: normalised actions are clipped to [-range, range]",
     )
     ae.add_argument("--action-decimals", type=int, default=2, help="digits: decimals per value")
-    ae.add_argument("--context", type=int, default=1, help="true frames before the generated ones")
     ae.add_argument("--frames", type=int, default=20, help="frames generated open-loop per test episode")
     ae.add_argument("--test-episodes", type=int, default=16, help="at most, per dataset (expert, random) and n")
-    ae.add_argument("--ddim-steps", type=int, default=10)
     ae.add_argument("--precision", choices=["bf16", "fp32"], default="bf16")
     ae.add_argument("--workers", type=int, default=2, help="collection worker processes")
     ae.add_argument("--seed", type=int, default=0)
     ae.add_argument("--device", default=None, help="torch device for scoring (default: cuda if available, else cpu)")
     ae.add_argument("--out", required=True, help="output directory: data, runs and the report (re-running resumes)")
+    # --precision is the training's; the scoring sampler takes it too
+    add_sampler_args(ae.add_argument_group("scoring"), SCORING, exclude=("precision",))
     ae.set_defaults(func=run_action_encoding)
 
 
@@ -176,11 +177,10 @@ def _register_data_size(ssub: argparse._SubParsersAction) -> None:
     ds.add_argument("--precision", choices=["bf16", "fp32"], default="bf16")
     ds.add_argument("--seed", type=int, default=0)
     ds.add_argument("--episodes-per-task", type=int, default=4, help="held-out test episodes per task")
-    ds.add_argument("--context", type=int, default=4)
     ds.add_argument("--frames", type=int, default=32, help="frames generated open-loop per test episode")
-    ds.add_argument("--ddim-steps", type=int, default=10)
     ds.add_argument("--device", default=None, help="torch device for scoring (default: cuda if available, else cpu)")
     ds.add_argument("--out", required=True, help="output directory: runs and the report (re-running resumes)")
+    add_sampler_args(ds.add_argument_group("scoring"), OPEN_LOOP, exclude=("precision",))
     ds.set_defaults(func=run_data_size)
 
 
@@ -300,7 +300,8 @@ def run_action_encoding(args: argparse.Namespace) -> int:
     from wpe.studies.action_encoding import ActionEncodingStudyConfig, action_encoding_study, format_table, plot
     from wpe.torch_utils import resolve_device
 
-    cfg = config_from_args(ActionEncodingStudyConfig, args)
+    sampler = sampler_config(args, replace(SCORING, precision=args.precision))
+    cfg = config_from_args(ActionEncodingStudyConfig, args, sampler=sampler)
     result = action_encoding_study(cfg, args.out, device=resolve_device(args.device))
     return _publish(args.out, "action_encoding", result, format_table(result), plot)
 
@@ -314,8 +315,7 @@ def run_data_size(args: argparse.Namespace) -> int:
         fractions=args.fractions,
         train=config_from_args(TrainConfig, args, model_overrides=json.loads(args.model)),
         fidelity=FidelityConfig(
-            frames=args.frames,
-            sampler=replace(OPEN_LOOP, context=args.context, ddim_steps=args.ddim_steps, precision=args.precision),
+            frames=args.frames, sampler=sampler_config(args, replace(OPEN_LOOP, precision=args.precision))
         ),
         episodes_per_task=args.episodes_per_task,
     )

@@ -66,7 +66,7 @@ class RunData:
 @dataclass(frozen=True)
 class RunConfig:
     """config.json of a run. ``train`` is the training recipe as training wrote it
-    (`wpe.training.world_model.TrainConfig`), kept whole for resumes and provenance."""
+    (`wpe.training.config.TrainConfig`), kept whole for resumes and provenance."""
 
     model: DiTConfig
     data: RunData
@@ -83,7 +83,8 @@ class RunConfig:
         return float(self.train.get("action_dropout", 0.0))
 
     def to_json(self) -> dict[str, Any]:
-        """The JSON object of config.json (tuples as lists), keys in the order runs have always had."""
+        """The JSON object of config.json (tuples as lists), its top-level keys in the order runs have
+        always had."""
         out = json.loads(json.dumps(dataclasses.asdict(self)))
         return {k: out[k] for k in ("format", "version", "model", "schedule", "data", "codec", "train")}
 

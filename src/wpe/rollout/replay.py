@@ -59,17 +59,12 @@ def replay_dataset(
         camera=ds.info.camera,
         source=f"world model {run}",
     )
-    writer = NativeWriter(
-        out,
-        info,
-        {
-            "writer": "wpe replay",
-            "run": str(Path(run).resolve()),
-            "data": str(ds.path),
-            "split": split,
-            "sampler": asdict(sampler),
-        },
-    )
+    # The dataset's provenance must match to resume: the settings every replay has recorded, and the
+    # others where they differ from their defaults, so outputs started before those existed resume.
+    settings, defaults = asdict(sampler), asdict(SamplerConfig())
+    recorded = {k: v for k, v in settings.items() if k in ("ddim_steps", "precision") or v != defaults[k]}
+    provenance = {"writer": "wpe replay", "run": str(Path(run).resolve()), "data": str(ds.path), "split": split}
+    writer = NativeWriter(out, info, {**provenance, **recorded})
     todo = [r for r in recs if not writer.has(r.episode_id)]
     for start in tqdm(range(0, len(todo), batch_size), desc="replay", unit="batch", disable=not progress):
         batch = todo[start : start + batch_size]

@@ -53,17 +53,18 @@ from wpe.model.diffusion import CLEAN, Diffusion, ddim_sample, ddim_step, rollou
 from wpe.model.dit import DiT
 from wpe.model.kv_cache import KVCache
 from wpe.rollout.config import SamplerConfig
+from wpe.torch_utils import bf16_autocast
 
 if TYPE_CHECKING:
     from wpe.model.run import WorldModel
 
 
 class WindowSampler:
+    """Samples blocks of frames from ``model`` with ``config`` (its default context made concrete for
+    the model's window, which a block must fit)."""
+
     def __init__(self, model: DiT, diffusion: Diffusion, config: SamplerConfig):
-        try:
-            config = config.for_window(model.config.max_frames)
-        except ValueError as exc:
-            raise ValueError(str(exc)) from None
+        config = config.for_window(model.config.max_frames)
         self.model, self.diffusion, self.config = model, diffusion, config
         self.frame_passes = 0  # frames run through the network (x batch), for benchmarks and tests
         self._net: Callable = model.forward_with_cache
@@ -91,9 +92,8 @@ class WindowSampler:
         return self.config.action_guidance != 1.0
 
     def autocast(self, device: torch.device) -> contextlib.AbstractContextManager:
-        if self.config.precision == "bf16":
-            return torch.autocast(device.type, dtype=torch.bfloat16)
-        return contextlib.nullcontext()
+        # fp32: no context at all, so an autocast the caller opened stays as it is
+        return bf16_autocast(device) if self.config.precision == "bf16" else contextlib.nullcontext()
 
     def network(
         self, x: Tensor, t: Tensor, actions: Tensor, past_kv: KVCache | None = None, action_mask: Tensor | None = None

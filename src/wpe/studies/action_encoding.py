@@ -37,6 +37,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
+import torch
 
 from wpe.collect import CollectConfig, collect
 from wpe.data.episode import Episode
@@ -62,6 +63,10 @@ class ActionEncodingStudyError(WpeError, ValueError):
     """Settings the action-encoding study cannot run with."""
 
 
+# Scoring: open loop from one true frame, one generated frame per block.
+SCORING = SamplerConfig(context=1, horizon=1)
+
+
 @dataclass(frozen=True)
 class ActionEncodingStudyConfig:
     squares: tuple[int, ...] = (1, 3)
@@ -82,18 +87,23 @@ class ActionEncodingStudyConfig:
     patch_size: int = 8
     lr: float = 5e-4
     warmup_steps: int = 100
-    precision: str = "bf16"
+    precision: str = "bf16"  # of training (the CLI's --precision sets the scoring sampler's too)
     action_bins: int = 21
     action_range: float = 3.0
     action_decimals: int = 2
     # Scoring.
-    context: int = 1
+    sampler: SamplerConfig = SCORING  # its context: the true frames before the generated ones
     frames: int = 20  # generated open-loop after the context
-    ddim_steps: int = 10
     test_episodes: int = 16  # at most, per dataset (expert, random) and n
     seed: int = 0
 
+    @property
+    def context(self) -> int:
+        return self.sampler.context
+
     def __post_init__(self) -> None:
+        if self.sampler.context is None or self.sampler.horizon is None:
+            raise ActionEncodingStudyError("the scoring sampler needs an explicit context and horizon")
         bad = [e for e in self.encodings if e not in ACTION_ENCODINGS]
         if not self.encodings or bad:
             raise ActionEncodingStudyError(
@@ -130,8 +140,7 @@ class ActionEncodingStudyConfig:
         }
 
     def fidelity_config(self) -> FidelityConfig:
-        sampler = SamplerConfig(context=self.context, horizon=1, ddim_steps=self.ddim_steps, precision=self.precision)
-        return FidelityConfig(frames=self.frames, sampler=sampler, seed=self.seed)
+        return FidelityConfig(frames=self.frames, sampler=self.sampler, seed=self.seed)
 
 
 # --- scoring ---------------------------------------------------------------------------------
@@ -241,10 +250,10 @@ def train_config(cfg: ActionEncodingStudyConfig, encoding: str) -> TrainConfig:
 
 
 def action_encoding_study(
-    cfg: ActionEncodingStudyConfig, out: str | Path, device: str = "cpu", progress: bool = True
+    cfg: ActionEncodingStudyConfig, out: str | Path, device: str | torch.device = "cpu", progress: bool = True
 ) -> dict:
     """Collect, train every (n, encoding) model, score them; writes nothing but the data and runs
-    under ``out`` (`wpe.studies.fidelity.write_study` writes the report files)."""
+    under ``out`` (`wpe.studies.common.write_study` writes the report files)."""
     out = Path(out)
     codec = out / "codec"
     if not (codec / "codec.json").is_file():
@@ -308,7 +317,7 @@ def format_table(result: dict) -> str:
     whole-frame MSE, parameters and training; then the repeat-first-frame baseline and the true frames."""
     cfg = result["config"]
     lines = [
-        f"Square-position error over {cfg['frames']} frames generated open-loop from {cfg['context']} "
+        f"Square-position error over {cfg['frames']} frames generated open-loop from {cfg['sampler']['context']} "
         f"context frame(s) under the true actions. Error: {result['error']}; {result['miss']} "
         f"({result['miss_error_px']:.1f} px). Mean over squares, frames and episodes, +- standard error over "
         "episodes.",

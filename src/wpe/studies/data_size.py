@@ -1,7 +1,7 @@
 """The training-data-size study (the paper's Table 2): one recipe on fractions of a dataset.
 
 For each fraction f, a world model is trained with the same recipe (preset, steps, batch, seed,
-codec) on f of each task's training episodes (`wpe.training.world_model.subset_episodes`: nested
+codec) on f of each task's training episodes (`wpe.training.config.subset_episodes`: nested
 subsets, the action normalisation of the whole dataset), then scored by `wpe fidelity` on the
 same held-out test episodes: open-loop rollouts under the true actions, whole-frame, moving-region
 and arm MSE, PSNR, SSIM, each beside the repeat-last-frame baseline, and the action sensitivity
@@ -18,6 +18,7 @@ from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
+import torch
 
 from wpe.data.formats import open_datasets
 from wpe.io import atomic_path
@@ -59,7 +60,7 @@ def data_size_study(
     codec: str | Path,
     out: str | Path,
     cfg: DataSizeConfig,
-    device: str = "cpu",
+    device: str | torch.device = "cpu",
     progress: bool = True,
 ) -> dict:
     """Train (or resume) one run per fraction under ``out``/runs and score each on the same episodes."""

@@ -44,8 +44,11 @@ class FidelityConfig:
     lpips: bool = False  # also LPIPS, from local weights (wpe.studies.lpips)
 
     def __post_init__(self) -> None:
-        if self.sampler.context is None:
-            raise FidelityError("fidelity needs an explicit sampler context: the true frames each rollout starts from")
+        if self.sampler.context is None or self.sampler.horizon is None:
+            raise FidelityError(
+                "fidelity needs an explicit sampler context (the true frames each rollout starts from) and horizon "
+                "(frames per block), e.g. wpe.rollout.config.OPEN_LOOP's"
+            )
         if self.frames < 1 or self.start < 0:
             raise FidelityError(f"need frames >= 1 and start >= 0, got frames={self.frames}, start={self.start}")
 

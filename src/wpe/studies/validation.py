@@ -1,7 +1,7 @@
 """Validation while a world model trains, as `wpe fidelity` scores it: short open-loop rollouts of
 held-out episodes under their true actions, from the EMA weights.
 
-`FidelityValidation` is the `wpe.training.world_model.Validation` that `wpe train`, the reproduce
+`FidelityValidation` is the `wpe.training.config.Validation` that `wpe train`, the reproduce
 recipe and the studies inject; training itself depends on no evaluation code.
 """
 

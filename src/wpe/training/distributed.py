@@ -34,7 +34,9 @@ def init_distributed() -> Dist:
 
 
 def all_finite(x: torch.Tensor, dd: Dist) -> bool:
-    ok = torch.isfinite(x).all().float().reshape(1).cpu()
+    """Whether ``x`` is finite on every rank. Reduced on ``x``'s own device: an NCCL group takes only
+    CUDA tensors (gloo takes CPU ones)."""
+    ok = torch.isfinite(x).all().float().reshape(1)
     if dd.world > 1:
         dist.all_reduce(ok, op=dist.ReduceOp.MIN)
     return bool(ok.item())
