@@ -3,8 +3,12 @@ the simulator's videos (a test of the report, not of a world model), checked in 
 
 from __future__ import annotations
 
+import os
+import shlex
 import shutil
+import sqlite3
 import subprocess
+import sys
 from html.parser import HTMLParser
 from pathlib import Path
 
@@ -16,7 +20,7 @@ from wpe.data.video import read_video, video_info
 from wpe.errors import WpeError
 from wpe.evaluation.agreement import agreement
 from wpe.evaluation.evaluate import EvalConfig, evaluate
-from wpe.evaluation.store import EpisodeKey, EpisodeResult, ResultStore
+from wpe.evaluation.store import EpisodeKey, EpisodeResult, ResultStore, StoreError
 from wpe.report import media, write_report
 
 POLICIES = ("random:", "noise(0.5):random:")
@@ -180,3 +184,59 @@ def test_chromium_loads_the_plot_and_decodes_the_videos(store, tmp_path):
     assert [i.get("data-media") for i in tags("img")] == ["ok"]  # the scatter plot
     assert [v.get("data-media") for v in tags("video")] == ["ok"] * 4  # decoded: a first frame of each
     assert tags("body")[0].get("data-media") == "ok"
+
+
+def _read_only_mount(directory: Path) -> list[str] | None:
+    """A command prefix that runs a shell command with ``directory`` a read-only bind mount (root in a
+    private mount namespace, the mount gone with the command), or None where that is not possible."""
+    if os.geteuid() != 0 or shutil.which("unshare") is None:
+        return None
+    d = shlex.quote(str(directory))
+    mount = f"mount --bind {d} {d} && mount -o remount,bind,ro {d} {d}"
+    prefix = ["unshare", "-m", "sh", "-c", f'{mount} && exec "$@"', "-"]
+    probe = subprocess.run([*prefix, "sh", "-c", f"! touch {d}/.probe 2>/dev/null"], capture_output=True)
+    return prefix if probe.returncode == 0 and not (directory / ".probe").exists() else None
+
+
+def test_read_only_store_is_read_and_left_as_it_was(store, tmp_path, capsys):
+    media = tmp_path / "media"  # the store and its videos, as on read-only media
+    shutil.copytree(store.parent, media)
+    path = media / store.name
+    files = {p: (p.read_bytes(), p.stat().st_mtime_ns) for p in sorted(media.rglob("*")) if p.is_file()}
+    assert path in files and not [p for p in files if p.name.startswith(store.name + "-")]  # no -wal, -shm
+    agree = ["--store", str(path), "--wpe-env", WPE_ENV, "--wpe-reward", WPE_REWARD, "--n-boot", "20"]
+    out = tmp_path / "out"
+    dirs = [media, *(p for p in media.rglob("*") if p.is_dir())]
+    for p in files:
+        p.chmod(0o444)
+    for d in dirs:
+        d.chmod(0o555)  # read-only for anyone but root (who ignores file modes)
+    try:
+        assert main(["compare", *agree]) == 0 and "| pooled |" in capsys.readouterr().out
+        assert main(["report", *agree, "--videos-per-task", "1", "--out", str(out / "in-process")]) == 0
+        # Truly read-only media, where the test may mount it so: compare and report in a subprocess.
+        mount = _read_only_mount(media)
+        if mount is not None:
+            for cmd in (["compare", *agree], ["report", *agree, "--out", str(out / "mounted")]):
+                run = subprocess.run(
+                    [*mount, sys.executable, "-m", "wpe.cli.main", *cmd], capture_output=True, text=True
+                )
+                assert run.returncode == 0, run.stderr
+            assert len(_Tags((out / "mounted" / "report.html").read_text())("video")) == 4
+    finally:
+        for d in dirs:
+            d.chmod(0o755)
+        for p in files:
+            p.chmod(0o644)
+    # Nothing was created, and every file is as it was, to the byte and the modification time.
+    assert {p: (p.read_bytes(), p.stat().st_mtime_ns) for p in sorted(media.rglob("*")) if p.is_file()} == files
+    assert len(_Tags((out / "in-process" / "report.html").read_text())("video")) == 2
+    with ResultStore(path, readonly=True) as s:  # a write through a read-only handle is refused
+        assert len(s.results()) == 10
+        with pytest.raises(sqlite3.OperationalError, match="readonly"):
+            s._db.execute("DELETE FROM episodes")
+        with pytest.raises(StoreError, match="opened read-only"):
+            s.record(s.results()[0])
+    with pytest.raises(StoreError, match="no such results store"):
+        ResultStore(media / "missing.db", readonly=True)
+    assert not (media / "missing.db").exists()

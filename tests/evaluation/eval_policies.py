@@ -39,3 +39,25 @@ def brightness(gain: float = 1.0):
         return np.array([[gain * (level - 0.5), 0.5, 0.0, -1.0]] * 4, np.float32)
 
     return act
+
+
+class Press:
+    """Pushes straight down with the gripper closed. In handle-press-v3 that presses the handle
+    within 24 steps on some scenes only, by where the handle stands: of seeds 990-994, on 990, 992
+    and 994, not on 991 and 993. With ``even_only`` it pushes only in episodes reset with an even
+    seed (and holds still otherwise), so its outcome depends on the policy's seed as well."""
+
+    def __init__(self, even_only: bool = False):
+        self.even_only, self.active = even_only, True
+
+    def reset(self, instruction: str, seed: int | None = None) -> None:
+        if self.even_only and seed is None:
+            raise ValueError("even_only needs the episode's seed")
+        self.active = not self.even_only or seed % 2 == 0
+
+    def act(self, frames: np.ndarray, instruction: str, state: np.ndarray | None = None) -> np.ndarray:
+        return np.array([[0.0, 0.0, -1.0 if self.active else 0.0, -1.0]], np.float32)
+
+
+def press(even_only: bool = False) -> Press:
+    return Press(even_only)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+import scipy.stats
 
 from wpe.evaluation.agreement import (
     AgreementError,
@@ -114,3 +115,62 @@ def test_table_and_scatter_written(tmp_path):
     scatter_plot(r, tmp_path / "scatter.png")
     data = (tmp_path / "scatter.png").read_bytes()
     assert data.startswith(b"\x89PNG") and len(data) > 5000
+
+
+def test_rank_correlations_match_scipy_with_ties():
+    # Success rates in quarters over 3-7 policies and two tasks: ties within WPE, within true, and in both.
+    rng = np.random.default_rng(3)
+    tied = 0
+    for _ in range(40):
+        n = int(rng.integers(3, 8))
+        w, t = rng.integers(0, 5, size=(2, 2, n)) / 4  # (task, policy)
+        if any(len(set(v)) == 1 for v in (*w, *t)):
+            continue  # a constant task: undefined, checked elsewhere
+        tasks = ("push", "reach")
+        cells = [
+            {(f"p{j}", task): _episodes(v[i, j], n=4) for i, task in enumerate(tasks) for j in range(n)} for v in (w, t)
+        ]
+        r = agreement(*cells, n_boot=2)
+        for i, task in enumerate(tasks):
+            m = r.per_task[task]
+            assert m["spearman"].value == pytest.approx(scipy.stats.spearmanr(w[i], t[i]).statistic, abs=1e-12)
+            assert m["kendall"].value == pytest.approx(scipy.stats.kendalltau(w[i], t[i]).statistic, abs=1e-12)
+            tied += len(set(w[i])) < n or len(set(t[i])) < n
+        pooled = r.pooled
+        assert pooled["spearman"].value == pytest.approx(scipy.stats.spearmanr(w.ravel(), t.ravel()).statistic)
+        assert pooled["kendall"].value == pytest.approx(scipy.stats.kendalltau(w.ravel(), t.ravel()).statistic)
+    assert tied >= 40  # most tasks had ties (kendalltau's default is tau-b)
+
+
+def test_rank_correlations_with_ties_hand_computed():
+    wpe = {"a": 0.5, "b": 0.5, "c": 0.25, "d": 0.0}
+    true = {"a": 0.75, "b": 0.5, "c": 0.5, "d": 0.0}
+    m = agreement(_quarters(wpe), _quarters(true), n_boot=2).per_task["reach"]
+    # Average ranks (3.5, 3.5, 2, 1) and (4, 2.5, 2.5, 1); centred on 2.5: (1, 1, -0.5, -1.5) and
+    # (1.5, 0, 0, -1.5). Products sum to 1.5 + 2.25 = 3.75, squares to 4.5 each: rho = 3.75 / 4.5.
+    assert m["spearman"].value == pytest.approx(5 / 6)
+    # Of the 6 pairs, ab is tied in WPE only, bc in true only, the other 4 concordant:
+    # tau-b = (4 - 0) / sqrt((6 - 1) * (6 - 1)).
+    assert m["kendall"].value == pytest.approx(0.8)
+
+
+def _quarters(values: dict[str, float], task: str = "reach") -> dict[tuple[str, str], list[float]]:
+    return {(p, task): _episodes(v, n=4) for p, v in values.items()}
+
+
+# One policy whose five of ten WPE episodes succeed, against a true value of 1 (ten successes, so
+# every resample of it is 1): a bootstrap bias is Binomial(10, 1/2)/10 - 1. Its 2.5% and 97.5%
+# quantiles are -0.8 and -0.2, its 25% and 75% ones -0.6 and -0.4 (the CDF steps straddle them
+# widely: P(X <= 1) = 0.011, P(X <= 2) = 0.055, P(X <= 3) = 0.17, P(X <= 4) = 0.38).
+@pytest.mark.parametrize("confidence, low, high", [(0.95, -0.8, -0.2), (0.5, -0.6, -0.4)])
+def test_bootstrap_intervals_are_at_the_confidence_asked(confidence, low, high):
+    tail = (1 - confidence) / 2
+    assert (scipy.stats.binom.ppf([tail, 1 - tail], 10, 0.5) / 10 - 1).tolist() == pytest.approx([low, high])
+    wpe = {("a", "reach"): [1.0] * 5 + [0.0] * 5}
+    true = {("a", "reach"): [1.0] * 10}
+    r = agreement(wpe, true, n_boot=20_000, confidence=confidence, seed=4)
+    for e in (r.per_task["reach"]["bias"], r.pooled["bias"], r.bias_per_policy["a"]):
+        assert (e.value, e.low, e.high) == pytest.approx((-0.5, low, high))
+    mae = r.per_task["reach"]["mae"]  # |bias|: the interval mirrored
+    assert (mae.value, mae.low, mae.high) == pytest.approx((0.5, -high, -low))
+    assert f"{round(100 * confidence)}% bootstrap interval" in format_table(r)

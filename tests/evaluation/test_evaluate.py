@@ -100,18 +100,28 @@ def test_failing_policies_are_errors_and_the_run_goes_on(tmp_path):
 
 
 def test_killed_run_resumes_to_the_same_results(tmp_path):
+    # Outcomes that hang on the seeds, so that a resume that rolled an episode out from another scene
+    # seed, or reset its policy with another seed, stores other outcomes. On handle-press-v3, seeds
+    # 990-993, "press" succeeds by the scene (1, 0, 1, 0, and scene 994 succeeds): a scene seed off by
+    # one flips every one of its episodes. "press?even_only" pushes only when reset with an even seed:
+    # a policy seed (or a scene seed) off by one flips its seed-990 and seed-992 episodes.
+    press, even_only = "eval_policies:press", "eval_policies:press?even_only=true"
     args = [
         "evaluate",
         "--env",
         "metaworld",
         "--tasks",
-        "reach-v3,button-press-v3",
+        "handle-press-v3",
+        "--policy",
+        press,
+        "--policy",
+        even_only,
         "--policy",
         NOISY,
-        "--policy",
-        "random:",
+        "--seed",
+        "990",
         "--episodes",
-        "3",
+        "4",
         "--max-steps",
         "24",
         "--batch-size",
@@ -119,7 +129,12 @@ def test_killed_run_resumes_to_the_same_results(tmp_path):
         "--no-videos",
     ]
     assert main([*args, "--store", str(tmp_path / "whole.db")]) == 0
-    env = {**os.environ, "PYTHONPATH": str(HERE), "OMP_NUM_THREADS": "1"}
+    whole = _rows(tmp_path / "whole.db")
+    outcomes = {p: [r[4] for r in whole if r[0] == p] for p in (press, even_only)}
+    assert outcomes == {press: [True, False, True, False], even_only: [True, False, True, False]}
+    # The child imports wpe as this process does (a PYTHONPATH of ours comes first, then the policies).
+    path = [str(HERE), *filter(None, os.environ.get("PYTHONPATH", "").split(os.pathsep))]
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(path), "OMP_NUM_THREADS": "1"}
     killed = tmp_path / "killed.db"
     cmd = [sys.executable, "-m", "wpe.cli.main", *args, "--store", str(killed)]
     proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
@@ -136,11 +151,13 @@ def test_killed_run_resumes_to_the_same_results(tmp_path):
     assert proc.poll() is None, "the run finished before it could be killed"
     proc.send_signal(signal.SIGKILL)
     proc.wait()
-    partial = len(_rows(killed))
-    assert 2 <= partial < 12
+    partial = _rows(killed)
+    assert 2 <= len(partial) < 12 and set(partial) <= set(whole)
+    resumed = {(r[0], r[2]) for r in set(whole) - set(partial)}
+    assert resumed & {(even_only, 990), (even_only, 992)}, "killed too late: no resumed episode tells wrong seeds"
     assert main([*args, "--store", str(killed)]) == 0
-    assert _rows(killed) == _rows(tmp_path / "whole.db")
-    assert len(_rows(killed)) == 12
+    assert _rows(killed) == whole
+    assert len(whole) == 12
 
 
 def test_world_model_rollouts_start_from_the_simulator_frames(mw_run, tmp_path):

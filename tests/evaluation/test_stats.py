@@ -6,6 +6,7 @@ import math
 
 import numpy as np
 import pytest
+import scipy.stats
 
 from wpe.evaluation.stats import bootstrap_interval, success_rate
 
@@ -55,3 +56,62 @@ def test_bootstrap_interval_covers_and_is_seeded():
     x = (rng.random(40) < 0.5).astype(float)
     assert bootstrap_interval(x, seed=3) == bootstrap_interval(x, seed=3)
     assert success_rate(x, seed=3) == success_rate(x, seed=3)
+
+
+# Known answers worked out by hand. Per-episode SE of k successes in n: the squared deviations sum
+# to k(n-k)/n, so std(ddof=1)^2 = k(n-k)/(n(n-1)) and SE = sqrt(k(n-k)/(n^2(n-1))).
+@pytest.mark.parametrize(
+    "outcomes, mean, se, groups",
+    [
+        # n = 8: one full group, no spread between groups: per-episode SE, sqrt(3*5 / (64*7)).
+        ([1, 1, 1, 0, 0, 0, 0, 0], 3 / 8, math.sqrt(15 / 448), 1),
+        # n = 9: one group and one over: per-episode, sqrt(4*5 / (81*8)) = sqrt(5/162).
+        ([1, 0, 1, 1, 0, 0, 0, 0, 1], 4 / 9, math.sqrt(5 / 162), 1),
+        # n = 15: still one full group: per-episode, sqrt(6*9 / (225*14)) = sqrt(3/175).
+        ([1, 1, 0, 0, 0, 0, 0, 0] + [1, 1, 1, 1, 0, 0, 0], 6 / 15, math.sqrt(3 / 175), 1),
+        # n = 16: group means 2/8 and 5/8 (consecutive episodes, not every other one): std of the
+        # two is (3/8)/sqrt(2); SE = std/sqrt(2) = 3/16. The per-episode SE would be sqrt(7*9/(256*15)).
+        ([1, 1, 0, 0, 0, 0, 0, 0] + [1, 1, 1, 1, 1, 0, 0, 0], 7 / 16, 3 / 16, 2),
+        # n = 24: group means 1/8, 4/8, 7/8: deviations -3/8, 0, 3/8, std 3/8, SE (3/8)/sqrt(3).
+        ([1] + [0] * 7 + [1, 1, 1, 1, 0, 0, 0, 0] + [1] * 7 + [0], 12 / 24, math.sqrt(3) / 8, 3),
+        # n = 17: the 16 above plus one: std (3/8)/sqrt(2) scaled by sqrt(8/17).
+        (
+            [1, 1, 0, 0, 0, 0, 0, 0] + [1, 1, 1, 1, 1, 0, 0, 0] + [1],
+            8 / 17,
+            3 / 8 / math.sqrt(2) * math.sqrt(8 / 17),
+            2,
+        ),
+    ],
+    ids=["n8", "n9", "n15", "n16", "n24", "n17"],
+)
+def test_se_known_answers_around_the_group_boundaries(outcomes, mean, se, groups):
+    est = success_rate(outcomes, n_boot=10)
+    assert est.n == len(outcomes) and est.n_groups == groups and est.remainder == len(outcomes) - 8 * groups
+    assert est.mean == pytest.approx(mean, rel=1e-12)
+    assert math.isfinite(est.se) and est.se == pytest.approx(se, rel=1e-12)
+
+
+# Ten episodes, five successes: a bootstrap mean is Binomial(10, 1/2) / 10. Its 2.5% and 97.5%
+# quantiles are 2/10 and 8/10 (P(X <= 1) = 11/1024 and P(X <= 2) = 56/1024 straddle 0.025 far
+# apart, some 13 standard errors of 20,000 resamples); its 25% and 75% ones 4/10 and 6/10.
+# At 99.75% the interval would be [1/10 or 0, 9/10 or 1].
+@pytest.mark.parametrize("confidence, low, high", [(0.95, 0.2, 0.8), (0.5, 0.4, 0.6)])
+@pytest.mark.parametrize("seed", [0, 1])
+def test_bootstrap_interval_is_at_the_confidence_asked(confidence, low, high, seed):
+    tail = (1 - confidence) / 2
+    assert scipy.stats.binom.ppf([tail, 1 - tail], 10, 0.5).tolist() == [10 * low, 10 * high]
+    x = np.array([1.0] * 5 + [0.0] * 5)
+    assert bootstrap_interval(x, n_boot=20_000, confidence=confidence, seed=seed) == pytest.approx((low, high))
+    est = success_rate(x, n_boot=20_000, confidence=confidence, seed=seed)
+    assert (est.low, est.high, est.confidence) == (pytest.approx(low), pytest.approx(high), confidence)
+
+
+def test_bootstrap_interval_is_the_percentiles_of_its_resamples():
+    # The same seeded resamples, their percentiles taken here: an interval at another level differs.
+    x = np.random.default_rng(5).random(30)
+    rng = np.random.default_rng(7)
+    means = x[rng.integers(0, len(x), size=(4000, len(x)))].mean(axis=1)
+    for confidence in (0.95, 0.8):
+        want = np.percentile(means, [50 * (1 - confidence), 100 - 50 * (1 - confidence)])
+        got = bootstrap_interval(x, n_boot=4000, confidence=confidence, seed=7)
+        assert got == pytest.approx(tuple(want), rel=1e-12)

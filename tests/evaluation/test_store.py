@@ -149,3 +149,80 @@ def test_parse_shard():
     for bad in ("4/4", "-1/2", "1", "a/b", "1/0"):
         with pytest.raises(StoreError, match="shard must be i/n"):
             parse_shard(bad)
+
+
+def test_reward_errors_are_judged_again_from_their_video(tmp_path):
+    with ResultStore(tmp_path / "r.db") as store:
+        grid = plan_grid("r", ["a"], ["reach"], [0, 1, 2, 3], "metaworld", "vlm:m")
+        store.plan(grid)
+        (k0, i0), (k1, i1), (k2, i2), (k3, i3) = grid
+        store.record(EpisodeResult(k0, i0, "ok", success=True, video="videos/0.mp4"))
+        store.record(EpisodeResult(k1, i1, "error", video="videos/1.mp4", error="reward_error: no verdict: HTTP 500",
+                                   timings={"policy_s": 2.0}))  # fmt: skip
+        store.record(EpisodeResult(k2, i2, "error", error="raised: policy crashed"))  # no rollout to judge
+        store.record(EpisodeResult(k3, i3, "error", error="reward_error: RuntimeError: no video kept"))
+        assert [r.reward_error for r in store.results()] == [False, True, False, True]
+        judged = []
+
+        def scorer(r: EpisodeResult) -> tuple[bool, float]:
+            judged.append(r.key.seed)
+            return False, 0.0
+
+        assert store.rescore(scorer, reward="vlm:m", source_reward="vlm:m") == 1  # the same reward: its errors
+        assert judged == [1]
+        row = store.results(seed=1)[0]
+        assert (row.status, row.success, row.video, row.error) == ("ok", False, "videos/1.mp4", None)
+        assert row.timings["policy_s"] == 2.0 and "reward_s" in row.timings  # the rollout's timings are kept
+        assert store.rescore(scorer, reward="vlm:m", source_reward="vlm:m") == 0 and judged == [1]
+        # Another reward judges the finished rollouts: the ok one and a reward error's, not a policy error.
+        assert store.rescore(scorer, reward="classifier:c", source_reward="vlm:m") == 2
+        assert {r.key.seed for r in store.results(reward="classifier:c")} == {0, 1}
+
+
+def test_reward_credentials_are_not_stored(tmp_path):
+    reward = "vlm:gpt-4o@https://user:pa55word@host/v1?api_key=s3cr3t"
+    with ResultStore(tmp_path / "r.db") as store:
+        grid = plan_grid("r", ["a"], ["reach"], [0], "metaworld", reward)
+        store.plan(grid)
+        store.check_settings("r", "metaworld", reward, {"max_steps": 8})
+        store.check_settings("r", "metaworld", reward, {"max_steps": 8})  # the stored record matches
+        store.record(EpisodeResult(grid[0][0], 0, "error", error=f"reward_error: {reward}: HTTP 500"))
+        assert grid[0][0].reward == "vlm:gpt-4o@https://***@host/v1?api_key=***"
+        assert store.pending("r") == [] and len(store.results(reward=reward)) == 1  # queried by the raw spec
+        assert list(store.outcomes("metaworld", reward)) == [("a", "reach")]
+    files = [p for p in tmp_path.iterdir() if p.name.startswith("r.db")]
+    assert files and not any(b"pa55word" in p.read_bytes() or b"s3cr3t" in p.read_bytes() for p in files)
+
+
+def test_read_only_open_changes_nothing(tmp_path):
+    path = tmp_path / "r.db"
+    _run_all(path)
+    before = {p.name: (p.read_bytes(), p.stat().st_mtime_ns) for p in tmp_path.iterdir()}
+    assert list(before) == ["r.db"]
+    with ResultStore(path, readonly=True) as store:
+        assert len(store.results()) == 60 and store.readonly
+        with pytest.raises(StoreError, match="opened read-only"):
+            store.plan([])
+        with pytest.raises(sqlite3.OperationalError, match="readonly"):
+            store._db.execute("UPDATE episodes SET success = 1")
+    merged = tmp_path / "sub" / "merged.db"
+    with ResultStore(merged) as store:
+        assert store.merge([path]) == 60  # a merge only reads its sources
+    assert {p.name: (p.read_bytes(), p.stat().st_mtime_ns) for p in tmp_path.iterdir() if p.is_file()} == before
+    # A store a run is writing (its WAL not yet checkpointed) is read through the WAL.
+    with ResultStore(tmp_path / "live.db") as live:
+        key, index = plan_grid("r", ["a"], ["reach"], [7], "metaworld", "sim")[0]
+        live.record(EpisodeResult(key, index, "ok", success=True))
+        assert (tmp_path / "live.db-wal").stat().st_size > 0
+        with ResultStore(tmp_path / "live.db", readonly=True) as reader:
+            assert [r.key for r in reader.results()] == [key]
+    # Nothing is created where a store was only to be read; a file that is not a store is refused.
+    with pytest.raises(StoreError, match="no such results store"):
+        ResultStore(tmp_path / "none.db", readonly=True)
+    assert not (tmp_path / "none.db").exists()
+    (tmp_path / "junk.db").write_bytes(b"not a database" * 100)
+    with pytest.raises(StoreError, match="not a usable results store"):
+        ResultStore(tmp_path / "junk.db", readonly=True)
+    sqlite3.connect(tmp_path / "other.db").execute("CREATE TABLE t (x)").connection.close()
+    with pytest.raises(StoreError, match="not a results store"):
+        ResultStore(tmp_path / "other.db", readonly=True)

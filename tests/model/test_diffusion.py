@@ -1,3 +1,5 @@
+import math
+
 import pytest
 import torch
 
@@ -129,3 +131,91 @@ def test_stabilize_shows_clean_frames_at_the_low_level_without_noise():
     alpha, _ = d.coefficients(torch.tensor([[14]]), x)
     torch.testing.assert_close(x_in[:, [0, 2]], alpha * x[:, [0, 2]], rtol=0, atol=0)
     assert torch.equal(x_in[:, 1], x[:, 1])
+
+
+def rin_gamma(s: float, start: float, end: float, tau: float) -> float:
+    """RIN's sigmoid_schedule (Jabri et al. 2022, Algorithm 1) by hand in float64 (math only)."""
+
+    def sigmoid(z: float) -> float:
+        return 1 / (1 + math.exp(-z))
+
+    v_start, v_end = sigmoid(start / tau), sigmoid(end / tau)
+    return (v_end - sigmoid((s * (end - start) + start) / tau)) / (v_end - v_start)
+
+
+def rin_alphas_cumprod(n: int, start: float, end: float, tau: float) -> list[float]:
+    """gamma at s = k/n turned into betas clipped to [0, 0.999] and multiplied back up, step by step."""
+    gamma = [rin_gamma(k / n, start, end, tau) for k in range(n + 1)]
+    abar, out = 1.0, []
+    for k in range(n):
+        abar *= 1 - min(max(1 - gamma[k + 1] / gamma[k], 0.0), 0.999)
+        out.append(abar)
+    return out
+
+
+@pytest.mark.parametrize(
+    "n, start, end, tau", [(1000, -3, 3, 1.0), (1000, -3, 3, 0.5), (1000, 0, 3, 0.3), (50, -2, 4, 1.7)]
+)
+def test_sigmoid_schedule_is_rins_formula(n, start, end, tau):
+    abar = sigmoid_alphas_cumprod(ScheduleConfig(num_timesteps=n, start=start, end=end, tau=tau))
+    assert abar.dtype == torch.float64 and abar.shape == (n,)
+    want = rin_alphas_cumprod(n, start, end, tau)
+    for k in (0, 1, n // 10, n // 2, n - 10, n - 2, n - 1):
+        assert abar[k].item() == pytest.approx(want[k], rel=1e-9, abs=1e-300), k
+    # The betas telescope: until the clipped last step, alphas_cumprod[k] is gamma((k + 1) / n) itself.
+    assert abar[n // 2].item() == pytest.approx(rin_gamma((n // 2 + 1) / n, start, end, tau), rel=1e-9)
+    assert abar[n - 1].item() == pytest.approx(0.001 * rin_gamma((n - 1) / n, start, end, tau), rel=1e-9)
+
+
+def test_sigmoid_schedule_known_values():
+    def sig(z: float) -> float:
+        return 1 / (1 + math.exp(-z))
+
+    abar, sharp = sigmoid_alphas_cumprod(), sigmoid_alphas_cumprod(ScheduleConfig(tau=0.5))
+    # start = -end: the middle level gamma(500/1000) = (s(3) - s(0)) / (s(3) - s(-3)) is 1/2 whatever tau.
+    assert abar[499].item() == pytest.approx(0.5, rel=1e-12) and sharp[499].item() == pytest.approx(0.5, rel=1e-12)
+    # A quarter of the way, gamma(1/4) = (s(3/tau) - s(-1.5/tau)) / (s(3/tau) - s(-3/tau)):
+    # 0.8509 at tau 1, 0.9548 at tau 0.5.
+    assert abar[249].item() == pytest.approx((sig(3) - sig(-1.5)) / (sig(3) - sig(-3)), rel=1e-12)
+    assert sharp[249].item() == pytest.approx((sig(6) - sig(-3)) / (sig(6) - sig(-6)), rel=1e-12)
+    assert abar[249].item() == pytest.approx(0.8509, abs=1e-4) and sharp[249].item() == pytest.approx(0.9548, abs=1e-4)
+
+
+def test_ddim_sample_follows_a_linear_v_computed_by_hand():
+    """A fixed linear "network" v = a * x_in + b * t_in / 1000 + c * (frame 0 as shown), and its DDIM trajectory
+    by hand in float64 (scalar math, the schedule from RIN's formula): every step's x0 and eps from v,
+    x_next = alpha' x0 + sigma' eps, held frames kept, the CLEAN context frame shown at the stabilisation level
+    scaled by its alpha (which the c term carries into the other frames)."""
+    a, b, c, stab = 0.3, -0.7, 0.5, 14
+    d = Diffusion()
+    abar = rin_alphas_cumprod(1000, -3, 3, 1.0)
+    n_context, n_new = 1, 2
+    schedule = rollout_schedule(n_context, n_new, num_steps=4, lag=1)  # pyramid: frames start apart
+    g = torch.Generator().manual_seed(0)
+    x = torch.randn(2, n_context + n_new, 1, 2, 2, generator=g, dtype=torch.float64)
+
+    def coef(t: int) -> tuple[float, float]:
+        return (1.0, 0.0) if t == CLEAN else (math.sqrt(abar[t]), math.sqrt(1 - abar[t]))
+
+    want = x.clone()
+    for idx in torch.cartesian_prod(*(torch.arange(k) for k in x.shape)).tolist():
+        frame, value = idx[1], x[tuple(idx)].item()
+        context = math.sqrt(abar[stab]) * x[(idx[0], 0, *idx[2:])].item()  # frame 0, held CLEAN throughout
+        for t, t_next in zip(schedule[:-1, frame].tolist(), schedule[1:, frame].tolist()):
+            t_in, v_in = (stab, math.sqrt(abar[stab]) * value) if t == CLEAN else (t, value)
+            v = a * v_in + b * t_in / 1000 + c * context
+            if t == t_next:
+                continue
+            alpha, sigma = coef(t)
+            x0, eps = alpha * value - sigma * v, sigma * value + alpha * v
+            alpha_next, sigma_next = coef(t_next)
+            value = alpha_next * x0 + sigma_next * eps
+        want[tuple(idx)] = value
+
+    def model(x_in, t_in):
+        return a * x_in + b * t_in.to(x_in.dtype).view(*t_in.shape, 1, 1, 1) / 1000 + c * x_in[:, :1]
+
+    out = ddim_sample(model, d, x, schedule, stabilization_t=stab)
+    assert torch.equal(out[:, :n_context], x[:, :n_context])
+    torch.testing.assert_close(out, want, rtol=1e-9, atol=1e-12)
+    assert (out[:, n_context:] - x[:, n_context:]).abs().min() > 1e-3  # the new frames did move

@@ -47,19 +47,29 @@ def openpi_unpack(obj):
     return obj
 
 
-def openpi_actions(obs: dict) -> np.ndarray:
+def openpi_actions(obs: dict, action_dim: int = ACTION_DIM) -> np.ndarray:
     """What the test server answers: depends on the image, state and prompt it received."""
     image = obs.get("observation/image", obs.get("img"))
     state = obs.get("observation/state", np.zeros(2, np.float32))
     prompt = obs.get("prompt", obs.get("task", ""))
     base = image.astype(np.float64).mean() / 255 + float(np.sum(state)) + 0.001 * len(prompt)
-    return (base + 0.01 * np.arange(HORIZON)[:, None] + np.zeros((1, ACTION_DIM))).astype(np.float32)
+    return (base + 0.01 * np.arange(HORIZON)[:, None] + np.zeros((1, action_dim))).astype(np.float32)
+
+
+def object_dtype_actions(shape: tuple[int, ...] = (HORIZON, ACTION_DIM)) -> dict:
+    """A hostile reply array: object dtype over bytes that are no pointers. openpi's own decoder
+    (``openpi_unpack`` above) would build it, and copying or freeing it crashes the process."""
+    data = b"A" * (8 * int(np.prod(shape)))
+    return {b"__ndarray__": True, b"data": data, b"dtype": "|O", b"shape": shape}
 
 
 @dataclass
 class OpenPIServer:
-    behaviour: str = "ok"  # ok, wrong_shape, nan, sleep, error, drop_once, drop_always
+    # ok, wrong_shape, nan, sleep, error, drop_once, drop_always, object_dtype; a connection to the
+    # path /BEHAVIOUR gets that behaviour instead, so one server can play several policies.
+    behaviour: str = "ok"
     sleep_s: float = 1.0
+    action_dim: int = ACTION_DIM
     metadata: dict = field(default_factory=lambda: {"action_dim": ACTION_DIM, "name": "test"})
     received: list = field(default_factory=list)
     connections: int = 0
@@ -76,7 +86,7 @@ class OpenPIServer:
             while True:
                 obs = msgpack.unpackb(ws.recv(), object_hook=openpi_unpack)
                 self.received.append(obs)
-                b = self.behaviour
+                b = ws.request.path.strip("/") or self.behaviour
                 if b == "drop_always" or (b == "drop_once" and self.connections == 1):
                     ws.close()
                     return
@@ -89,11 +99,13 @@ class OpenPIServer:
                     return
                 if b == "sleep":
                     time.sleep(self.sleep_s)
-                actions = openpi_actions(obs)
+                actions = openpi_actions(obs, self.action_dim)
                 if b == "wrong_shape":
-                    actions = np.zeros((HORIZON, ACTION_DIM + 1), np.float32)
+                    actions = np.zeros((HORIZON, self.action_dim + 1), np.float32)
                 if b == "nan":
                     actions[2, 1] = np.nan
+                if b == "object_dtype":
+                    actions = object_dtype_actions((HORIZON, self.action_dim))
                 ws.send(msgpack.packb({"actions": actions, "server_timing": {"infer_ms": 1.0}}, default=openpi_pack))
         except ConnectionClosed:
             return
@@ -134,7 +146,8 @@ def openvla_action(payload: dict) -> np.ndarray:
 
 @dataclass
 class HttpServer:
-    behaviour: str = "ok"  # ok, wrapped, error, http500, sleep, nan, wrong_shape, drop_once, drop_always
+    # ok, wrapped, error, http500, sleep, nan, wrong_shape, drop_once, drop_always, object_dtype, complex
+    behaviour: str = "ok"
     sleep_s: float = 1.0
     received: list = field(default_factory=list)
     port: int = 0
@@ -170,7 +183,11 @@ def http_server() -> Iterator[HttpServer]:
                 action[3] = np.nan
             if b == "wrong_shape":
                 action = np.zeros((2, 2, 2), np.float32)
+            if b == "complex":
+                action = action.astype(np.complex64)  # json_numpy encodes (and decodes) complex
             reply = {"action": action} if b == "wrapped" else "error" if b == "error" else action
+            if b == "object_dtype":
+                reply = {"__numpy__": base64.b64encode(b"A" * 8 * 7).decode(), "dtype": "|O", "shape": [7]}
             data = json.dumps(reply, default=json_numpy_default).encode()
             self.send_response(200)
             self.send_header("Content-Type", "application/json")

@@ -2,7 +2,13 @@
 
 from __future__ import annotations
 
+import base64
+import json
+import os
+import re
 import socket
+import subprocess
+import sys
 import time
 
 import msgpack
@@ -11,9 +17,17 @@ import pytest
 from policy_servers import ACTION_DIM, HORIZON, openpi_actions, openvla_action
 
 from wpe.data.resize import resize_image
+from wpe.policies import remote
 from wpe.policies.base import BAD_REPLY, DISCONNECT, NON_FINITE, SERVER_ERROR, TIMEOUT, WRONG_SHAPE, PolicyError
 from wpe.policies.factory import make_policy
-from wpe.policies.remote import json_numpy_dumps, json_numpy_loads, msgpack_dumps, msgpack_loads
+from wpe.policies.remote import (
+    MAX_ARRAY_BYTES,
+    ArrayDecodeError,
+    json_numpy_dumps,
+    json_numpy_loads,
+    msgpack_dumps,
+    msgpack_loads,
+)
 
 RNG = np.random.default_rng(0)
 FRAMES = RNG.integers(0, 256, size=(3, 12, 16, 3), dtype=np.uint8)
@@ -46,6 +60,170 @@ def test_json_numpy_encoding_matches_reference():
     assert raw["image"] == {"__numpy__": "AAECAw==", "dtype": "|u1", "shape": [2, 2]}
     back = json_numpy_loads(text)
     assert np.array_equal(back["image"], a) and back["k"] == np.float32(1.5)
+
+
+# --- hostile encodings (issue 19) -------------------------------------------------------
+
+# The issue's one-liner, reporting the refusal instead of dying of SIGSEGV.
+REPRODUCE = """
+import msgpack
+from wpe.policies.remote import msgpack_loads
+try:
+    msgpack_loads(msgpack.packb({b'__ndarray__':True,b'data':b'A'*8,b'dtype':'|O',b'shape':(1,)}))
+except ValueError as exc:
+    print(exc)
+else:
+    print("decoded an object array")
+"""
+
+
+def test_object_dtype_is_refused_not_a_crash():
+    proc = subprocess.run([sys.executable, "-c", REPRODUCE], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, f"exit {proc.returncode} (negative: killed by that signal): {proc.stderr[-800:]}"
+    assert "array dtype '|O' (object) is refused" in proc.stdout
+
+
+def _msgpack_array(data, dtype, shape) -> bytes:
+    return msgpack.packb({"a": {b"__ndarray__": True, b"data": data, b"dtype": dtype, b"shape": shape}})
+
+
+def _json_array(data, dtype, shape) -> str:
+    return json.dumps({"a": {"__numpy__": base64.b64encode(data).decode(), "dtype": dtype, "shape": shape}})
+
+
+def _decode(fmt: str, data, dtype, shape):
+    if fmt == "msgpack":
+        return msgpack_loads(_msgpack_array(data, dtype, shape))["a"]
+    return json_numpy_loads(_json_array(data, dtype, shape))["a"]
+
+
+HOSTILE = [
+    # (data, dtype, shape, what the error says)
+    (b"A" * 8, "|O", (1,), "array dtype '|O' (object) is refused"),
+    (b"A" * 16, "|O", (2,), "(object) is refused"),
+    (b"\0" * 8, "f4,i4", (1,), "array dtype 'f4,i4' (structured) is refused"),
+    (b"\0" * 8, "|V8", (1,), "array dtype '|V8' (void) is refused"),
+    (b"\0" * 8, "(2,)<f4", (1,), "(subarray) is refused"),
+    (b"\0" * 8, "<c8", (1,), "array dtype '<c8' (complex) is refused"),
+    (b"\0" * 8, "<U2", (1,), "array dtype '<U2' (str) is refused"),
+    (b"\0" * 4, "|S4", (1,), "array dtype '|S4' (bytes) is refused"),
+    (b"\0" * 8, "<M8[s]", (1,), "array dtype '<M8[s]' (datetime) is refused"),
+    (b"\0" * 8, "<m8", (1,), "(timedelta) is refused"),
+    (b"\0" * 16, "<f16", (1,), "array dtype '<f16'"),  # long double: its layout is the platform's
+    (b"\0" * 4, "zz", (1,), "array dtype 'zz' is not a numpy dtype"),
+    (b"\0" * 4, None, (1,), "array dtype must be a string such as '<f4', got NoneType"),
+    (b"\0" * 4, [["a", "<f4"]], (1,), "array dtype must be a string such as '<f4', got list"),
+    (b"\0" * 7, "<f4", (2,), "array data is 7 bytes, but shape (2,) of dtype <f4 needs 8"),
+    (b"\0" * 9, "<f4", (2,), "array data is 9 bytes, but shape (2,) of dtype <f4 needs 8"),
+    (b"", "<f4", (), "array data is 0 bytes, but shape () of dtype <f4 needs 4"),
+    (b"\0" * 4, "<f4", (-1,), "array shape (-1,) has a negative dimension"),
+    (b"\0" * 4, "<f4", (2, -2), "array shape (2, -2) has a negative dimension"),
+    (b"", "<f4", (2**20, 2**20), f"array shape (1048576, 1048576) of dtype <f4 is too large: {2**42} bytes, over"),
+    (b"", "|u1", (0, 2**40, 2**40), "array shape (0, 1099511627776, 1099511627776) of dtype |u1 is too large"),
+    (b"", "<f8", (2**62,) * 2, "is too large"),
+    (b"\0" * 4, "<f4", (1.5,), "array shape must be a list of at most 32 ints, got [1.5]"),
+    (b"\0" * 4, "<f4", ("1",), "array shape must be a list of at most 32 ints, got ['1']"),
+    (b"\0" * 4, "<f4", (True,), "array shape must be a list of at most 32 ints, got [True]"),
+    (b"\0" * 4, "<f4", 1, "array shape must be a list of at most 32 ints, got 1"),
+    (b"\0" * 4, "<f4", None, "array shape must be a list of at most 32 ints, got None"),
+    (b"\0" * 4, "<f4", (1,) * 33, "array shape must be a list of at most 32 ints"),
+    (b"\x02", "|b1", (1,), "bool array data holds bytes other than 0 and 1"),
+]
+
+
+@pytest.mark.parametrize("fmt", ["msgpack", "json"])
+@pytest.mark.parametrize("data, dtype, shape, message", HOSTILE, ids=[h[3][:40] for h in HOSTILE])
+def test_hostile_arrays_are_refused_with_the_reason(fmt, data, dtype, shape, message):
+    with pytest.raises(ArrayDecodeError, match=re.escape(message)):
+        _decode(fmt, data, dtype, shape)
+
+
+@pytest.mark.parametrize(
+    "payload, message",
+    [
+        (
+            {b"__ndarray__": True, b"data": [65] * 8, b"dtype": "<f8", b"shape": (1,)},
+            "array data must be bytes, got list",
+        ),
+        ({b"__ndarray__": True, b"data": "AAAA", b"dtype": "<f4", b"shape": (1,)}, "array data must be bytes, got str"),
+        ({b"__ndarray__": True, b"data": b"\0" * 4, b"dtype": "<f4"}, "encoded array has no 'shape' field"),
+        ({b"__ndarray__": True, b"dtype": "<f4", b"shape": (1,)}, "encoded array has no 'data' field"),
+        ({b"__npgeneric__": True, b"data": 1, b"dtype": "|O"}, "array dtype '|O' (object) is refused"),
+        ({b"__npgeneric__": True, b"data": 1, b"dtype": "<c16"}, "(complex) is refused"),
+        ({b"__npgeneric__": True, b"data": "x", b"dtype": "<f4"}, "scalar data must be a number, got str 'x'"),
+        ({b"__npgeneric__": True, b"data": [1], b"dtype": "<f4"}, "scalar data must be a number, got list"),
+        ({b"__npgeneric__": True, b"data": -1, b"dtype": "|u1"}, "scalar -1 does not fit dtype |u1"),
+    ],
+)
+def test_hostile_msgpack_maps_are_refused(payload, message):
+    with pytest.raises(ArrayDecodeError, match=re.escape(message)):
+        msgpack_loads(msgpack.packb(payload))
+
+
+@pytest.mark.parametrize(
+    "payload, message",
+    [
+        ({"__numpy__": 12, "dtype": "<f4", "shape": [1]}, "array data must be a base64 string, got int"),
+        ({"__numpy__": "A", "dtype": "<f4", "shape": [1]}, "array data is not base64"),
+        ({"__numpy__": "AAAAAA==", "shape": [1]}, "array dtype must be a string such as '<f4', got NoneType"),
+        ({"__numpy__": "AAAAAA==", "dtype": [["x", "<f4"]], "shape": [1]}, "got list"),
+        ({"__numpy__": "AAAAAA==", "dtype": "<f4"}, "array shape must be a list of at most 32 ints, got None"),
+    ],
+)
+def test_hostile_json_maps_are_refused(payload, message):
+    with pytest.raises(ArrayDecodeError, match=re.escape(message)):
+        json_numpy_loads(json.dumps(payload))
+
+
+def test_arrays_over_the_size_limit_are_refused_before_decoding(monkeypatch):
+    monkeypatch.setattr(remote, "MAX_ARRAY_BYTES", 64)
+    ok = np.arange(16, dtype=np.float32)  # exactly 64 bytes
+    assert np.array_equal(_decode("msgpack", ok.tobytes(), "<f4", (16,)), ok)
+    assert np.array_equal(_decode("json", ok.tobytes(), "<f4", (16,)), ok)
+    for fmt in ("msgpack", "json"):
+        with pytest.raises(ArrayDecodeError, match="of dtype <f4 is too large: 68 bytes, over the limit of 64"):
+            _decode(fmt, b"\0" * 68, "<f4", (17,))
+    with pytest.raises(ArrayDecodeError, match="array data is 2000 base64 characters, over the limit of 64 bytes"):
+        json_numpy_loads(json.dumps({"__numpy__": "A" * 2000, "dtype": "|u1", "shape": [1500]}))
+    assert remote.MAX_ARRAY_BYTES == 64 and 128 * 2**20 <= MAX_ARRAY_BYTES <= 2**30  # the real one is generous
+
+
+GOOD = [
+    np.array([[1.5, -2.25, 3.0], [np.pi, -0.0, 1e-30]], np.float32),
+    np.array([np.iinfo(np.int64).min, -1, 0, np.iinfo(np.int64).max], np.int64),
+    np.array([True, False, True]),
+    np.array([1.5, -2.25, np.pi, 1e30], ">f4"),  # big-endian: decoded to the same values, native order
+    np.array([0.1, -65504.0, 6e-8], np.float16),
+    np.array([[1, 2], [3, 4]], ">i2"),
+    np.arange(2 * 3 * 3, dtype=np.uint8).reshape(2, 3, 3),
+    np.array([np.iinfo(np.uint64).max], np.uint64),
+    np.zeros((0, 7), np.float32),
+    np.array([[np.nan, np.inf]], np.float64),  # decoded as sent; validate_actions refuses it later
+]
+
+
+@pytest.mark.parametrize("fmt", ["msgpack", "json"])
+@pytest.mark.parametrize("a", GOOD, ids=[f"{a.dtype.str}{a.shape}" for a in GOOD])
+def test_plain_arrays_decode_exactly(fmt, a):
+    out = _decode(fmt, a.tobytes(), a.dtype.str, a.shape)
+    assert out.dtype == a.dtype.newbyteorder("=") and out.dtype.isnative and out.shape == a.shape
+    assert out.tobytes() == a.astype(out.dtype).tobytes()  # bit for bit (NaN, -0.0 included)
+    assert out.flags.writeable and out.flags.c_contiguous
+
+
+def test_plain_scalars_decode():
+    packed = msgpack.packb(
+        {
+            "f": {b"__npgeneric__": True, b"data": 1.5, b"dtype": "<f4"},
+            "i": {b"__npgeneric__": True, b"data": -3, b"dtype": ">i8"},
+            "b": {b"__npgeneric__": True, b"data": True, b"dtype": "|b1"},
+        }
+    )
+    out = msgpack_loads(packed)
+    assert out == {"f": 1.5, "i": -3, "b": True}
+    assert [type(v) for v in out.values()] == [np.float32, np.int64, np.bool_]
+    back = json_numpy_loads(json_numpy_dumps({"f": np.float16(0.5), "u": np.uint8(200)}))
+    assert back == {"f": 0.5, "u": 200} and type(back["f"]) is np.float16 and type(back["u"]) is np.uint8
 
 
 def test_resize_with_pad_keeps_aspect_ratio():
@@ -87,7 +265,13 @@ def test_openpi_key_mapping(openpi_server):
 
 @pytest.mark.parametrize(
     "behaviour, reason",
-    [("wrong_shape", WRONG_SHAPE), ("nan", NON_FINITE), ("error", SERVER_ERROR), ("drop_always", DISCONNECT)],
+    [
+        ("wrong_shape", WRONG_SHAPE),
+        ("nan", NON_FINITE),
+        ("error", SERVER_ERROR),
+        ("drop_always", DISCONNECT),
+        ("object_dtype", BAD_REPLY),
+    ],
 )
 def test_openpi_failures(openpi_server, behaviour, reason):
     openpi_server.behaviour = behaviour
@@ -95,6 +279,8 @@ def test_openpi_failures(openpi_server, behaviour, reason):
         with pytest.raises(PolicyError) as err:
             policy.act(FRAMES, "x", STATE)
     assert err.value.reason == reason
+    if behaviour == "object_dtype":
+        assert "refused an array in the actions: array dtype '|O' (object) is refused" in str(err.value)
     if behaviour == "error":
         assert "KeyError" in str(err.value)
     if behaviour == "drop_always":
@@ -169,6 +355,8 @@ def test_http_wrapped_reply_and_state(http_server):
         ("nan", NON_FINITE),
         ("wrong_shape", WRONG_SHAPE),
         ("drop_always", DISCONNECT),
+        ("object_dtype", BAD_REPLY),
+        ("complex", BAD_REPLY),
     ],
 )
 def test_http_failures(http_server, behaviour, reason):
@@ -176,6 +364,9 @@ def test_http_failures(http_server, behaviour, reason):
     with pytest.raises(PolicyError) as err:
         make_policy(f"http:{http_server.url}", action_dim=7).act(FRAMES, "x")
     assert err.value.reason == reason
+    refused = {"object_dtype": "'|O' (object)", "complex": "'<c8' (complex)"}
+    if behaviour in refused:
+        assert f"refused an array in the reply: array dtype {refused[behaviour]} is refused" in str(err.value)
     if behaviour == "drop_always":
         assert len(http_server.received) == 2  # retried once
 
@@ -199,3 +390,34 @@ def test_http_no_server():
     with pytest.raises(PolicyError) as err:
         make_policy(f"http:http://127.0.0.1:{_free_port()}/act?timeout=2").act(FRAMES, "x")
     assert err.value.reason == DISCONNECT
+
+
+# --- a hostile server inside `wpe evaluate` ---------------------------------------------
+
+
+def test_hostile_reply_is_an_error_row_and_the_batch_goes_on(openpi_server, tmp_path):
+    """One openpi server plays two policies (by URL path): one answers an object-dtype array.
+    The evaluation, in its own process so that a crash shows as one, stores that episode as a
+    bad_reply error and finishes the other policy's episode of the same batch."""
+    from wpe.evaluation.store import ResultStore
+    from wpe.sim.metaworld import MetaWorldSim
+
+    openpi_server.action_dim = MetaWorldSim.action_dim
+    good, bad = (f"openpi:{openpi_server.url}/{b}?timeout=20" for b in ("ok", "object_dtype"))
+    store = tmp_path / "s.db"
+    args = ["evaluate", "--env", "metaworld", "--tasks", "reach-v3", "--policy", good, "--policy", bad]
+    args += ["--episodes", "1", "--max-steps", "8", "--batch-size", "2", "--no-videos", "--store", str(store)]
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    proc = subprocess.run(
+        [sys.executable, "-m", "wpe.cli.main", *args], capture_output=True, text=True, timeout=300, env=env
+    )
+    assert proc.returncode == 0, f"exit {proc.returncode} (negative: killed by that signal): {proc.stderr[-1500:]}"
+    assert "errors 1 ({'bad_reply': 1})" in proc.stdout
+    with ResultStore(store) as s:
+        rows = {r.key.policy: r for r in s.results()}
+    assert set(rows) == {good, bad}
+    assert rows[good].status == "ok" and rows[good].success is not None and rows[good].error is None
+    assert rows[bad].status == "error" and rows[bad].success is None
+    assert rows[bad].error.startswith("bad_reply: PolicyError: ")
+    assert "refused an array in the actions: array dtype '|O' (object) is refused" in rows[bad].error
+    assert len(openpi_server.received) > 2  # the good policy was asked every step, the bad one once

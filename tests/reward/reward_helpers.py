@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from pathlib import Path
 from typing import Any
+from urllib.parse import urlsplit
 
 import numpy as np
 from PIL import Image
@@ -40,11 +41,16 @@ def image_parts(body: dict[str, Any]) -> list[bytes]:
 @dataclass
 class FakeVLM:
     """What the server does. ``script`` holds actions for the next requests, one per request:
-    ("status", code, headers) | ("sleep", seconds) | ("answers", [texts]) | ("garbage",)."""
+    ("status", code, headers) | ("sleep", seconds) | ("answers", [texts]) | ("garbage",).
+    ``fail_status``: answer every request with this status (Retry-After 0) while set.
+    ``echo``: every answer also repeats the Authorization header and the path and query it got,
+    as a careless or hostile server might."""
 
     models: set[str] = field(default_factory=lambda: {"gpt-4o", "test-vlm"})
     api_key: str | None = None
     ignore_n: bool = False
+    fail_status: int | None = None
+    echo: bool = False
     script: list[tuple] = field(default_factory=list)
     requests: list[dict[str, Any]] = field(default_factory=list)
     lock: threading.Lock = field(default_factory=threading.Lock)
@@ -77,10 +83,12 @@ class _Handler(BaseHTTPRequestHandler):
         with fake.lock:
             fake.requests.append({"path": self.path, "headers": dict(self.headers), "body": body})
             action = fake.script.pop(0) if fake.script else ("ok",)
-        if self.path != "/v1/chat/completions":
+        if urlsplit(self.path).path != "/v1/chat/completions":  # a query (?api-version=...) is allowed
             return self._reply(404, {"error": {"message": f"no route {self.path}"}})
         if fake.api_key and self.headers.get("Authorization") != f"Bearer {fake.api_key}":
             return self._reply(401, {"error": {"message": "Incorrect API key provided", "code": "invalid_api_key"}})
+        if fake.fail_status is not None:
+            return self._reply(fake.fail_status, {"error": {"message": "always failing"}}, {"Retry-After": "0"})
         if action[0] == "status":
             return self._reply(action[1], {"error": {"message": f"scripted {action[1]}"}}, action[2])
         if action[0] == "sleep":
@@ -96,6 +104,9 @@ class _Handler(BaseHTTPRequestHandler):
         else:
             verdict = "Yes" if is_mostly_green(image_parts(body)[-1]) else "No"
             texts = [f"The last frame shows the result. Answer: {verdict}"] * n
+        if fake.echo:
+            heard = f"You sent {self.headers.get('Authorization')!r} to {self.path!r}. "
+            texts = [heard + t for t in texts]
         choices = [{"index": i, "message": {"role": "assistant", "content": t}} for i, t in enumerate(texts)]
         usage = {"prompt_tokens": 100, "completion_tokens": 10 * len(texts), "total_tokens": 100 + 10 * len(texts)}
         self._reply(

@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import io
+import json
 import logging
 import socket
+import sqlite3
 import time
 from pathlib import Path
 
@@ -51,7 +53,7 @@ def test_majority_vote_and_ties(fake_vlm):
     assert v.success is True and v.score == pytest.approx(2 / 3) and v.detail["votes"]["no"] == 1
     with judge(fake_vlm, n=2) as r:
         tie = r.judge(colour_video(RED), "paint it")
-    assert tie.success is None and tie.score == 0.5
+    assert tie.success is None and tie.score == 0.5 and tie.error is None  # a verdict that decides nothing
 
 
 def test_server_that_ignores_n_gets_repeated_requests(fake_vlm):
@@ -90,6 +92,7 @@ def test_persistent_errors_give_unknown_never_success(fake_vlm):
     with judge(fake_vlm, attempts=3) as r:
         v = r.judge(colour_video(GREEN), "paint it")
         assert v.success is None and "gave up after 3 attempt(s): HTTP 500" in v.detail["error"]
+        assert v.error == v.detail["error"]  # no judgement at all, told apart from a tie
         assert r.stats()["errors"] == 1 and len(fake_vlm.requests) == 3
     fake_vlm.script = [("status", 400, {})]  # a request the server will not take is not retried
     with judge(fake_vlm) as r:
@@ -148,6 +151,7 @@ def test_api_key_is_sent_but_never_written(fake_vlm, tmp_path, monkeypatch):
     secret = "sk-test-SECRET-0123456789"
     monkeypatch.setenv("WPE_TEST_KEY", secret)
     fake_vlm.api_key = secret
+    fake_vlm.echo = True  # a server that repeats the key it was sent in its answers
     fake_vlm.script = [("status", 500, {"Retry-After": "0"})]  # so a retry warning is logged too
     data = write_dataset(
         tmp_path / "real",
@@ -170,6 +174,9 @@ def test_api_key_is_sent_but_never_written(fake_vlm, tmp_path, monkeypatch):
         handler.close()
     assert fake_vlm.requests[-1]["headers"]["Authorization"] == f"Bearer {secret}"
     assert "retry 1/3" in log_file.read_text()
+    with sqlite3.connect(cache) as db:  # the echoed key was scrubbed before it was cached
+        cached = [json.loads(v)["detail"]["answers"][0] for (v,) in db.execute("SELECT verdict FROM verdicts")]
+    assert len(cached) == 2 and all(a.startswith("You sent 'Bearer ***'") for a in cached)  # 2 distinct videos
     written = [out, log_file, *tmp_path.glob("cache.sqlite*")]
     assert len(written) >= 3
     for f in written:
@@ -251,3 +258,26 @@ def test_no_key_over_plain_http_to_a_remote_host(monkeypatch):
     monkeypatch.setenv("WPE_TEST_KEY", "sk-secret")
     with pytest.raises(RewardError, match="plain http"):
         make_reward("vlm:m@http://gpu-box.example:8000/v1", api_key_env="WPE_TEST_KEY")
+
+
+def test_credentials_in_the_url_are_used_but_never_shown(fake_vlm, caplog):
+    fake_vlm.echo = True
+    spec = f"vlm:test-vlm@{fake_vlm.url}?api-version=2024-06-01&api_key=qk-s3cr3t-77"
+    fake_vlm.script = [("status", 500, {"Retry-After": "0"})]
+    with caplog.at_level(logging.DEBUG), make_reward(spec, n=1, attempts=2) as r:
+        v = r.judge(colour_video(GREEN), "paint it")
+        assert r.spec == f"vlm:test-vlm@{fake_vlm.url}?api-version=2024-06-01&api_key=***"
+    # The query stays on the endpoint's URL, after the path.
+    assert fake_vlm.requests[-1]["path"] == "/v1/chat/completions?api-version=2024-06-01&api_key=qk-s3cr3t-77"
+    assert v.success is True and "api_key=***" in v.detail["answers"][0] and "s3cr3t" not in str(v.detail)
+    assert "retry 1/1" in caplog.text and "HTTP Request: POST" in caplog.text and "s3cr3t" not in caplog.text
+    user = fake_vlm.url.replace("http://", "http://wpe:pa55-word@")
+    with make_reward(f"vlm:test-vlm@{user}", n=1) as r:  # user-info: HTTP Basic auth, echoed back
+        v = r.judge(colour_video(GREEN), "paint it")
+        assert r.spec == f"vlm:test-vlm@{fake_vlm.url.replace('http://', 'http://***@')}"
+    assert fake_vlm.requests[-1]["headers"]["Authorization"].startswith("Basic ")
+    assert v.success is True and v.detail["answers"][0].startswith("You sent 'Basic ***'")
+    fake_vlm.script = [("status", 400, {})]
+    with make_reward(f"vlm:test-vlm@{user}", n=1) as r:
+        v = r.judge(colour_video(GREEN), "paint it")
+    assert "HTTP 400" in v.error and "http://***@127.0.0.1" in v.error and "pa55" not in v.error

@@ -36,8 +36,8 @@ def _cfg(**kw) -> TrainConfig:
     )
 
 
-def _weights(run: Path) -> dict[str, torch.Tensor]:
-    return load_file(str(latest_checkpoint(run) / "model.safetensors"))
+def _weights(run: Path, name: str = "model") -> dict[str, torch.Tensor]:
+    return load_file(str(latest_checkpoint(run) / f"{name}.safetensors"))
 
 
 def test_train_writes_a_loadable_run(grid_data, identity_codec, tmp_path):
@@ -82,10 +82,16 @@ def test_resume_continues_exactly(grid_data, identity_codec, tmp_path, dropout):
     train(grid_data, identity_codec, straight, _cfg(steps=4, val_every=2, action_dropout=dropout), **kw)
     train(grid_data, identity_codec, resumed, _cfg(steps=2, val_every=2, action_dropout=dropout), **kw)
     train(grid_data, identity_codec, resumed, _cfg(steps=4, val_every=2), resume=True, **kw)
-    a, b = _weights(straight), _weights(resumed)
-    assert a.keys() == b.keys()
-    for k in a:
-        torch.testing.assert_close(a[k], b[k], rtol=0, atol=0, msg=k)
+    # The raw weights, and the EMA ones that sampling uses: a resume must restore the average too.
+    for name in ("model", "ema"):
+        a, b = _weights(straight, name), _weights(resumed, name)
+        assert a.keys() == b.keys()
+        for k in a:
+            torch.testing.assert_close(a[k], b[k], rtol=0, atol=0, msg=f"{name}: {k}")
+    # The EMA differs from the raw weights and moved after the resume (else the check above would be idle).
+    ema, raw = _weights(straight, "ema"), _weights(straight)
+    ema_at_2 = load_file(str(resumed / "checkpoints" / "step-00000002" / "ema.safetensors"))  # the first leg's
+    assert any(not torch.equal(ema[k], raw[k]) for k in ema) and any(not torch.equal(ema[k], ema_at_2[k]) for k in ema)
 
 
 class Recording:

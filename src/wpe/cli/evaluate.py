@@ -5,11 +5,13 @@ from __future__ import annotations
 
 import argparse
 import os
+import sys
 from pathlib import Path
 from typing import Any
 
 from wpe.cli.args import add_sampler_args, comma_list, config_from_args, sampler_config
 from wpe.evaluation.evaluate import SIM_REWARD, EvalConfig
+from wpe.secrets import scrub_spec
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -38,7 +40,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     e.add_argument("--max-steps", type=int, default=d.max_steps, help="raw simulator steps per episode")
     e.add_argument("--batch-size", type=int, default=d.batch_size, help="rollouts advanced together")
     e.add_argument("--shard", help="i/n: run this share of the plan (default under torchrun: RANK/WORLD_SIZE)")
-    e.add_argument("--retry-errors", action="store_true", help="run errored episodes again")
+    e.add_argument(
+        "--retry-errors",
+        action="store_true",
+        help="run errored episodes again; one whose rollout finished but whose reward model gave no "
+        "verdict (a reward_error) is judged again from its stored video, not rolled out again",
+    )
     e.add_argument("--no-videos", action="store_true", help="do not store rollout videos (no re-scoring later)")
     e.add_argument(
         "--record",
@@ -54,6 +61,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     add_sampler_args(w, d.sampler)
     w.add_argument("--weights", choices=["ema", "model"], default=d.weights)
     w.add_argument("--device", help="torch device (default cpu; cuda:LOCAL_RANK under torchrun)")
+    add_judge_args(e)
     e.set_defaults(func=run_evaluate)
 
     c = sub.add_parser("compare", help="agreement of world-model values with true values over policies")
@@ -63,16 +71,46 @@ def register(sub: argparse._SubParsersAction) -> None:
 
     r = sub.add_parser("rescore", help="judge stored rollout videos with another reward model (no re-rolling)")
     r.add_argument("--store", required=True)
-    r.add_argument("--reward", required=True, help="the new reward spec")
-    r.add_argument("--from-reward", required=True, help="the reward source whose stored videos to judge")
+    r.add_argument(
+        "--reward",
+        required=True,
+        help="the reward spec to judge with; its episodes that got no verdict (reward_error) are judged again",
+    )
+    r.add_argument(
+        "--from-reward",
+        required=True,
+        help="the reward source whose stored videos to judge (the same as --reward: only retry its reward errors)",
+    )
     r.add_argument("--env", help="only episodes of this env")
     r.add_argument("--run-id", help="only this evaluation run")
+    add_judge_args(r)
     r.set_defaults(func=run_rescore)
 
     m = sub.add_parser("merge-results", help="merge shard stores into one (idempotent)")
     m.add_argument("--into", required=True, help="the store to merge into")
     m.add_argument("sources", nargs="+", help="shard stores")
     m.set_defaults(func=run_merge)
+
+
+def add_judge_args(p: argparse.ArgumentParser) -> None:
+    """How a VLM judge (``--reward vlm:...``) is reached: client settings, not part of the reward's
+    identity in the store, so changing them resumes the same run. Unset: the VLMConfig defaults."""
+    g = p.add_argument_group("VLM judge (vlm:... rewards)")
+    g.add_argument("--judge-attempts", type=int, metavar="N", help="tries per request (default 4)")
+    g.add_argument("--judge-timeout", type=float, metavar="S", help="seconds per request (default 60)")
+    g.add_argument(
+        "--judge-api-key-env",
+        metavar="VAR",
+        help="environment variable holding the judge's API key (default OPENAI_API_KEY, sent only to OpenAI)",
+    )
+    g.add_argument("--judge-cache", metavar="PATH", help="verdict cache (SQLite), so judging a video again is free")
+
+
+def judge_options(args: argparse.Namespace) -> dict[str, Any]:
+    """The VLMConfig fields the `add_judge_args` flags set (only those given)."""
+    names = {"judge_attempts": "attempts", "judge_timeout": "timeout_s", "judge_api_key_env": "api_key_env",
+             "judge_cache": "cache"}  # fmt: skip
+    return {field: getattr(args, flag) for flag, field in names.items() if getattr(args, flag) is not None}
 
 
 def add_comparison_args(p: argparse.ArgumentParser) -> None:
@@ -111,13 +149,23 @@ def run_evaluate(args: argparse.Namespace) -> int:
         save_videos=not args.no_videos,
         sampler=sampler_config(args),
         device=_device(args.device),
+        reward_options=judge_options(args),
     )
     summary = evaluate(cfg, args.store)
     print(summary.table())
     print(
-        f"ran {summary.ran} episodes in {summary.seconds:.1f} s; errors {summary.errors}"
+        f"ran {summary.ran} episodes in {summary.seconds:.1f} s"
+        + (f" ({summary.rejudged} re-judged from their stored videos)" if summary.rejudged else "")
+        + f"; errors {summary.errors}"
         + (f" ({summary.error_reasons})" if summary.error_reasons else "")
     )
+    if summary.ran and summary.errors == summary.ran:
+        print(
+            f"wpe: error: all {summary.ran} episodes of this run are errors; the store has each reason "
+            "(--retry-errors runs them again)",
+            file=sys.stderr,
+        )
+        return 1
     return 0
 
 
@@ -127,7 +175,7 @@ def _outcomes(stores: list[str], env: str, reward: str, run_id: str | None) -> d
     out = pooled_outcomes(stores, env, reward, run_id)
     if not out:
         raise StoreError(
-            f"{', '.join(stores)}: no episodes of env {env!r} with reward {reward!r}"
+            f"{', '.join(stores)}: no episodes of env {env!r} with reward {scrub_spec(reward)!r}"
             + (f" in run {run_id!r}" if run_id else "")
         )
     return out
@@ -153,8 +201,9 @@ def run_compare(args: argparse.Namespace) -> int:
 def run_rescore(args: argparse.Namespace) -> int:
     from wpe.evaluation.evaluate import rescore
 
-    added = rescore(args.store, args.reward, args.from_reward, env=args.env, run_id=args.run_id)
-    print(f"{args.store}: {added} episodes judged with {args.reward}")
+    options = judge_options(args)
+    added = rescore(args.store, args.reward, args.from_reward, env=args.env, run_id=args.run_id, options=options)
+    print(f"{args.store}: {added} episodes judged with {scrub_spec(args.reward)}")
     return 0
 
 

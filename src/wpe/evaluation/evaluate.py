@@ -9,12 +9,18 @@ is reset with that seed, so a noisy policy draws the same noise in both runs.
 Episodes are planned in the results store first and each is stored as soon as its batch ends: a
 killed run started again runs only what is missing. A policy that fails (wrong shape, NaN,
 time-out, disconnect, an exception) ends only its own episode, which is stored as an error
-with the reason; errors are never counted as success or failure.
+with the reason; errors are never counted as success or failure. So does a reward model that
+gives no judgement (it raised, or a VLM judge got no answer past its retries): the episode is
+stored as a ``reward_error`` with its video, and ``retry_errors`` judges that stored video again
+instead of rolling the episode out again.
+
+Policy and reward specs are scrubbed of credentials wherever they are stored or printed.
 """
 
 from __future__ import annotations
 
 import hashlib
+import itertools
 import re
 import time
 from collections.abc import Iterable, Iterator
@@ -25,10 +31,10 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from wpe.data.video import write_video
+from wpe.data.video import read_video, write_video
 from wpe.errors import WpeError
 from wpe.evaluation.stats import SuccessEstimate, success_rate
-from wpe.evaluation.store import EpisodeKey, EpisodeResult, ResultStore, plan_grid, select_shard
+from wpe.evaluation.store import REWARD_ERROR, EpisodeKey, EpisodeResult, ResultStore, plan_grid, select_shard
 from wpe.policies.base import RAISED, WRONG_SHAPE, Policy, PolicyError, validate_actions
 from wpe.policies.factory import make_policy
 from wpe.rollout.config import SamplerConfig
@@ -48,6 +54,10 @@ class EvalConfig:
     tasks: tuple[str, ...]
     env: str = "metaworld"  # "metaworld", or "worldmodel:RUN" for a trained world-model run
     reward: str = SIM_REWARD  # "sim" (Meta-World only), or a reward spec: classifier:PATH, vlm:..., ...
+    # How the reward model is reached, not what it judges, so not part of the reward's identity
+    # (a changed timeout resumes the same run): VLMConfig fields such as attempts, timeout_s,
+    # api_key_env, cache. Only VLM specs take them.
+    reward_options: dict[str, Any] = field(default_factory=dict)
     episodes: int = 8  # per (policy, task)
     # Episode i starts from scene seed + i. `wpe collect` uses seeds 0, 1, ...: the default
     # keeps evaluation scenes out of any collected training data.
@@ -88,6 +98,8 @@ class EvalConfig:
                 "reward 'sim' reads the simulator's success flag, which a world model does not "
                 "have: pass a reward model (classifier:PATH, vlm[:MODEL[@URL]])"
             )
+        if self.reward == SIM_REWARD and self.reward_options:
+            raise EvaluationError(f"reward 'sim' takes no options, got {sorted(self.reward_options)}")
         if self.record and self.env != "metaworld":
             raise EvaluationError(f"record: only true-simulator episodes are recorded as data, not {self.env!r}")
         if self.record and self.shard:
@@ -109,14 +121,15 @@ class Summary:
     env: str
     reward: str
     estimates: dict[tuple[str, str], SuccessEstimate]
-    ran: int  # episodes run by this call
+    ran: int  # episodes run (or re-judged) by this call
     errors: int  # of those, stored as errors
     seconds: float
     error_reasons: dict[str, int] = field(default_factory=dict)
+    rejudged: int = 0  # of ``ran``, reward errors judged again from their stored video, not re-rolled
 
     def table(self) -> str:
         lines = [
-            f"{self.env}, reward {self.reward}: success rate ± SE (over groups of 8 episodes; per episode "
+            f"{self.env}, reward {scrub_spec(self.reward)}: success rate ± SE (over groups of 8 episodes; per episode "
             "with fewer than 16) [95% bootstrap]",
             "",
             "| policy | task | n | success | errors or no verdict |",
@@ -161,7 +174,7 @@ class Evaluator:
         if cfg.reward != SIM_REWARD:
             from wpe.reward.factory import make_reward
 
-            self._reward = make_reward(cfg.reward)
+            self._reward = make_reward(cfg.reward, **cfg.reward_options)
         # Store keys hold specs scrubbed of credentials; policies are built from the raw ones.
         self._specs: dict[str, str] = {}
         for spec in cfg.policies:
@@ -366,16 +379,44 @@ class Evaluator:
         if self._reward is None:
             ok = bool(info["success_any"][i])
             return EpisodeResult(key, index, "ok", ok, float(ok), path, timings)
+        return self._judge(video, str(info["instruction"][i]), key, index, path, timings)
+
+    def _judge(
+        self, video: np.ndarray, instruction: str, key: EpisodeKey, index: int, path: str | None, timings: dict
+    ) -> EpisodeResult:
+        """The reward model's verdict on a finished rollout. No judgement (the model raised, or
+        gave a verdict with an error, e.g. a VLM judge past its retries) is a reward error that
+        keeps the video, not a failure."""
         start = time.perf_counter()
         try:
-            verdict = self._reward.judge(video, str(info["instruction"][i]), key.task)
+            verdict = self._reward.judge(video, instruction, key.task)
+            error = None if verdict.error is None else f"{REWARD_ERROR}: no verdict: {verdict.error}"
         except Exception as exc:  # the reward model failed on this video: no verdict, not a failure
-            timings["reward_s"] = time.perf_counter() - start
-            return EpisodeResult(
-                key, index, "error", video=path, timings=timings, error=f"reward_error: {type(exc).__name__}: {exc}"
-            )
+            error = f"{REWARD_ERROR}: {type(exc).__name__}: {exc}"
         timings["reward_s"] = time.perf_counter() - start
+        if error is not None:
+            return EpisodeResult(key, index, "error", video=path, timings=timings, error=error)
         return EpisodeResult(key, index, "ok", verdict.success, verdict.score, path, timings)
+
+    def _rejudgeable(self, row: EpisodeResult | None) -> bool:
+        """A reward error whose rollout's video is stored: judged again, not rolled out again."""
+        return (
+            self._reward is not None
+            and row is not None
+            and row.reward_error
+            and row.video is not None
+            and (self.store.path.parent / row.video).is_file()
+        )
+
+    def rejudge(self, row: EpisodeResult) -> EpisodeResult:
+        """Judge the stored video of a reward-error row again (its rollout's timings are kept)."""
+        timings = {k: v for k, v in row.timings.items() if k != "reward_s"}
+        try:
+            video = read_video(self.store.path.parent / row.video)
+        except Exception as exc:  # an unreadable video stays a reward error
+            error = f"{REWARD_ERROR}: reading the stored video failed: {type(exc).__name__}: {exc}"
+            return EpisodeResult(row.key, row.episode_index, "error", video=row.video, timings=timings, error=error)
+        return self._judge(video, _instruction(row.key.task), row.key, row.episode_index, row.video, timings)
 
     def settings(self) -> dict[str, Any]:
         """What shapes an episode's outcome besides its key; a resumed run must match them."""
@@ -401,20 +442,36 @@ class Evaluator:
         self.store.plan(plan)
         mine = {key for key, _ in plan}
         pending = [(k, i) for k, i in self.store.pending(self.cfg.run_id, self.cfg.retry_errors) if k in mine]
+        # Retried reward errors with a stored video are judged again from it: the rollout finished.
+        stored = {r.key: r for r in self.store.results(run_id=self.cfg.run_id, status="error")} if pending else {}
+        rejudge = [stored[k] for k, _ in pending if self._rejudgeable(stored.get(k))]
+        again = {r.key for r in rejudge}
+        pending = [(k, i) for k, i in pending if k not in again]
+        results = itertools.chain(
+            (self.rejudge(row) for row in rejudge),
+            (result for task, batch in self._batches(pending) for result in self.run_batch(task, batch)),
+        )
         ran = errors = 0
         reasons: dict[str, int] = {}
-        with tqdm(total=len(pending), desc=f"evaluate {self.cfg.env}", unit="ep", disable=not self.progress) as bar:
-            for task, batch in self._batches(pending):
-                for result in self.run_batch(task, batch):
-                    self.store.record(result)
-                    ran += 1
-                    if result.status == "error":
-                        errors += 1
-                        reason = (result.error or "").split(":", 1)[0]
-                        reasons[reason] = reasons.get(reason, 0) + 1
-                    bar.update()
+        total = len(pending) + len(rejudge)
+        with tqdm(total=total, desc=f"evaluate {self.cfg.env}", unit="ep", disable=not self.progress) as bar:
+            for result in results:
+                self.store.record(result)
+                ran += 1
+                if result.status == "error":
+                    errors += 1
+                    reason = (result.error or "").split(":", 1)[0]
+                    reasons[reason] = reasons.get(reason, 0) + 1
+                bar.update()
         return Summary(
-            self.cfg.env, self.cfg.reward, self.estimates(), ran, errors, time.perf_counter() - start, reasons
+            self.cfg.env,
+            scrub_spec(self.cfg.reward),
+            self.estimates(),
+            ran,
+            errors,
+            time.perf_counter() - start,
+            reasons,
+            rejudged=len(rejudge),
         )
 
     def _batches(self, pending: list[tuple[EpisodeKey, int]]) -> Iterable[tuple[str, list[tuple[EpisodeKey, int]]]]:
@@ -465,25 +522,37 @@ def evaluate(cfg: EvalConfig, store_path: str | Path, progress: bool = True) -> 
 
 
 def rescore(
-    store_path: str | Path, reward: str, from_reward: str, env: str | None = None, run_id: str | None = None
+    store_path: str | Path,
+    reward: str,
+    from_reward: str,
+    env: str | None = None,
+    run_id: str | None = None,
+    options: dict[str, Any] | None = None,
 ) -> int:
     """Judge the stored videos of ``from_reward`` episodes with the reward model ``reward`` and
-    store the verdicts under it (resumable: judged episodes are skipped). Returns rows added."""
-    from wpe.data.video import read_video
+    store the verdicts under it (resumable: judged episodes are skipped, reward errors are judged
+    again; with ``reward`` equal to ``from_reward`` only those are). ``options``: the reward
+    model's client options, as `EvalConfig.reward_options`. Returns rows added or turned ok."""
     from wpe.reward.factory import make_reward
 
     path = Path(store_path)
     if not path.is_file():
         raise EvaluationError(f"{path}: no such results store")
     where = {k: v for k, v in (("env", env), ("run_id", run_id)) if v}
-    with ResultStore(path) as store, make_reward(reward) as model:
+    with ResultStore(path) as store, make_reward(reward, **(options or {})) as model:
 
         def score(src: EpisodeResult) -> tuple[bool | None, float | None]:
             instruction = _instruction(src.key.task)
             verdict = model.judge(read_video(path.parent / src.video), instruction, src.key.task)
+            if verdict.error is not None:  # no judgement: a reward error, judged again next time
+                raise RewardNoVerdict(verdict.error)
             return verdict.success, verdict.score
 
         return store.rescore(score, reward, from_reward, **where)
+
+
+class RewardNoVerdict(WpeError, RuntimeError):
+    """The reward model gave no judgement of a video (e.g. a VLM judge past its retries)."""
 
 
 def _instruction(task: str) -> str:

@@ -7,8 +7,15 @@ planned episodes, none twice. Each insert is its own transaction in WAL mode, so
 process loses at most the episode it was writing.
 
 Re-scoring stored videos with another reward model adds rows under the new reward source
-(same run, policy, task, seed, env) without re-rolling. Shard stores (``--shard i/n``) merge
-into one; merging twice adds nothing. Policy specs are stored scrubbed of credentials.
+(same run, policy, task, seed, env) without re-rolling. An episode whose rollout finished but
+whose judge gave no verdict is an error row with a ``reward_error:`` reason and its video: it is
+re-judged from that video (``rescore`` under the same reward, ``evaluate --retry-errors``).
+Shard stores (``--shard i/n``) merge into one; merging twice adds nothing. Policy and reward
+specs are stored scrubbed of credentials.
+
+A store is opened read-write by whatever writes it and read-only (``readonly=True``) by
+whatever only reads it (``compare``, ``report``, merge sources), so a store on read-only media
+or in another user's directory can be read, and reading it changes no file.
 """
 
 from __future__ import annotations
@@ -17,8 +24,9 @@ import hashlib
 import json
 import sqlite3
 import time
+import urllib.parse
 from collections.abc import Callable, Iterable, Iterator, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
@@ -27,6 +35,10 @@ from wpe.errors import WpeError
 from wpe.secrets import scrub_spec
 
 SCHEMA_VERSION = 1
+# The reason of an episode whose rollout finished but whose reward model gave no verdict (it
+# raised, or a VLM judge got no answer past its retries): the rollout is kept, only the judging
+# is retried.
+REWARD_ERROR = "reward_error"
 _KEY = ("run_id", "policy", "task", "seed", "env", "reward")
 _COLUMNS = _KEY + ("episode_index", "status", "success", "score", "video", "timings", "error", "created_at")
 _SCHEMA = f"""
@@ -75,10 +87,11 @@ class EpisodeKey:
     task: str
     seed: int
     env: str  # "worldmodel:RUN" or "metaworld"
-    reward: str  # reward source: "sim", "vlm:MODEL", ...
+    reward: str  # reward source: "sim", "vlm:MODEL", ..., scrubbed of credentials on construction
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "policy", scrub_spec(self.policy))
+        object.__setattr__(self, "reward", scrub_spec(self.reward))
         object.__setattr__(self, "seed", int(self.seed))
 
 
@@ -103,6 +116,11 @@ class EpisodeResult:
         """1.0 / 0.0, or None for an error or a missing verdict (left out of success rates)."""
         return float(self.success) if self.status == "ok" and self.success is not None else None
 
+    @property
+    def reward_error(self) -> bool:
+        """An error of the reward model on a finished rollout (not of the rollout itself)."""
+        return self.status == "error" and (self.error or "").startswith(f"{REWARD_ERROR}:")
+
 
 def _now() -> str:
     return datetime.now(UTC).isoformat(timespec="seconds")
@@ -124,17 +142,33 @@ def _result(row: sqlite3.Row) -> EpisodeResult:
 
 
 class ResultStore:
-    """An open results store; use as a context manager or call ``close()``."""
+    """An open results store; use as a context manager or call ``close()``.
 
-    def __init__(self, path: str | Path):
+    ``readonly``: only read (the file must exist): nothing is created or changed, and a write
+    raises StoreError."""
+
+    def __init__(self, path: str | Path, readonly: bool = False):
         self.path = Path(path)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._db = sqlite3.connect(self.path, timeout=60.0)
+        self.readonly = readonly
+        try:
+            if readonly:
+                self._db = _connect_readonly(self.path)
+            else:
+                self.path.parent.mkdir(parents=True, exist_ok=True)
+                # A URI connection, so merge() can ATTACH its sources read-only by URI.
+                self._db = sqlite3.connect(_uri(self.path), uri=True, timeout=60.0)
+        except sqlite3.DatabaseError as exc:
+            raise StoreError(f"{self.path}: not a usable results store ({exc})") from None
         self._db.row_factory = sqlite3.Row
         try:
             version = self._db.execute("PRAGMA user_version").fetchone()[0]
             if version > SCHEMA_VERSION:
                 raise StoreError(f"{self.path}: store schema version {version}, this wpe reads <= {SCHEMA_VERSION}")
+            if readonly:
+                tables = {r[0] for r in self._db.execute("SELECT name FROM sqlite_master WHERE type = 'table'")}
+                if missing := sorted({"plan", "episodes", "settings"} - tables):
+                    raise StoreError(f"{self.path}: not a results store (no table {', '.join(missing)})")
+                return
             self._db.execute("PRAGMA journal_mode=WAL")
             # NORMAL is durable against a killed process in WAL mode; only power loss can
             # drop the last commits.
@@ -142,9 +176,16 @@ class ResultStore:
             with self._db:
                 self._db.executescript(_SCHEMA)
                 self._db.execute(f"PRAGMA user_version = {SCHEMA_VERSION}")
+        except StoreError:
+            self._db.close()
+            raise
         except sqlite3.DatabaseError as exc:
             self._db.close()
             raise StoreError(f"{self.path}: not a usable results store ({exc})") from None
+
+    def _writing(self) -> None:
+        if self.readonly:
+            raise StoreError(f"{self.path}: the store was opened read-only")
 
     def close(self) -> None:
         self._db.close()
@@ -159,6 +200,7 @@ class ResultStore:
 
     def plan(self, entries: Iterable[tuple[EpisodeKey, int]]) -> int:
         """Record (key, episode_index) pairs as planned; returns how many were new."""
+        self._writing()
         rows = [(k.run_id, k.policy, k.task, k.seed, k.env, k.reward, int(i)) for k, i in entries]
         with self._db:
             before = self._db.total_changes
@@ -172,6 +214,8 @@ class ResultStore:
         they match what the run was started with: resuming with other settings would mix two
         experiments in one cell. A setting in ``defaults`` that the stored record lacks (it was
         written before the setting existed) counts as recorded at its default."""
+        self._writing()
+        reward = scrub_spec(reward)  # as the episode keys store it
         settings = json.loads(json.dumps(settings))
         value = json.dumps(settings, sort_keys=True)
         with self._db:
@@ -213,6 +257,7 @@ class ResultStore:
     def record(self, result: EpisodeResult) -> bool:
         """Store one finished episode in its own transaction. Returns False when the key is
         already stored (a duplicate), True when inserted or when it replaced an error row."""
+        self._writing()
         with self._db:
             cur = self._db.execute(_UPSERT.format(source=f"VALUES ({', '.join('?' * len(_COLUMNS))})"), _row(result))
             return cur.rowcount > 0
@@ -222,8 +267,9 @@ class ResultStore:
         allowed = set(_KEY) | {"status"}
         if unknown := sorted(set(where) - allowed):
             raise StoreError(f"unknown filter(s) {unknown}; valid: {sorted(allowed)}")
-        if "policy" in where:
-            where["policy"] = scrub_spec(where["policy"])
+        for name in ("policy", "reward"):  # stored scrubbed of credentials
+            if name in where:
+                where[name] = scrub_spec(where[name])
         clause = " AND ".join(f"{c} = ?" for c in where) or "1"
         rows = self._db.execute(
             f"SELECT * FROM episodes WHERE {clause} ORDER BY policy, task, env, reward, episode_index, seed",
@@ -248,38 +294,47 @@ class ResultStore:
         source_reward: str,
         **where: Any,
     ) -> int:
-        """Score the stored videos of ok ``source_reward`` episodes with ``scorer`` and add
-        the verdicts as rows under ``reward``; episodes already scored under ``reward`` are
-        skipped, so an interrupted re-score resumes. A raising scorer gives an error row."""
-        if reward == source_reward:
-            raise StoreError(f"re-scoring needs a new reward source, got {reward!r} for both")
-        have = {r.key for r in self.results(**where, reward=reward)}
+        """Judge stored videos with ``scorer`` and store the verdicts under ``reward``; returns the
+        rows added or turned from error to ok. Judged are the videos of ``source_reward`` episodes
+        whose rollout finished (ok rows, and rows whose only error was the reward model's) that
+        ``reward`` has no row for, and those of ``reward``'s own reward errors, each judged again
+        from its own video. So an interrupted re-score resumes, and with ``reward`` equal to
+        ``source_reward`` only the failed judgements are retried. A raising scorer gives (or keeps)
+        an error row."""
+        self._writing()
+        reward, source_reward = scrub_spec(reward), scrub_spec(source_reward)
+        have = {r.key: r for r in self.results(**where, reward=reward)}
+        todo = [(r, r.key) for r in have.values() if r.reward_error and r.video is not None]
+        if reward != source_reward:
+            for src in self.results(**where, reward=source_reward):
+                key = replace(src.key, reward=reward)
+                if src.video is not None and (src.status == "ok" or src.reward_error) and key not in have:
+                    todo.append((src, key))
         added = 0
-        for src in self.results(**where, reward=source_reward, status="ok"):
-            key = EpisodeKey(src.key.run_id, src.key.policy, src.key.task, src.key.seed, src.key.env, reward)
-            if src.video is None or key in have:
-                continue
+        for src, key in todo:
             start = time.perf_counter()
             try:
                 success, score = scorer(src)
                 row = EpisodeResult(key, src.episode_index, "ok", success, score, src.video)
             except Exception as exc:  # one bad video must not stop a re-score of thousands
                 row = EpisodeResult(key, src.episode_index, "error", video=src.video,
-                                    error=f"reward_error: {type(exc).__name__}: {exc}")  # fmt: skip
-            row.timings = {"reward_s": time.perf_counter() - start}
+                                    error=f"{REWARD_ERROR}: {type(exc).__name__}: {exc}")  # fmt: skip
+            # A re-judged row keeps its rollout's timings.
+            row.timings = {**(src.timings if src.key == key else {}), "reward_s": time.perf_counter() - start}
             added += self.record(row)
         return added
 
     def merge(self, sources: Iterable[str | Path]) -> int:
         """Copy plans and episodes of other stores (e.g. shards) into this one; returns the
         number of episode rows added or upgraded from error to ok."""
+        self._writing()
         added = 0
         for src in sources:
             src = Path(src)
             if not src.is_file():
                 raise StoreError(f"{src}: no such results store")
-            ResultStore(src).close()  # checks the file is a store of a schema we read
-            self._db.execute("ATTACH DATABASE ? AS src", (str(src),))
+            ResultStore(src, readonly=True).close()  # checks the file is a store of a schema we read
+            self._db.execute("ATTACH DATABASE ? AS src", (_readonly_uri(src),))
             try:
                 with self._db:
                     self._db.execute("INSERT OR IGNORE INTO plan SELECT * FROM src.plan")
@@ -303,7 +358,7 @@ def pooled_outcomes(
     for path in stores:
         if not Path(path).is_file():
             raise StoreError(f"{path}: no such results store")
-        with ResultStore(path) as store:
+        with ResultStore(path, readonly=True) as store:
             rows += store.results(**where)
     return pool_outcomes(rows)
 
@@ -317,6 +372,37 @@ def pool_outcomes(results: Iterable[EpisodeResult]) -> dict[tuple[str, str], lis
     for key in sorted(seen, key=lambda k: (k.policy, k.task, k.run_id, k.seed)):
         out.setdefault((key.policy, key.task), []).append(seen[key])
     return out
+
+
+def _uri(path: Path) -> str:
+    return "file:" + urllib.parse.quote(str(path.absolute()))
+
+
+def _readonly_uri(path: Path) -> str:
+    """A URI that opens the store only to read. A store whose content is all in its main file (no
+    -wal or -journal beside it: no writer has it open and none was killed mid-write) is opened
+    immutable: no lock is taken and no -shm or -wal is created, so it reads from read-only media
+    and leaves its directory as it was. Otherwise ``mode=ro`` reads through the WAL with SQLite's
+    locking, as the store of a running (or killed) evaluation needs."""
+    live = any(Path(f"{path}{suffix}").exists() for suffix in ("-wal", "-journal"))
+    return _uri(path) + ("?mode=ro" if live else "?mode=ro&immutable=1")
+
+
+def _connect_readonly(path: Path) -> sqlite3.Connection:
+    if not path.is_file():  # never create a store where one was only to be read
+        raise StoreError(f"{path}: no such results store")
+    db = sqlite3.connect(_readonly_uri(path), uri=True, timeout=60.0)
+    try:
+        db.execute("SELECT count(*) FROM sqlite_master").fetchone()
+    except sqlite3.OperationalError as exc:
+        db.close()
+        if Path(f"{path}-wal").exists():
+            raise StoreError(
+                f"{path}: cannot be read read-only ({exc}): the -wal file beside it holds commits that "
+                "SQLite reads only with a writable -shm file; copy the store with its -wal to writable storage"
+            ) from None
+        raise
+    return db
 
 
 # --- planning helpers ---------------------------------------------------------------------

@@ -13,7 +13,10 @@ Wire formats, as in their reference implementations:
   request is ``{"image": (H, W, 3) uint8, "instruction": str, "unnorm_key": str}``; the
   reply is the action array itself (or the JSON string ``"error"``).
 
-We implement both encodings here rather than depend on openpi-client (it pins numpy<2).
+We implement both encodings here rather than depend on openpi-client (it pins numpy<2). Unlike
+the reference decoders, ours trust no reply: only bool, integer and float arrays whose bytes
+match their shape are decoded (an object array over a server's bytes would crash the process);
+anything else raises ArrayDecodeError, which the policies report as PolicyError(BAD_REPLY).
 """
 
 from __future__ import annotations
@@ -21,6 +24,7 @@ from __future__ import annotations
 import base64
 import http.client
 import json
+import math
 import os
 import urllib.error
 import urllib.request
@@ -29,7 +33,7 @@ from typing import Any
 
 import msgpack
 import numpy as np
-from numpy.lib.format import descr_to_dtype, dtype_to_descr
+from numpy.lib.format import dtype_to_descr
 
 from wpe.data.resize import resize_image
 from wpe.policies.base import (
@@ -47,6 +51,81 @@ from wpe.secrets import scrub_spec
 
 # --- encodings --------------------------------------------------------------------------
 
+# A server's reply is untrusted bytes. Only plain numbers are decoded: numpy would read an object
+# array's bytes as pointers (a crash), and structured, complex, string and datetime arrays are no
+# actions. Byte order is the sender's choice (decoded arrays are native-endian); a bool is one
+# byte, 0 or 1. An array may hold at most MAX_ARRAY_BYTES, however its shape is padded with zeros.
+MAX_ARRAY_BYTES = 256 * 2**20
+MAX_MESSAGE_BYTES = 2 * MAX_ARRAY_BYTES  # one reply: the actions and a little metadata
+MAX_NDIM = 32
+_ITEMSIZES = {"b": (1,), "i": (1, 2, 4, 8), "u": (1, 2, 4, 8), "f": (2, 4, 8)}  # no long double
+_KIND_NAMES = {"O": "object", "V": "void", "c": "complex", "S": "bytes", "U": "str", "M": "datetime", "m": "timedelta"}
+
+
+class ArrayDecodeError(ValueError):
+    """An encoded array we refuse to decode; the message names what was wrong."""
+
+
+def _short(value: Any, n: int = 60) -> str:
+    text = repr(value)
+    return text if len(text) <= n else text[: n - 3] + "..."
+
+
+def _allowed_dtype(spec: Any) -> np.dtype:
+    """The dtype a string such as ``'<f4'`` names, if it is bool, an integer or a float."""
+    if isinstance(spec, bytes):
+        spec = spec.decode("ascii", errors="replace")
+    if not isinstance(spec, str):
+        raise ArrayDecodeError(f"array dtype must be a string such as '<f4', got {type(spec).__name__} {_short(spec)}")
+    try:
+        dt = np.dtype(spec) if len(spec) <= 32 else None
+    except Exception:  # TypeError, ValueError, ...: whatever numpy makes of a stranger's string
+        dt = None
+    if dt is None:
+        raise ArrayDecodeError(f"array dtype {_short(spec)} is not a numpy dtype")
+    if dt.names is not None or dt.shape or dt.itemsize not in _ITEMSIZES.get(dt.kind, ()):
+        kind = "structured" if dt.names is not None else "subarray" if dt.shape else _KIND_NAMES.get(dt.kind, str(dt))
+        raise ArrayDecodeError(
+            f"array dtype {_short(spec)} ({kind}) is refused: only bool, int8-64, uint8-64 and "
+            "float16/32/64 arrays are decoded"
+        )
+    return dt
+
+
+def _decode_array(data: Any, dtype: Any, shape: Any) -> np.ndarray:
+    """A native-endian, writable copy of the array ``data`` encodes, after checking that the dtype
+    is plain numbers, the shape non-negative ints within the size limit, and the byte count exact."""
+    dt = _allowed_dtype(dtype)
+    if not isinstance(shape, list | tuple) or len(shape) > MAX_NDIM or not all(type(d) is int for d in shape):
+        raise ArrayDecodeError(f"array shape must be a list of at most {MAX_NDIM} ints, got {_short(shape)}")
+    shape = tuple(shape)
+    if any(d < 0 for d in shape):
+        raise ArrayDecodeError(f"array shape {_short(shape)} has a negative dimension")
+    span = math.prod(max(d, 1) for d in shape) * dt.itemsize  # bounds the dims of empty arrays too
+    if span > MAX_ARRAY_BYTES:
+        raise ArrayDecodeError(
+            f"array shape {_short(shape)} of dtype {dt.str} is too large: {span} bytes, "
+            f"over the limit of {MAX_ARRAY_BYTES}"
+        )
+    if not isinstance(data, bytes):
+        raise ArrayDecodeError(f"array data must be bytes, got {type(data).__name__}")
+    need = math.prod(shape) * dt.itemsize
+    if len(data) != need:
+        raise ArrayDecodeError(f"array data is {len(data)} bytes, but shape {shape} of dtype {dt.str} needs {need}")
+    if dt.kind == "b" and data.translate(None, b"\x00\x01"):
+        raise ArrayDecodeError("bool array data holds bytes other than 0 and 1")
+    return np.frombuffer(data, dtype=dt).reshape(shape).astype(dt.newbyteorder("="))
+
+
+def _decode_scalar(item: Any, dtype: Any) -> np.generic:
+    dt = _allowed_dtype(dtype)
+    if type(item) not in (bool, int, float):
+        raise ArrayDecodeError(f"scalar data must be a number, got {type(item).__name__} {_short(item)}")
+    try:
+        return dt.type(item)
+    except (OverflowError, ValueError, TypeError):
+        raise ArrayDecodeError(f"scalar {_short(item)} does not fit dtype {dt.str}") from None
+
 
 def _pack_numpy(obj: Any) -> Any:
     if isinstance(obj, np.ndarray | np.generic) and obj.dtype.kind in "VOc":
@@ -61,12 +140,15 @@ def _pack_numpy(obj: Any) -> Any:
 def _unpack_numpy(obj: dict) -> Any:
     def get(key: str) -> Any:
         # openpi packs these keys as bytes; accept str keys too, as openpi's decoder does.
-        return obj[key.encode()] if key.encode() in obj else obj[key]
+        for k in (key.encode(), key):
+            if k in obj:
+                return obj[k]
+        raise ArrayDecodeError(f"encoded array has no {key!r} field")
 
     if b"__ndarray__" in obj or "__ndarray__" in obj:
-        return np.ndarray(buffer=get("data"), dtype=np.dtype(get("dtype")), shape=get("shape")).copy()
+        return _decode_array(get("data"), get("dtype"), get("shape"))
     if b"__npgeneric__" in obj or "__npgeneric__" in obj:
-        return np.dtype(get("dtype")).type(get("data"))
+        return _decode_scalar(get("data"), get("dtype"))
     return obj
 
 
@@ -75,6 +157,7 @@ def msgpack_dumps(obj: Any) -> bytes:
 
 
 def msgpack_loads(data: bytes) -> Any:
+    """Decode openpi's msgpack; a refused array raises ArrayDecodeError (a ValueError)."""
     return msgpack.unpackb(data, object_hook=_unpack_numpy)
 
 
@@ -87,8 +170,19 @@ def _json_numpy_default(obj: Any) -> Any:
 
 def _json_numpy_hook(d: dict) -> Any:
     if "__numpy__" in d:
-        a = np.frombuffer(base64.b64decode(d["__numpy__"]), descr_to_dtype(d["dtype"]))
-        return a.reshape(d["shape"]).copy() if d["shape"] else a[0]
+        text, dtype, shape = d["__numpy__"], d.get("dtype"), d.get("shape")
+        if not isinstance(text, str):
+            raise ArrayDecodeError(f"array data must be a base64 string, got {type(text).__name__}")
+        if len(text) > (MAX_ARRAY_BYTES + 2) // 3 * 4 + 4:  # before decoding it
+            raise ArrayDecodeError(
+                f"array data is {len(text)} base64 characters, over the limit of {MAX_ARRAY_BYTES} bytes"
+            )
+        try:
+            data = base64.b64decode(text)
+        except ValueError as exc:  # binascii.Error
+            raise ArrayDecodeError(f"array data is not base64 ({exc})") from None
+        a = _decode_array(data, dtype, shape)
+        return a if a.ndim else a[()]  # shape [] is a scalar, as json_numpy encodes np.generic
     return d
 
 
@@ -97,6 +191,7 @@ def json_numpy_dumps(obj: Any) -> str:
 
 
 def json_numpy_loads(text: str | bytes) -> Any:
+    """Decode json_numpy; a refused array raises ArrayDecodeError (a ValueError)."""
     return json.loads(text, object_hook=_json_numpy_hook)
 
 
@@ -177,7 +272,7 @@ class OpenPIPolicy(Policy):
         ws = connect(
             self.url,
             compression=None,
-            max_size=None,
+            max_size=MAX_MESSAGE_BYTES,  # a bigger message closes the connection: a disconnect error row
             open_timeout=c.connect_timeout,
             additional_headers=headers,
             proxy=None,
@@ -203,6 +298,8 @@ class OpenPIPolicy(Policy):
             raise PolicyError(self.name, SERVER_ERROR, f"server sent an error instead of {what}: {lines[-1][:300]}")
         try:
             out = msgpack_loads(reply)
+        except ArrayDecodeError as exc:
+            raise PolicyError(self.name, BAD_REPLY, f"refused an array in the {what}: {exc}") from None
         except Exception as exc:
             raise PolicyError(self.name, BAD_REPLY, f"undecodable {what} ({exc})") from None
         if not isinstance(out, dict):
@@ -310,7 +407,9 @@ class HttpPolicy(Policy):
         raw = self._post(json_numpy_dumps(payload).encode())
         try:
             reply = json_numpy_loads(raw)
-        except ValueError as exc:
+        except ArrayDecodeError as exc:
+            raise PolicyError(self.name, BAD_REPLY, f"refused an array in the reply: {exc}") from None
+        except (ValueError, RecursionError) as exc:  # RecursionError: JSON nested too deep
             raise PolicyError(self.name, BAD_REPLY, f"reply is not JSON ({exc}): {raw[:100]!r}") from None
         if isinstance(reply, str):  # deploy.py answers "error" when inference raised
             raise PolicyError(self.name, SERVER_ERROR, f"server answered {reply[:300]!r}")

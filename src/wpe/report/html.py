@@ -23,6 +23,7 @@ from wpe.evaluation.stats import GROUP_SIZE
 from wpe.io import write_bytes
 from wpe.report.media import transcode
 from wpe.report.sources import ReportError, Row, Source, Start, load_rows, load_source
+from wpe.secrets import scrub_spec
 
 LABELS = {
     "pearson": "Pearson r",
@@ -270,6 +271,7 @@ def write_report(
 ) -> Path:
     """Write ``out_dir/report.html`` and its ``assets/``; returns the html's path."""
     out, paths = Path(out_dir), [Path(s) for s in stores]
+    wpe_reward, true_reward = scrub_spec(wpe_reward), scrub_spec(true_reward)  # shown, and stored so
     if videos_per_task < 0:
         raise ReportError(f"videos_per_task must be >= 0, got {videos_per_task}")
     wpe = load_source("WPE", paths, wpe_env, wpe_reward, run_id)

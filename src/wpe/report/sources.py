@@ -3,6 +3,7 @@
 Values come from ``ResultStore.outcomes`` pooled over the stores, exactly as ``wpe compare``
 pools them, so the report and ``compare`` agree on the same stores. The rows themselves are
 kept for provenance (runs, seeds, counts) and to find the stored videos of each start.
+Stores are opened read-only: a report reads stores on read-only media and changes no file.
 """
 
 from __future__ import annotations
@@ -12,6 +13,7 @@ from pathlib import Path
 
 from wpe.errors import WpeError
 from wpe.evaluation.store import EpisodeResult, ResultStore, pool_outcomes
+from wpe.secrets import scrub_spec
 
 Start = tuple[str, str, int]  # (policy, task, seed): the same scene and policy noise in every env
 
@@ -43,7 +45,7 @@ class Row:
 class Source:
     label: str  # "WPE" or "true"
     env: str
-    reward: str
+    reward: str  # scrubbed of credentials, as the store keys hold it
     run_id: str | None
     rows: list[Row]
     outcomes: dict[tuple[str, str], list[float | None]]  # (policy, task) -> per episode, as agreement() takes
@@ -76,13 +78,14 @@ class Source:
 
 
 def _open(path: Path) -> ResultStore:
-    if not path.is_file():  # ResultStore would create an empty store
+    if not path.is_file():
         raise ReportError(f"{path}: no such results store")
-    return ResultStore(path)
+    return ResultStore(path, readonly=True)
 
 
 def load_rows(label: str, stores: list[Path], env: str, reward: str, run_id: str | None = None) -> Source:
     """The rows of (env, reward) in the stores; the source may be empty."""
+    reward = scrub_spec(reward)
     where = {"env": env, "reward": reward} | ({"run_id": run_id} if run_id else {})
     rows: list[Row] = []
     for path in stores:
@@ -101,7 +104,7 @@ def load_source(label: str, stores: list[Path], env: str, reward: str, run_id: s
                 held |= {(r.key.env, r.key.reward) for r in store.results(**({"run_id": run_id} if run_id else {}))}
         found = ", ".join(f"{e} / {r}" for e, r in sorted(held)) or "nothing"
         raise ReportError(
-            f"{', '.join(map(str, stores))}: no {label} episodes of env {env!r} with reward {reward!r}"
+            f"{', '.join(map(str, stores))}: no {label} episodes of env {env!r} with reward {scrub_spec(reward)!r}"
             + (f" in run {run_id!r}" if run_id else "")
             + f" (the stores hold env / reward: {found})"
         )

@@ -23,11 +23,20 @@ class RewardError(WpeError, ValueError):
 
 @dataclass(frozen=True)
 class Verdict:
-    """One judgement. ``success`` is None when the judge could not decide or errored."""
+    """One judgement. ``success`` is None when the judge could not decide or errored.
+
+    ``error`` tells the two apart: None for a judgement that decided nothing (a tie, answers that
+    name no verdict), else why the judge gave no judgement at all (a server that kept failing):
+    an evaluation stores such an episode as a reward error, to judge again later."""
 
     success: bool | None
     score: float | None = None  # probability of success, where the judge gives one
     detail: dict[str, Any] = field(default_factory=dict)
+    error: str | None = None
+
+    def __post_init__(self) -> None:
+        if self.error is not None and self.success is not None:
+            raise RewardError(f"a verdict with an error has no success value, got {self.success!r}")
 
 
 def check_video(frames: np.ndarray, where: str = "frames") -> np.ndarray:

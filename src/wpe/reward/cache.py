@@ -3,7 +3,8 @@
 SQLite gives the consistency needed for free: each put is one transaction, so a crash
 leaves the old or the new row, never half of one, and several threads or processes can
 share the file. Rows hold only the key hash, the model name, n and the verdict; never
-a URL or a key.
+a URL or a key: every text of a verdict (a server's answers, which may echo what it was sent)
+is scrubbed of credentials before it is written.
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ from pathlib import Path
 from typing import Any
 
 from wpe.reward.base import RewardError
+from wpe.secrets import scrub_spec
 
 _SCHEMA = """
 CREATE TABLE IF NOT EXISTS verdicts (
@@ -27,6 +29,17 @@ CREATE TABLE IF NOT EXISTS verdicts (
     verdict TEXT NOT NULL
 )
 """
+
+
+def scrub_texts(obj: Any) -> Any:
+    """``obj`` (JSON-like) with every string scrubbed of credentials (`wpe.secrets.scrub_spec`)."""
+    if isinstance(obj, str):
+        return scrub_spec(obj)
+    if isinstance(obj, dict):
+        return {scrub_texts(k): scrub_texts(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [scrub_texts(v) for v in obj]
+    return obj
 
 
 def cache_key(*parts: bytes | str) -> str:
@@ -61,7 +74,7 @@ class VerdictCache:
         with self._lock, self._db:
             self._db.execute(
                 "INSERT OR REPLACE INTO verdicts (key, model, n, created, verdict) VALUES (?, ?, ?, ?, ?)",
-                (key, model, n, time.time(), json.dumps(verdict)),
+                (key, scrub_spec(model), n, time.time(), json.dumps(scrub_texts(verdict))),
             )
 
     def __len__(self) -> int:

@@ -10,6 +10,13 @@ Specs name a reward model on the command line:
     vlm:MODEL@http://host:port/v1  any OpenAI-compatible server (vLLM, SGLang, Ollama)
     classifier:PATH              a checkpoint written by `wpe train-reward`
     oracle                       the episode's own success label (a validation baseline)
+
+A URL may carry credentials (``https://user:secret@host/v1``, ``...?api_key=...``); wherever a
+spec is stored or printed it is scrubbed of them (`wpe.secrets.scrub_spec`). The spec names
+what judges; how the judge is reached is not part of it: the VLM client's settings (``attempts``,
+``timeout_s``, ``api_key_env``, ``cache``, ...) are ``options``, which the commands set from flags
+(``wpe evaluate``/``rescore --judge-attempts/--judge-timeout/--judge-api-key-env/--judge-cache``,
+``wpe validate-reward --attempts/--timeout/...``), so changing a time-out resumes the same run.
 """
 
 from __future__ import annotations

@@ -2,8 +2,15 @@
 
 Frames subsampled across the whole video go to the model as JPEG data URLs together with
 the prompt; ``n`` sampled answers are parsed for 'Answer: Yes' / 'Answer: No' and
-majority-voted. Anything that prevents a decision (a tie, unparsable answers, a server
-that kept failing) gives ``success=None``, never a success.
+majority-voted. Anything that prevents a decision gives ``success=None``, never a success:
+answers that decide nothing (a tie, unparsable answers) are a verdict of their own, a server
+that kept failing past ``attempts`` (or answered without choices) gives a verdict with an
+``error``, which an evaluation stores as a reward error and can judge again.
+
+Credentials never leave the request: the API key (read from an environment variable) and any
+in the URL (``https://user:secret@host/v1``, ``?api_key=...``) are scrubbed from the spec, from
+every message, log line and error, and from the answers a server sends back before they are
+returned or cached (a server may echo what it was sent).
 
 The HTTP client is httpx rather than the ``openai`` package: the retry policy (which
 statuses, Retry-After, attempt counts) and the request/token counters are ours to state
@@ -24,7 +31,7 @@ from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Any
-from urllib.parse import urlsplit
+from urllib.parse import parse_qsl, urlsplit, urlunsplit
 
 import httpx
 import numpy as np
@@ -32,8 +39,21 @@ from PIL import Image
 
 from wpe.reward.base import RewardError, RewardModel, Verdict, check_text, check_video
 from wpe.reward.cache import VerdictCache, cache_key
+from wpe.secrets import scrub_spec
 
 log = logging.getLogger(__name__)
+
+
+class _ScrubLog(logging.Filter):
+    """httpx logs every request's URL, user-info and query included: scrub the line."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        record.msg, record.args = scrub_spec(record.getMessage()), None
+        return True
+
+
+if not any(isinstance(f, _ScrubLog) for f in logging.getLogger("httpx").filters):
+    logging.getLogger("httpx").addFilter(_ScrubLog())
 
 OPENAI_URL = "https://api.openai.com/v1"
 
@@ -143,23 +163,25 @@ def parse_answer(text: str | None) -> bool | None:
 
 
 class _Unjudgeable(Exception):
-    """This video got no answer (server errors past the retries): its verdict is unknown."""
+    """This video got no answer (server errors past the retries): a verdict with an error."""
 
 
 class VLMReward(RewardModel):
     def __init__(self, config: VLMConfig | None = None):
         self.config = c = config or VLMConfig()
-        self.spec = f"vlm:{c.model}@{c.base_url}"
-        self._url = c.base_url.rstrip("/") + "/chat/completions"
+        self.spec = scrub_spec(f"vlm:{c.model}@{c.base_url}")
         url = urlsplit(c.base_url)
+        # The endpoint under the base URL's path; a query (?api-version=..., ?api_key=...) stays last.
+        self._url = urlunsplit(url._replace(path=url.path.rstrip("/") + "/chat/completions"))
         is_openai = url.hostname == urlsplit(OPENAI_URL).hostname
         env = c.api_key_env or ("OPENAI_API_KEY" if is_openai else None)
         key = os.environ.get(env, "") if env else ""
         if not key and is_openai:
-            raise RewardError(f"no API key for {c.base_url}: set the environment variable {env}")
+            raise RewardError(f"no API key for {scrub_spec(c.base_url)}: set the environment variable {env}")
         if key and url.scheme == "http" and url.hostname not in ("localhost", "127.0.0.1", "::1"):
             raise RewardError(f"refusing to send an API key over plain http to {url.hostname}; use https")
-        self._secret = key  # kept only to scrub it from any error text we record
+        # Kept only to scrub them from any text we log, record or cache.
+        self._secrets = sorted({key, *_url_secrets(c.base_url)} - {""}, key=len, reverse=True)
         headers = {"Authorization": f"Bearer {key}"} if key else {}
         self._client = httpx.Client(headers=headers, timeout=httpx.Timeout(c.timeout_s))
         self._cache = VerdictCache(c.cache) if c.cache else None
@@ -204,8 +226,10 @@ class VLMReward(RewardModel):
             answers, usage, requests = self._sample(prompt, jpegs)
         except _Unjudgeable as e:
             self._count(errors=1, unknown=1)
-            return Verdict(None, None, {"model": c.model, "n": c.n, "frames": idx, "error": str(e), "cached": False})
+            detail = {"model": c.model, "n": c.n, "frames": idx, "error": str(e), "cached": False}
+            return Verdict(None, None, detail, error=str(e))
         votes = [parse_answer(a) for a in answers]
+        answers = [self._scrub(a) for a in answers]  # a server may echo the key or URL it was sent
         yes, no = votes.count(True), votes.count(False)
         unparsed = len(votes) - yes - no
         success = True if yes > no else False if no > yes else None  # a tie decides nothing
@@ -294,9 +318,8 @@ class VLMReward(RewardModel):
                     retry_after = _retry_after(r)
             if attempt < c.attempts:
                 delay = self._delay(attempt, retry_after)
-                log.warning(
-                    "%s: %s; retry %d/%d in %.2f s", self._url, self._scrub(error), attempt, c.attempts - 1, delay
-                )
+                where, why = self._scrub(self._url), self._scrub(error)
+                log.warning("%s: %s; retry %d/%d in %.2f s", where, why, attempt, c.attempts - 1, delay)
                 self._count(retries=1)
                 time.sleep(delay)
         raise _Unjudgeable(self._scrub(f"{self._url}: gave up after {c.attempts} attempt(s): {error}"))
@@ -308,7 +331,21 @@ class VLMReward(RewardModel):
         return min(c.max_backoff_s, c.backoff_s * 2 ** (attempt - 1)) * random.uniform(0.5, 1.0)
 
     def _scrub(self, text: str) -> str:
-        return text.replace(self._secret, "***") if self._secret else text
+        """``text`` without the API key, URL credentials or anything shaped like a token."""
+        for secret in self._secrets:
+            text = text.replace(secret, "***")
+        return scrub_spec(text)
+
+
+def _url_secrets(base_url: str) -> list[str]:
+    """The credentials a base URL carries: its password (and the Basic-auth token httpx makes of
+    it) and the values of its query's key/token/secret options."""
+    try:
+        url, query = httpx.URL(base_url), parse_qsl(urlsplit(base_url).query)
+    except (httpx.InvalidURL, ValueError):  # the request says what is wrong with it
+        return []
+    out = [url.password, base64.b64encode(f"{url.username}:{url.password}".encode()).decode()] if url.password else []
+    return out + [v for k, v in query if v and scrub_spec(f"{k}={v}") != f"{k}={v}"]
 
 
 def _retry_after(r: httpx.Response) -> float | None:
