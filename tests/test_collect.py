@@ -144,3 +144,56 @@ def test_bad_names_fail_before_any_work(tmp_path, capsys, flag, value, expected)
     assert main(["collect", "--episodes", "1", "--max-steps", "2", flag, value, "--out", str(out)]) == 2
     assert expected in capsys.readouterr().err
     assert not (out / "meta.json").exists()
+
+
+def _children(pid: int) -> list[int]:
+    """Live (not zombie) processes whose parent is ``pid``."""
+    out = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if fields[0] != "Z" and int(fields[1]) == pid:
+            out.append(int(stat.parent.name))
+    return out
+
+
+def _alive(pid: int) -> bool:
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return False
+
+
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="reads /proc")
+@pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGTERM])
+def test_killed_collection_leaves_no_workers(tmp_path, sig):
+    out = tmp_path / "out"
+    args = ["collect", "--env", "gridworld", "--episodes", "5000", "--max-steps", "50", "--workers", "2"]
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "wpe.cli.main", *args, "--out", str(out)],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        start_new_session=True,
+    )
+    workers: list[int] = []
+    try:
+        deadline = time.time() + 60
+        while _committed(out) < 2 and time.time() < deadline and proc.poll() is None:
+            time.sleep(0.05)
+        workers = _children(proc.pid)
+        assert proc.poll() is None and len(workers) >= 2, "the collection should be running with its workers"
+        os.kill(proc.pid, sig)  # the parent only, as `kill PID` or the OOM killer would
+        proc.wait(timeout=30)
+        deadline = time.time() + 10
+        while any(_alive(w) for w in workers) and time.time() < deadline:
+            time.sleep(0.1)
+        assert not [w for w in workers if _alive(w)], "worker processes outlived the killed collection"
+    finally:
+        for w in workers:
+            if _alive(w):
+                os.kill(w, signal.SIGKILL)
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()

@@ -244,3 +244,19 @@ def test_concat_dataset_prefixes_ids_and_checks_shapes(tmp_path):
         assert np.allclose(ds.info.action_stats[name], action_stats(every)[name], atol=1e-6), name
     with pytest.raises(DatasetError, match="height=64 differs"):
         open_datasets([a, tmp_path / "big"])
+
+
+def test_native_to_native_convert_copies_video_bit_for_bit(tmp_path):
+    rng = np.random.default_rng(3)
+    writer = NativeWriter(tmp_path / "a", _info())
+    for i in range(2):
+        ep = _episode(rng)
+        ep.frames[:] = rng.integers(0, 256, ep.frames.shape, dtype=np.uint8)  # detail a re-encode would lose
+        writer.add(f"train/ep{i}", ep)
+    a = writer.finalize()
+    b = convert(a, tmp_path / "b")
+    c = convert(b, tmp_path / "c", size=32)  # a "resize" to the same size is no resize
+    for eid in a.episode_ids():
+        np.testing.assert_array_equal(c.load(eid).frames, a.load(eid).frames)
+        assert (tmp_path / "c" / f"{eid}.mp4").read_bytes() == (tmp_path / "a" / f"{eid}.mp4").read_bytes()
+    assert not [p for p in (tmp_path / "c").rglob(".*") if p.is_file()], "temporary files left behind"

@@ -8,6 +8,8 @@ skips committed episodes, so a killed collection resumes where it stopped.
 from __future__ import annotations
 
 import multiprocessing as mp
+import os
+import threading
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass, field
@@ -164,6 +166,21 @@ class _Worker:
         return record, time.perf_counter() - start
 
 
+def _exit_with_parent(parent_pid: int, interval_s: float = 0.5) -> None:
+    """Worker initializer: a daemon thread ends this process once its parent is gone.
+
+    A parent killed by SIGKILL (or SIGTERM, which Python does not turn into an exception)
+    runs no cleanup, and the pool's workers would live on holding their simulators."""
+
+    def watch() -> None:
+        while True:
+            if os.getppid() != parent_pid:
+                os._exit(1)
+            time.sleep(interval_s)
+
+    threading.Thread(target=watch, name="exit-with-parent", daemon=True).start()
+
+
 def _dataset_info(cfg: CollectConfig) -> DatasetInfo:
     sim = make_sim(cfg, cfg.tasks[0])
     try:
@@ -196,8 +213,11 @@ def collect(cfg: CollectConfig, out: str | Path, progress: bool = True) -> Colle
     else:
         # spawn: forking a process that holds an EGL context is not safe. A worker that dies
         # (a simulator crash) raises BrokenProcessPool here instead of hanging the parent.
-        pool = ProcessPoolExecutor(cfg.workers, mp_context=mp.get_context("spawn"))
+        pool = ProcessPoolExecutor(
+            cfg.workers, mp_context=mp.get_context("spawn"), initializer=_exit_with_parent, initargs=(os.getpid(),)
+        )
         results = (f.result() for f in as_completed([pool.submit(_Worker.run, a) for a in args]))
+    failed = True
     try:
         for record, secs in results:
             writer.commit(record)
@@ -205,9 +225,13 @@ def collect(cfg: CollectConfig, out: str | Path, progress: bool = True) -> Colle
             seconds.append(secs)
             bar.update(1)
             bar.set_postfix(fps=f"{frames / (time.perf_counter() - start):.0f}")
+        failed = False
     finally:
         bar.close()
         if pool is not None:
+            if failed:  # an error or Ctrl-C: do not wait for episodes nobody will commit
+                for proc in list((getattr(pool, "_processes", None) or {}).values()):
+                    proc.terminate()
             pool.shutdown(wait=True, cancel_futures=True)
         for sim in _Worker.sims.values():
             sim.close()

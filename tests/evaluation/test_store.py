@@ -3,16 +3,19 @@
 from __future__ import annotations
 
 import os
+import re
 import signal
 import sqlite3
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
 from crash_worker import POLICIES, SEEDS, TASKS, outcome
 
 from wpe.evaluation.store import (
+    CLAIM_TTL_S,
     EpisodeKey,
     EpisodeResult,
     ResultStore,
@@ -226,3 +229,58 @@ def test_read_only_open_changes_nothing(tmp_path):
     sqlite3.connect(tmp_path / "other.db").execute("CREATE TABLE t (x)").connection.close()
     with pytest.raises(StoreError, match="not a results store"):
         ResultStore(tmp_path / "other.db", readonly=True)
+
+
+def _dead_pid() -> int:
+    proc = subprocess.Popen([sys.executable, "-c", "pass"])
+    proc.wait()
+    return proc.pid
+
+
+def test_claims_split_the_work_and_a_dead_process_blocks_nothing(tmp_path):
+    path = tmp_path / "s.db"
+    plan = plan_grid("run1", POLICIES, TASKS, SEEDS, "metaworld", "sim")
+    with ResultStore(path) as a, ResultStore(path) as b:
+        a.plan(plan)
+        first, second = plan[:3], plan[3:]
+        assert a.claim(first) == (first, {})
+        # b is another live claimant (here: another store object of this process, as of a live pid).
+        a._db.execute("UPDATE claims SET pid = ?", (os.getppid(),))
+        a._db.commit()
+        claimed, others = b.claim(plan)
+        assert claimed == second and others == {f"pid {os.getppid()} on {a._host}": 3}
+        for key, index in first[:2]:
+            a.record(outcome(key, index))
+        a.release_claims()
+        # Released: what a did not store is free again, what it stored is done (b's own claims stay b's).
+        assert b.claim(plan) == ([first[2], *second], {})
+    with ResultStore(path) as c:
+        # Claims of a process that is gone (here, killed on this host) are taken over.
+        c._db.execute(
+            "INSERT INTO claims VALUES (?, ?, ?, ?, ?, ?, 'x', ?, ?, ?)",
+            (*(getattr(first[2][0], f) for f in ("run_id", "policy", "task", "seed", "env", "reward")),
+             _dead_pid(), c._host, time.time()),
+        )  # fmt: skip
+        c._db.commit()
+        assert c.claim([first[2]]) == ([first[2]], {})
+        # Another host's claim holds while its heartbeat is fresh, and is taken over once it is not.
+        c._db.execute("UPDATE claims SET owner = 'y', pid = 1, host = 'elsewhere'")
+        c._db.commit()
+        assert c.claim([first[2]]) == ([], {"pid 1 on elsewhere": 1})
+        c._db.execute("UPDATE claims SET heartbeat = ?", (time.time() - CLAIM_TTL_S - 1,))
+        c._db.commit()
+        assert c.claim([first[2]]) == ([first[2]], {})
+    with ResultStore(path) as d:  # closing released every claim
+        assert d._db.execute("SELECT count(*) FROM claims").fetchone()[0] == 0
+
+
+def test_sqlite_failures_name_the_store(tmp_path):
+    path = tmp_path / "s.db"
+    key, index = plan_grid("run1", POLICIES, TASKS, SEEDS, "metaworld", "sim")[0]
+    with ResultStore(path) as holder, ResultStore(path) as store:
+        holder._db.execute("BEGIN IMMEDIATE")  # holds the write lock
+        store._db.execute("PRAGMA busy_timeout = 10")
+        with pytest.raises(StoreError, match=rf"^{re.escape(str(path))}: database is locked$"):
+            store.record(outcome(key, index))
+        holder._db.rollback()
+        assert store.record(outcome(key, index))

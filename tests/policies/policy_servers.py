@@ -49,7 +49,7 @@ def openpi_unpack(obj):
 
 def openpi_actions(obs: dict, action_dim: int = ACTION_DIM) -> np.ndarray:
     """What the test server answers: depends on the image, state and prompt it received."""
-    image = obs.get("observation/image", obs.get("img"))
+    image = obs.get("observation/image", obs.get("img", np.zeros(1, np.uint8)))
     state = obs.get("observation/state", np.zeros(2, np.float32))
     prompt = obs.get("prompt", obs.get("task", ""))
     base = image.astype(np.float64).mean() / 255 + float(np.sum(state)) + 0.001 * len(prompt)
@@ -63,15 +63,73 @@ def object_dtype_actions(shape: tuple[int, ...] = (HORIZON, ACTION_DIM)) -> dict
     return {b"__ndarray__": True, b"data": data, b"dtype": "|O", b"shape": shape}
 
 
+# --- what openpi's example policies read (src/openpi/policies/{libero,droid,aloha}_policy.py) ---
+
+# The action dimension each example's output transform returns (LiberoOutputs: 7, DroidOutputs: 8,
+# AlohaOutputs: 14), and the image size the example clients send (resize_with_pad to 224x224).
+EXAMPLE_ACTION_DIMS = {"libero": 7, "droid": 8, "aloha": 14}
+EXAMPLE_IMAGE = (224, 224)
+ALOHA_CAMERAS = ("cam_high", "cam_low", "cam_left_wrist", "cam_right_wrist")  # AlohaInputs.EXPECTED_CAMERAS
+
+
+def _check_image(name: str, image, shape: tuple[int, ...]) -> None:
+    assert isinstance(image, np.ndarray), f"{name}: not an array but {type(image).__name__}"
+    assert image.dtype == np.uint8, f"{name}: dtype {image.dtype}, not uint8"
+    assert image.shape == shape, f"{name}: shape {image.shape}, not {shape}"
+
+
+def _check_vector(name: str, value, size: int) -> None:
+    assert isinstance(value, np.ndarray), f"{name}: not an array but {type(value).__name__}"
+    want = f"not float ({size},)"
+    assert value.dtype.kind == "f" and value.shape == (size,), f"{name}: {value.dtype} {value.shape}, {want}"
+
+
+def check_example_input(example: str, obs: dict) -> None:
+    """Raise AssertionError unless ``obs`` holds what openpi's example input transform reads, with the
+    keys, shapes and dtypes its example client sends (LiberoInputs, DroidInputs, AlohaInputs)."""
+    hwc, chw = (*EXAMPLE_IMAGE, 3), (3, *EXAMPLE_IMAGE)
+    assert isinstance(obs.get("prompt"), str), f"prompt: {obs.get('prompt')!r} is no string"
+    if example == "libero":
+        keys = {"observation/image", "observation/wrist_image", "observation/state", "prompt"}
+        assert set(obs) == keys, f"keys {sorted(obs)}, not {sorted(keys)}"
+        _check_image("observation/image", obs["observation/image"], hwc)
+        _check_image("observation/wrist_image", obs["observation/wrist_image"], hwc)
+        _check_vector("observation/state", obs["observation/state"], 8)
+    elif example == "droid":
+        images = ("observation/exterior_image_1_left", "observation/wrist_image_left")
+        keys = {*images, "observation/joint_position", "observation/gripper_position", "prompt"}
+        assert set(obs) == keys, f"keys {sorted(obs)}, not {sorted(keys)}"
+        for k in images:
+            _check_image(k, obs[k], hwc)
+        _check_vector("observation/joint_position", obs["observation/joint_position"], 7)
+        _check_vector("observation/gripper_position", obs["observation/gripper_position"], 1)
+    elif example == "aloha":
+        assert set(obs) == {"images", "state", "prompt"}, f"keys {sorted(obs)}, not ['images', 'prompt', 'state']"
+        images = obs["images"]
+        assert isinstance(images, dict) and "cam_high" in images, f"images: {images!r:.80} has no cam_high"
+        assert not set(images) - set(ALOHA_CAMERAS), f"images: {sorted(images)} not all in {ALOHA_CAMERAS}"
+        for k, image in images.items():
+            _check_image(f"images/{k}", image, chw)  # channels first: AlohaInputs rearranges "c h w -> h w c"
+        _check_vector("state", obs["state"], 14)
+    else:
+        raise AssertionError(f"no example {example!r}")
+
+
 @dataclass
 class OpenPIServer:
-    # ok, wrong_shape, nan, sleep, error, drop_once, drop_always, object_dtype; a connection to the
-    # path /BEHAVIOUR gets that behaviour instead, so one server can play several policies.
+    # ok, wrong_shape, nan, sleep, error, drop_once, drop_always, object_dtype, or one of openpi's
+    # examples (libero, droid, aloha): check the observation as that example's input transform reads
+    # it (a traceback reply if it does not hold) and answer with its action dimension (or
+    # ``reply_dim``). A connection to the path /BEHAVIOUR gets that behaviour instead, so one
+    # server can play several policies.
     behaviour: str = "ok"
     sleep_s: float = 1.0
     action_dim: int = ACTION_DIM
+    reply_dim: int | None = None
     metadata: dict = field(default_factory=lambda: {"action_dim": ACTION_DIM, "name": "test"})
     received: list = field(default_factory=list)
+    paths: list = field(default_factory=list)  # the path each received observation came by
+    replies: list = field(default_factory=list)  # the actions sent
     connections: int = 0
     port: int = 0
 
@@ -86,7 +144,22 @@ class OpenPIServer:
             while True:
                 obs = msgpack.unpackb(ws.recv(), object_hook=openpi_unpack)
                 self.received.append(obs)
+                self.paths.append(ws.request.path)
                 b = ws.request.path.strip("/") or self.behaviour
+                if b in EXAMPLE_ACTION_DIMS:
+                    try:
+                        check_example_input(b, obs)
+                    except AssertionError:
+                        ws.send(traceback.format_exc())  # as openpi's server answers a failed transform
+                        ws.close()
+                        return
+                    dim = self.reply_dim or EXAMPLE_ACTION_DIMS[b]
+                    image = obs.get("observation/image", obs.get("observation/exterior_image_1_left"))
+                    obs = {"observation/image": obs["images"]["cam_high"] if image is None else image}
+                    actions = openpi_actions(obs, dim)
+                    self.replies.append(actions)
+                    ws.send(msgpack.packb({"actions": actions}, default=openpi_pack))
+                    continue
                 if b == "drop_always" or (b == "drop_once" and self.connections == 1):
                     ws.close()
                     return
@@ -106,6 +179,7 @@ class OpenPIServer:
                     actions[2, 1] = np.nan
                 if b == "object_dtype":
                     actions = object_dtype_actions((HORIZON, self.action_dim))
+                self.replies.append(actions)
                 ws.send(msgpack.packb({"actions": actions, "server_timing": {"infer_ms": 1.0}}, default=openpi_pack))
         except ConnectionClosed:
             return

@@ -14,7 +14,7 @@ import time
 import msgpack
 import numpy as np
 import pytest
-from policy_servers import ACTION_DIM, HORIZON, openpi_actions, openvla_action
+from policy_servers import ACTION_DIM, EXAMPLE_ACTION_DIMS, HORIZON, check_example_input, openpi_actions, openvla_action
 
 from wpe.data.resize import resize_image
 from wpe.policies import remote
@@ -421,3 +421,134 @@ def test_hostile_reply_is_an_error_row_and_the_batch_goes_on(openpi_server, tmp_
     assert rows[bad].error.startswith("bad_reply: PolicyError: ")
     assert "refused an array in the actions: array dtype '|O' (object) is refused" in rows[bad].error
     assert len(openpi_server.received) > 2  # the good policy was asked every step, the bad one once
+
+
+# --- openpi's example servers: presets --------------------------------------------------
+
+SIM_STATE = np.linspace(-1.0, 1.0, 39, dtype=np.float32)  # as long as Meta-World's observation vector
+
+
+def _main_view(preset: str, obs: dict) -> np.ndarray:
+    if preset == "aloha":
+        return obs["images"]["cam_high"].transpose(1, 2, 0)
+    return obs["observation/image" if preset == "libero" else "observation/exterior_image_1_left"]
+
+
+def _state(preset: str, obs: dict) -> np.ndarray:
+    if preset == "droid":
+        return np.concatenate([obs["observation/joint_position"], obs["observation/gripper_position"]])
+    return obs["state" if preset == "aloha" else "observation/state"]
+
+
+@pytest.mark.parametrize("preset", ["libero", "droid", "aloha"])
+def test_openpi_presets_give_what_the_example_input_transforms_read(openpi_server, preset):
+    dim = EXAMPLE_ACTION_DIMS[preset]
+    with make_policy(f"openpi:{openpi_server.url}/{preset}?preset={preset}&timeout=10", action_dim=dim) as policy:
+        with_state = policy.act(FRAMES, "pick up the cube", SIM_STATE)  # Meta-World: its state
+        without = policy.act(FRAMES, "pick up the cube")  # the world model: no state
+    assert with_state.shape == without.shape == (HORIZON, dim)  # no traceback reply: the checks held
+    first, second = openpi_server.received
+    for obs in first, second:
+        check_example_input(preset, obs)
+        np.testing.assert_array_equal(_main_view(preset, obs), resize_image(FRAMES[-1], (224, 224), pad=True))
+    size = {"libero": 8, "droid": 8, "aloha": 14}[preset]
+    np.testing.assert_array_equal(_state(preset, first), SIM_STATE[:size])  # the first values of the env's state
+    np.testing.assert_array_equal(_state(preset, second), np.zeros(size))  # zeros of the preset's size
+    wrist = {"libero": "observation/wrist_image", "droid": "observation/wrist_image_left"}
+    for image in [first[wrist[preset]]] if preset in wrist else first["images"].values():
+        if image is not first.get("images", {}).get("cam_high"):
+            assert not image.any()  # cameras the environment does not render: black by default
+
+
+def test_openpi_preset_options_can_be_overridden(openpi_server):
+    spec = (
+        f"openpi:{openpi_server.url}?preset=aloha&fill=copy&cameras=images/cam_left_wrist,images/cam_low:zeros"
+        "&resize=none&layout=hwc&state_key=state&extra=robot:aloha,episode:3"
+    )
+    with make_policy(spec) as policy:
+        policy.act(FRAMES, "fold", SIM_STATE[:5])
+        policy.act(FRAMES, "fold")
+    with_state, without = openpi_server.received
+    assert set(with_state) == {"images", "state", "prompt", "robot", "episode"}
+    assert with_state["robot"] == "aloha" and with_state["episode"] == 3
+    images = with_state["images"]
+    assert set(images) == {"cam_high", "cam_left_wrist", "cam_low"}
+    np.testing.assert_array_equal(images["cam_high"], FRAMES[-1])  # not resized, channels last
+    np.testing.assert_array_equal(images["cam_left_wrist"], FRAMES[-1])  # fill=copy
+    assert images["cam_low"].shape == FRAMES[-1].shape and not images["cam_low"].any()  # :zeros
+    np.testing.assert_array_equal(with_state["state"], SIM_STATE[:5])  # a bare key: the state as it is
+    assert "state" not in without  # ... and none where the environment has none
+
+
+def test_openpi_without_preset_is_unchanged(openpi_server):
+    with make_policy(f"openpi:{openpi_server.url}") as policy:
+        policy.act(FRAMES, "x", STATE)
+    assert set(openpi_server.received[0]) == {"observation/image", "observation/state", "prompt"}
+
+
+@pytest.mark.parametrize(
+    "query, message",
+    [
+        ("preset=pi0", "preset: unknown preset 'pi0'; expected one of ['aloha', 'droid', 'libero']"),
+        ("fill=black", "fill: expected one of ['zeros', 'copy'], got 'black'"),
+        ("cameras=wrist:grey", "cameras: fill of 'wrist' must be one of ['zeros', 'copy'], got 'grey'"),
+        ("cameras=:zeros", "cameras: empty key"),
+        ("layout=nchw", "layout: expected one of ['hwc', 'chw'], got 'nchw'"),
+        ("state_key=s:x", "state_key: size of 's' must be a positive int, got 'x'"),
+        ("state_key=s:0", "state_key: size of 's' must be a positive int, got '0'"),
+        ("state_key=a:3,b", "state_key: expected one KEY (the state as it is) or KEY:N,KEY:N,..."),
+        ("extra=robot", "extra: 'robot' has no value"),
+        ("preset=libero&cameras=prompt", "key(s) ['prompt'] are given twice"),
+        ("preset=aloha&state_key=images:3", "nest: key 'images' names a map that other keys nest under"),
+        ("preset=aloha&extra=images//x:1", "nest: key 'images//x' has an empty part between separators '/'"),
+        ("nest=", "nest: expected a separator such as '/' or none, got ''"),
+        ("preset=aloha&extra=images/cam_high/x:1", "nest: key 'images/cam_high/x' nests under 'images/cam_high'"),
+        ("preset=droid&resize=big", "resize must be N or HxW"),
+        ("preset=libero&wrist_key=x", "unknown option(s) ['wrist_key']"),
+    ],
+)
+def test_openpi_bad_options_are_refused(query, message):
+    with pytest.raises(PolicyError, match=re.escape(message)) as info:
+        make_policy(f"openpi:ws://127.0.0.1:1?{query}")
+    assert info.value.reason == "bad_spec"
+
+
+def test_evaluation_passes_the_simulator_state_to_openpi(openpi_server, tmp_path):
+    """Meta-World's state reaches the server as it is (a bare state_key) and, with the LIBERO preset,
+    as its first 8 values, step by step: replaying the server's replies in a fresh simulator gives
+    back every state the server received."""
+    from wpe.evaluation.evaluate import EvalConfig, evaluate
+    from wpe.sim.metaworld import MetaWorldSim
+    from wpe.sim.vector import MetaWorldVectorEnv
+
+    openpi_server.action_dim = openpi_server.reply_dim = MetaWorldSim.action_dim
+    full = f"openpi:{openpi_server.url}/ok?preset=libero&state_key=observation/state&timeout=20"
+    libero = f"openpi:{openpi_server.url}/libero?preset=libero&timeout=20"
+    cfg = EvalConfig(policies=(full, libero), tasks=("reach-v3",), episodes=1, max_steps=12, batch_size=2, frame_skip=1)
+    summary = evaluate(cfg, tmp_path / "s.db", progress=False)
+    assert summary.ran == 2 and summary.errors == 0
+    for path, size in ("/ok", 39), ("/libero", 8):
+        calls = [j for j, p in enumerate(openpi_server.paths) if p == path]
+        env = MetaWorldVectorEnv(1, "reach-v3", frame_skip=1, max_steps=12, resolution=cfg.resolution, fovy=cfg.fovy)
+        try:
+            env.reset(seed=[cfg.seed])
+            expected = []
+            while not env.done.all():
+                expected.append(env.state(0))
+                env.step([openpi_server.replies[calls[len(expected) - 1]]])
+        finally:
+            env.close()
+        assert len(calls) == len(expected) == 3  # chunks of 5 over 12 steps
+        for j, state in zip(calls, expected):
+            got = openpi_server.received[j]["observation/state"]
+            assert got.shape == (size,) and got.dtype == np.float32
+            np.testing.assert_array_equal(got, state[:size])
+        assert len(np.unique([openpi_server.received[j]["observation/state"][0] for j in calls])) > 1  # it moved
+
+
+def test_world_model_env_has_no_state():
+    from wpe.rollout.base import RolloutVectorEnv
+    from wpe.rollout.env import WorldModelEnv
+
+    assert WorldModelEnv.state is RolloutVectorEnv.state  # the world model keeps no proprioception
+    assert RolloutVectorEnv.state(None, 0) is None

@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import argparse
+import signal
+import sys
+import threading
 
 from wpe.cli.args import comma_list
 from wpe.cli.data import format_summary
@@ -46,7 +49,14 @@ def run(args: argparse.Namespace) -> int:
         workers=args.workers,
         masks=not args.no_masks,
     )
-    result = collect(cfg, args.out)
+    if threading.current_thread() is threading.main_thread():
+        # SIGTERM as an exception, so collect() stops its workers on the way out (as for Ctrl-C).
+        previous = signal.signal(signal.SIGTERM, lambda signum, frame: sys.exit(128 + signum))
+    try:
+        result = collect(cfg, args.out)
+    finally:
+        if threading.current_thread() is threading.main_thread():
+            signal.signal(signal.SIGTERM, previous)
     print(
         f"collected {result.collected} episodes ({result.skipped} already present), "
         f"{result.frames} frames in {result.seconds:.1f} s"

@@ -4,9 +4,11 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 
-from wpe.data import open_dataset
+from wpe.data import Dataset, open_dataset
 from wpe.data.native import convert
+from wpe.errors import DatasetError
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -16,6 +18,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     info = dsub.add_parser("info", help="print episodes, frames, resolution, action stats, tasks, success rate")
     info.add_argument("path", help="dataset directory (native, mp4+npz, LeRobot) or HDF5 file")
     info.add_argument("--json", action="store_true", help="print the summary as JSON")
+    info.add_argument(
+        "--check",
+        action="store_true",
+        help="decode every episode fully (slow) and exit 1 if any is bad; without it only cheap checks run",
+    )
     info.set_defaults(func=run_info)
 
     conv = dsub.add_parser("convert", help="write any supported dataset in the native format")
@@ -25,6 +32,11 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--size",
         type=int,
         help="resize frames (and masks) to SIZE x SIZE pixels, e.g. 64 for the cpu world-model preset",
+    )
+    conv.add_argument(
+        "--skip-bad",
+        action="store_true",
+        help="leave out episodes that cannot be read (listing each and why) instead of stopping at the first",
     )
     conv.set_defaults(func=run_convert)
 
@@ -58,13 +70,54 @@ def format_summary(s: dict) -> str:
     return "\n".join(lines)
 
 
+def _one_line(text: str) -> str:
+    return " ".join(text.split())
+
+
+def find_problems(ds: Dataset, full: bool) -> list[tuple[str, str]]:
+    """(episode id, problem) for each bad episode: cheap checks, or with ``full`` a complete load."""
+    problems = []
+    for eid in ds.episode_ids():
+        if full:
+            try:
+                ds.load(eid)
+                problem = None
+            except Exception as e:  # any failure to read an episode is what --check reports
+                problem = str(e) if isinstance(e, DatasetError) else f"{type(e).__name__}: {e}"
+        else:
+            problem = ds.quick_check(eid)
+        if problem:
+            problems.append((eid, _one_line(problem)))
+    return problems
+
+
 def run_info(args: argparse.Namespace) -> int:
-    summary = open_dataset(args.path).summary()
-    print(json.dumps(summary, indent=2) if args.json else format_summary(summary))
+    ds = open_dataset(args.path)
+    summary = ds.summary()
+    problems = find_problems(ds, full=args.check)
+    if args.json:
+        summary["problems"] = [{"episode_id": e, "problem": p} for e, p in problems]
+        print(json.dumps(summary, indent=2))
+    else:
+        print(format_summary(summary))
+    for eid, problem in problems:
+        print(f"wpe: warning: episode {eid}: {problem}", file=sys.stderr)
+    if not args.check:
+        return 0
+    if problems:
+        print(f"wpe: error: {len(problems)} of {len(ds)} episodes are bad", file=sys.stderr)
+        return 1
+    if not args.json:
+        print(f"checked {len(ds)} episodes: all good")
     return 0
 
 
 def run_convert(args: argparse.Namespace) -> int:
-    out = convert(open_dataset(args.src), args.dst, progress=True, size=args.size)
+    skipped: list[tuple[str, str]] | None = [] if args.skip_bad else None
+    out = convert(open_dataset(args.src), args.dst, progress=True, size=args.size, skipped=skipped)
     print(format_summary(out.summary()))
+    for eid, why in skipped or []:
+        print(f"skipped {eid}: {_one_line(why)}")
+    if skipped:
+        print(f"{len(skipped)} bad episodes left out")
     return 0

@@ -82,6 +82,12 @@ class Dataset(abc.ABC):
     @abc.abstractmethod
     def load(self, episode_id: str) -> Episode: ...
 
+    def quick_check(self, episode_id: str) -> str | None:
+        """A problem with the episode found without decoding its video (NaN actions, a
+        frame/action count mismatch, an unreadable file), or None. Readers that cannot tell
+        cheaply return None; ``load`` is the full check."""
+        return None
+
     def episode_ids(self, split: str | None = None) -> list[str]:
         return [r.episode_id for r in self.records() if split is None or r.split == split]
 
@@ -178,6 +184,10 @@ class ConcatDataset(Dataset):
     def load(self, episode_id: str) -> Episode:
         part, inner = self.locate(episode_id)
         return part.load(inner)
+
+    def quick_check(self, episode_id: str) -> str | None:
+        part, inner = self.locate(episode_id)
+        return part.quick_check(inner)
 
 
 def _pool_stats(parts: Sequence[Dataset]) -> dict[str, list[float]]:

@@ -14,6 +14,7 @@ episode cut short by a crash are ignored and rewritten by the next run.
 from __future__ import annotations
 
 import json
+import shutil
 from dataclasses import asdict, replace
 from pathlib import Path
 
@@ -21,7 +22,7 @@ import numpy as np
 from tqdm import tqdm
 
 from wpe.data.dataset import Dataset, DatasetInfo, EpisodeRecord, action_stats
-from wpe.data.episode import Episode
+from wpe.data.episode import Episode, first_non_finite
 from wpe.data.resize import resize_image, resize_masks
 from wpe.data.video import read_video, video_info, write_video
 from wpe.errors import DatasetError
@@ -179,12 +180,37 @@ class NativeDataset(Dataset):
             path=mp4,
         )
 
+    def quick_check(self, episode_id: str) -> str | None:
+        mp4, npz = episode_paths(self.path, episode_id)
+        try:
+            a = _load_npz(npz)[ACTIONS_KEY]
+            if (bad := first_non_finite(a)) is not None:
+                t, d = bad
+                return f"non-finite action value {a[t, d]} at step {t}, dim {d} ({npz})"
+            if a.shape[1] != self._info.action_dim:
+                return f"action dim {a.shape[1]}, expected {self._info.action_dim} ({npz})"
+            frames = video_info(mp4)["frames"]  # from the container header; 0 if it does not say
+        except DatasetError as e:
+            return str(e)
+        if frames and frames != len(a):
+            return f"frame/action count mismatch: video has {frames} frames, {len(a)} actions ({mp4})"
+        return None
 
-def write_episode_files(root: str | Path, episode_id: str, episode: Episode, fps: float) -> EpisodeRecord:
-    """Write one episode's mp4 and npz atomically; return its record (not yet committed)."""
+
+def write_episode_files(
+    root: str | Path, episode_id: str, episode: Episode, fps: float, video: Path | None = None
+) -> EpisodeRecord:
+    """Write one episode's mp4 and npz atomically; return its record (not yet committed).
+
+    ``video``: an mp4 already holding exactly ``episode.frames``, copied instead of re-encoding.
+    """
     root = Path(root)
     mp4, npz = episode_paths(root, episode_id)
-    write_video(mp4, episode.frames, fps)
+    if video is None:
+        write_video(mp4, episode.frames, fps)
+    else:
+        with atomic_path(mp4, suffix=".mp4") as tmp:
+            shutil.copyfile(video, tmp)
     arrays: dict[str, np.ndarray] = {
         ACTIONS_KEY: episode.actions.astype(np.float32),
         "instruction": np.array(episode.instruction),
@@ -279,12 +305,22 @@ class NativeWriter:
         )
 
 
-def convert(src: Dataset, dst: str | Path, progress: bool = False, size: int | None = None) -> NativeDataset:
+def convert(
+    src: Dataset,
+    dst: str | Path,
+    progress: bool = False,
+    size: int | None = None,
+    skipped: list[tuple[str, str]] | None = None,
+) -> NativeDataset:
     """Write any dataset in the native format, keeping ids and splits; re-running resumes.
 
     ``size`` resizes frames (antialiased) and masks (nearest) to size x size, e.g. 256-pixel
     robot video to the 64 pixels the CPU world-model preset takes; non-square frames are
     refused rather than distorted.
+
+    A bad episode raises DatasetError, unless ``skipped`` is a list: then the episode is left
+    out and ``(episode id, reason)`` appended to it. A native source episode whose frames need
+    no resize has its video file copied, not re-encoded (each H.264 pass loses detail).
     """
     base = src.info.to_json()
     if size is not None:
@@ -296,17 +332,30 @@ def convert(src: Dataset, dst: str | Path, progress: bool = False, size: int | N
                 f"frames are {base['height']}x{base['width']}; resizing to {size}x{size} would distort them",
                 "size",
             )
+        resize = size != base["height"]
         base.update(height=size, width=size)
+    else:
+        resize = False
     writer = NativeWriter(dst, DatasetInfo(**{**base, "action_stats": {}}))
     for rec in tqdm(src.records(), desc="convert", unit="ep", disable=not progress):
         eid = rec.episode_id if "/" in rec.episode_id else f"{rec.split}/{rec.episode_id}"
-        if not writer.has(eid):
+        if writer.has(eid):
+            continue
+        try:
             episode = src.load(rec.episode_id)
-            if size is not None:
-                episode = replace(
-                    episode,
-                    frames=resize_image(episode.frames, (size, size)),
-                    masks=None if episode.masks is None else resize_masks(episode.masks, (size, size)),
-                )
-            writer.add(eid, episode)
+        except DatasetError as e:
+            if skipped is None:
+                raise
+            skipped.append((rec.episode_id, str(e)))
+            continue
+        video = None
+        if resize:
+            episode = replace(
+                episode,
+                frames=resize_image(episode.frames, (size, size)),
+                masks=None if episode.masks is None else resize_masks(episode.masks, (size, size)),
+            )
+        elif isinstance(src.locate(rec.episode_id)[0], NativeDataset) and episode.path is not None:
+            video = episode.path  # decoded above (so checked), copied bit for bit below
+        writer.commit(write_episode_files(writer.root, eid, episode, writer.info.fps, video=video))
     return writer.finalize()

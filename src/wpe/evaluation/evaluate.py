@@ -20,7 +20,6 @@ Policy and reward specs are scrubbed of credentials wherever they are stored or 
 from __future__ import annotations
 
 import hashlib
-import itertools
 import re
 import time
 from collections.abc import Iterable, Iterator
@@ -234,11 +233,14 @@ class Evaluator:
 
     # --- episodes --------------------------------------------------------------------------
 
-    def _chunk(self, policy: Policy, frames: np.ndarray, instruction: str, k: int) -> np.ndarray:
-        """Ask until the actions fill whole world-model frames (a multiple of the frame skip)."""
+    def _chunk(
+        self, policy: Policy, frames: np.ndarray, instruction: str, k: int, state: np.ndarray | None = None
+    ) -> np.ndarray:
+        """Ask until the actions fill whole world-model frames (a multiple of the frame skip); ``state``
+        is the env's proprioceptive state (None in the world model)."""
         parts, n = [], 0
         for _ in range(self.cfg.max_calls):
-            a = validate_actions(policy.act(frames, instruction), self.action_dim, policy.name)
+            a = validate_actions(policy.act(frames, instruction, state), self.action_dim, policy.name)
             parts.append(a)
             n += len(a)
             if n % k == 0:
@@ -278,7 +280,7 @@ class Evaluator:
                     start = time.perf_counter()
                     try:
                         frames = np.stack(history[i][-self.cfg.history :])
-                        chunks[i] = self._chunk(policies[i], frames, instructions[i], k)
+                        chunks[i] = self._chunk(policies[i], frames, instructions[i], k, env.state(i))
                     except Exception as exc:
                         errors[i] = _reason(exc)
                         env.stop([i])
@@ -447,22 +449,24 @@ class Evaluator:
         rejudge = [stored[k] for k, _ in pending if self._rejudgeable(stored.get(k))]
         again = {r.key for r in rejudge}
         pending = [(k, i) for k, i in pending if k not in again]
-        results = itertools.chain(
-            (self.rejudge(row) for row in rejudge),
-            (result for task, batch in self._batches(pending) for result in self.run_batch(task, batch)),
-        )
         ran = errors = 0
         reasons: dict[str, int] = {}
+        elsewhere: dict[str, int] = {}  # episodes another live evaluation of this store has claimed
         total = len(pending) + len(rejudge)
-        with tqdm(total=total, desc=f"evaluate {self.cfg.env}", unit="ep", disable=not self.progress) as bar:
-            for result in results:
-                self.store.record(result)
-                ran += 1
-                if result.status == "error":
-                    errors += 1
-                    reason = (result.error or "").split(":", 1)[0]
-                    reasons[reason] = reasons.get(reason, 0) + 1
-                bar.update()
+        try:
+            with tqdm(total=total, desc=f"evaluate {self.cfg.env}", unit="ep", disable=not self.progress) as bar:
+                for result in self._claimed(rejudge, pending, bar, elsewhere):
+                    self.store.record(result)
+                    ran += 1
+                    if result.status == "error":
+                        errors += 1
+                        reason = (result.error or "").split(":", 1)[0]
+                        reasons[reason] = reasons.get(reason, 0) + 1
+                    bar.update()
+        finally:
+            self.store.release_claims()
+        if elsewhere:
+            _note_elsewhere(self.store.path, self.cfg.run_id, elsewhere)
         return Summary(
             self.cfg.env,
             scrub_spec(self.cfg.reward),
@@ -473,6 +477,30 @@ class Evaluator:
             reasons,
             rejudged=len(rejudge),
         )
+
+    def _claimed(
+        self, rejudge: list[EpisodeResult], pending: list[tuple[EpisodeKey, int]], bar: tqdm, elsewhere: dict[str, int]
+    ) -> Iterator[EpisodeResult]:
+        """The results of the episodes this process claims in the store, batch by batch (each claim
+        is one transaction, just before its batch runs): evaluations of one store started together
+        split its work, and an episode another live one claimed is left to it (counted in
+        ``elsewhere`` by holder) and taken off the progress bar."""
+
+        def claim(entries: list[tuple[EpisodeKey, int]]) -> list[tuple[EpisodeKey, int]]:
+            claimed, others = self.store.claim(entries, self.cfg.retry_errors)
+            for holder, n in others.items():
+                elsewhere[holder] = elsewhere.get(holder, 0) + n
+            if skipped := len(entries) - len(claimed):
+                bar.total -= skipped
+                bar.refresh()
+            return claimed
+
+        for row in rejudge:
+            if claim([(row.key, row.episode_index)]):
+                yield self.rejudge(row)
+        for task, batch in self._batches(pending):
+            if claimed := claim(batch):
+                yield from self.run_batch(task, claimed)
 
     def _batches(self, pending: list[tuple[EpisodeKey, int]]) -> Iterable[tuple[str, list[tuple[EpisodeKey, int]]]]:
         """Batches of one task each (a Meta-World env holds one scene per rollout), near-equal in size."""
@@ -506,6 +534,17 @@ class Evaluator:
             self._sims.clear()
             if self._reward is not None:
                 self._reward.close()
+
+
+def _note_elsewhere(store: Path, run_id: str, elsewhere: dict[str, int]) -> None:
+    import sys
+
+    holders = ", ".join(f"{n} by {holder}" for holder, n in sorted(elsewhere.items()))
+    print(
+        f"wpe: note: {sum(elsewhere.values())} episodes of run {run_id!r} were left to another evaluation "
+        f"of {store} that holds them ({holders}); they are stored there as it finishes them",
+        file=sys.stderr,
+    )
 
 
 def evaluate(cfg: EvalConfig, store_path: str | Path, progress: bool = True) -> Summary:

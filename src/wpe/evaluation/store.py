@@ -22,10 +22,15 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
+import socket
 import sqlite3
+import threading
 import time
 import urllib.parse
+import uuid
 from collections.abc import Callable, Iterable, Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass, field, replace
 from datetime import UTC, datetime
 from pathlib import Path
@@ -65,7 +70,17 @@ CREATE TABLE IF NOT EXISTS settings (
     run_id TEXT NOT NULL, env TEXT NOT NULL, reward TEXT NOT NULL, value TEXT NOT NULL,
     UNIQUE (run_id, env, reward)
 );
+CREATE TABLE IF NOT EXISTS claims (
+    run_id TEXT NOT NULL, policy TEXT NOT NULL, task TEXT NOT NULL, seed INTEGER NOT NULL,
+    env TEXT NOT NULL, reward TEXT NOT NULL,
+    owner TEXT NOT NULL, pid INTEGER NOT NULL, host TEXT NOT NULL, heartbeat REAL NOT NULL,
+    UNIQUE ({", ".join(_KEY)})
+);
 """
+# A claim whose owner's heartbeat is older than this is taken over (its process is gone or
+# hung); on the owner's own host a claim is taken over as soon as its process is gone.
+CLAIM_TTL_S = 600.0
+HEARTBEAT_S = 30.0
 # An error row gives way to a later ok row for the same key (a retry); nothing else is
 # ever overwritten, which keeps restarts and merges idempotent.
 _UPSERT = f"""
@@ -160,6 +175,10 @@ class ResultStore:
         except sqlite3.DatabaseError as exc:
             raise StoreError(f"{self.path}: not a usable results store ({exc})") from None
         self._db.row_factory = sqlite3.Row
+        # Who claims episodes through this store (see ``claim``).
+        self._owner, self._host = uuid.uuid4().hex, socket.gethostname()
+        self._beat: threading.Thread | None = None
+        self._stop = threading.Event()
         try:
             version = self._db.execute("PRAGMA user_version").fetchone()[0]
             if version > SCHEMA_VERSION:
@@ -187,8 +206,24 @@ class ResultStore:
         if self.readonly:
             raise StoreError(f"{self.path}: the store was opened read-only")
 
+    @contextmanager
+    def _tx(self, immediate: bool = False) -> Iterator[None]:
+        """One write transaction; ``immediate`` takes the write lock before reading, so what it
+        reads cannot change before it writes. SQLite's own failures (disk full, a read-only file,
+        locked past the timeout) become a StoreError naming the store."""
+        try:
+            if immediate:
+                self._db.execute("BEGIN IMMEDIATE")
+            with self._db:
+                yield
+        except sqlite3.OperationalError as exc:
+            raise StoreError(f"{self.path}: {exc}") from None
+
     def close(self) -> None:
-        self._db.close()
+        try:
+            self.release_claims()
+        finally:
+            self._db.close()
 
     def __enter__(self) -> ResultStore:
         return self
@@ -202,7 +237,7 @@ class ResultStore:
         """Record (key, episode_index) pairs as planned; returns how many were new."""
         self._writing()
         rows = [(k.run_id, k.policy, k.task, k.seed, k.env, k.reward, int(i)) for k, i in entries]
-        with self._db:
+        with self._tx():
             before = self._db.total_changes
             self._db.executemany(f"INSERT OR IGNORE INTO plan VALUES ({', '.join('?' * 7)})", rows)
             return self._db.total_changes - before
@@ -218,7 +253,7 @@ class ResultStore:
         reward = scrub_spec(reward)  # as the episode keys store it
         settings = json.loads(json.dumps(settings))
         value = json.dumps(settings, sort_keys=True)
-        with self._db:
+        with self._tx():
             self._db.execute("INSERT OR IGNORE INTO settings VALUES (?, ?, ?, ?)", (run_id, env, reward, value))
         row = self._db.execute(
             "SELECT value FROM settings WHERE run_id = ? AND env = ? AND reward = ?", (run_id, env, reward)
@@ -252,13 +287,91 @@ class ResultStore:
         done = self.done(run_id, include_errors=not retry_errors)
         return [(k, i) for k, i in self.planned(run_id) if k not in done]
 
+    # --- claims: evaluations of one store split its work -------------------------------
+
+    def claim(
+        self, entries: Iterable[tuple[EpisodeKey, int]], retry_errors: bool = False
+    ) -> tuple[list[tuple[EpisodeKey, int]], dict[str, int]]:
+        """Claim, for this store object, the planned ``entries`` that are not stored yet (with
+        ``retry_errors``, errored ones count as not stored) and that no other live process holds,
+        in one transaction: two processes evaluating one store split its episodes, none run twice.
+        Returns the entries claimed and, for the rest still to run, who holds them
+        (``{"pid N on HOST": count}``). A claim is held until ``release_claims`` (or ``close``);
+        one whose process is gone (on this host: no such pid; elsewhere: no heartbeat for
+        CLAIM_TTL_S) is taken over, so a killed run never blocks a later one."""
+        self._writing()
+        entries = list(entries)
+        if not entries:
+            return [], {}
+        now, pid = time.time(), os.getpid()
+        run_ids = sorted({k.run_id for k, _ in entries})
+        with self._tx(immediate=True):
+            held: dict[EpisodeKey, str] = {}
+            done: set[EpisodeKey] = set()
+            for run_id in run_ids:
+                for r in self._db.execute("SELECT * FROM claims WHERE run_id = ?", (run_id,)):
+                    if r["owner"] != self._owner and not self._stale(r, now, pid):
+                        held[EpisodeKey(*(r[c] for c in _KEY))] = f"pid {r['pid']} on {r['host']}"
+                done |= self.done(run_id, include_errors=not retry_errors)
+            mine = [(k, i) for k, i in entries if k not in done and k not in held]
+            self._db.executemany(
+                f"INSERT OR REPLACE INTO claims VALUES ({', '.join('?' * 10)})",
+                [(*(getattr(k, c) for c in _KEY), self._owner, pid, self._host, now) for k, _ in mine],
+            )
+            self._db.execute("UPDATE claims SET heartbeat = ? WHERE owner = ?", (now, self._owner))
+        others: dict[str, int] = {}
+        for k, _ in entries:
+            if k in held and k not in done:
+                others[held[k]] = others.get(held[k], 0) + 1
+        if mine and self._beat is None:
+            self._stop.clear()
+            self._beat = threading.Thread(target=self._heartbeat, name="wpe-store-heartbeat", daemon=True)
+            self._beat.start()
+        return mine, others
+
+    def release_claims(self) -> None:
+        """Give up this store object's claims (stored or not): a later run takes what is left."""
+        if self._beat is not None:
+            self._stop.set()
+            self._beat.join()
+            self._beat = None
+        if self.readonly:
+            return
+        try:
+            with self._db:
+                self._db.execute("DELETE FROM claims WHERE owner = ?", (self._owner,))
+        except sqlite3.Error:  # e.g. disk full: the claims of a gone process are taken over anyway
+            pass
+
+    def _stale(self, row: sqlite3.Row, now: float, pid: int) -> bool:
+        if now - row["heartbeat"] > CLAIM_TTL_S:
+            return True
+        if row["host"] != self._host:
+            return False
+        # On this host: its process is gone, or it is this very process under another store
+        # object (an earlier run in this process that did not release).
+        return row["pid"] == pid or not _alive(row["pid"])
+
+    def _heartbeat(self) -> None:
+        """Keep this object's claims fresh (a thread with its own connection) until released."""
+        db = sqlite3.connect(_uri(self.path), uri=True, timeout=60.0)
+        try:
+            while not self._stop.wait(HEARTBEAT_S):
+                try:
+                    with db:
+                        db.execute("UPDATE claims SET heartbeat = ? WHERE owner = ?", (time.time(), self._owner))
+                except sqlite3.Error:  # a missed beat; the next one tries again
+                    pass
+        finally:
+            db.close()
+
     # --- episodes ---------------------------------------------------------------------
 
     def record(self, result: EpisodeResult) -> bool:
         """Store one finished episode in its own transaction. Returns False when the key is
         already stored (a duplicate), True when inserted or when it replaced an error row."""
         self._writing()
-        with self._db:
+        with self._tx():
             cur = self._db.execute(_UPSERT.format(source=f"VALUES ({', '.join('?' * len(_COLUMNS))})"), _row(result))
             return cur.rowcount > 0
 
@@ -336,7 +449,7 @@ class ResultStore:
             ResultStore(src, readonly=True).close()  # checks the file is a store of a schema we read
             self._db.execute("ATTACH DATABASE ? AS src", (_readonly_uri(src),))
             try:
-                with self._db:
+                with self._tx():
                     self._db.execute("INSERT OR IGNORE INTO plan SELECT * FROM src.plan")
                     self._db.execute("INSERT OR IGNORE INTO settings SELECT * FROM src.settings")
                     before = self._db.total_changes
@@ -372,6 +485,18 @@ def pool_outcomes(results: Iterable[EpisodeResult]) -> dict[tuple[str, str], lis
     for key in sorted(seen, key=lambda k: (k.policy, k.task, k.run_id, k.seed)):
         out.setdefault((key.policy, key.task), []).append(seen[key])
     return out
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # another user's live process
+        return True
+    except OSError:
+        return False
+    return True
 
 
 def _uri(path: Path) -> str:

@@ -21,14 +21,17 @@ Spec grammar (``make_policy``)::
 
 The options of each are the fields of its config dataclass: ``NoiseConfig`` and
 ``ChunkConfig`` (``wpe.policies.wrappers``), ``OpenPIConfig`` and ``HttpConfig``
-(``wpe.policies.remote``), ``ReplayConfig``, ``SweepConfig`` and ``RandomConfig``
-(``wpe.policies.openloop``) and ``BCPolicyConfig`` (``wpe.policies.bc``); an unknown option
+(``wpe.policies.remote``; ``openpi:``'s ``preset=libero|droid|aloha`` sets the options that send
+the observation of openpi's example server of that name, and options beside it override them),
+``ReplayConfig``, ``SweepConfig`` and ``RandomConfig`` (``wpe.policies.openloop``) and
+``BCPolicyConfig`` (``wpe.policies.bc``); an unknown option
 is refused with the valid list. Values are parsed as int, float, ``true``/``false``/``none``,
 else kept as strings. The scheme names above are reserved; ``py:`` forces an import path
 whose module has one of those names. Options in a URL's ``?query`` configure the client and
 are not sent to the server. Examples::
 
     noise(0.3,seed=1):chunk(4):openpi:ws://localhost:8000?resize=224x224&timeout=5
+    openpi:ws://gpu-box:8000?preset=droid&fill=copy         (presets: libero, droid, aloha)
     http:http://gpu-box:8000/act?unnorm_key=bridge_orig
     sweep:dim=2,amp=0.5,period=20
     bc:runs/bc/step-000300.safetensors?device=cpu

@@ -45,6 +45,7 @@ from wpe.policies.base import (
     Policy,
     PolicyError,
     configure,
+    parse_value,
     validate_actions,
 )
 from wpe.secrets import scrub_spec
@@ -219,18 +220,85 @@ def _newest_frame(frames: np.ndarray, size: tuple[int, int] | None, pad: bool) -
 
 # --- openpi websocket -------------------------------------------------------------------
 
+# The observations openpi's example servers expect (``examples/*/main.py`` and the input transforms
+# in ``src/openpi/policies/*_policy.py``): uint8 images resized with padding to 224x224, a float
+# state. Cameras our environments do not render are filled (``fill``); a state the environment
+# does not have (the world model) is zeros. Actions come back 7- (LIBERO), 8- (DROID) or 14-dim (ALOHA).
+OPENPI_PRESETS: dict[str, dict[str, Any]] = {
+    "libero": {
+        "image_key": "observation/image",
+        "cameras": "observation/wrist_image",
+        "state_key": "observation/state:8",
+        "layout": "hwc",
+        "resize": 224,
+        "nest": None,
+    },
+    "droid": {
+        "image_key": "observation/exterior_image_1_left",
+        "cameras": "observation/wrist_image_left",
+        "state_key": "observation/joint_position:7,observation/gripper_position:1",
+        "layout": "hwc",
+        "resize": 224,
+        "nest": None,
+    },
+    "aloha": {
+        "image_key": "images/cam_high",
+        "cameras": "images/cam_left_wrist,images/cam_right_wrist",
+        "state_key": "state:14",
+        "layout": "chw",
+        "resize": 224,
+        "nest": "/",
+    },
+}
+_FILLS = ("zeros", "copy")
+_LAYOUTS = ("hwc", "chw")
+
+
+def _items(option: str, text: Any) -> list[tuple[str, str | None]]:
+    """``KEY[:VALUE],KEY[:VALUE]`` -> [(KEY, VALUE or None)]; none or empty is no items."""
+    if text is None:
+        return []
+    out = []
+    for part in filter(None, (p.strip() for p in str(text).split(","))):
+        key, colon, value = part.partition(":")
+        if not key.strip():
+            raise ValueError(f"{option}: empty key in {text!r}; expected KEY or KEY:VALUE, comma-separated")
+        out.append((key.strip(), value.strip() if colon else None))
+    return out
+
 
 @dataclass
 class OpenPIConfig:
-    """How our observation maps onto the server's keys (defaults: openpi's LIBERO example).
+    """How our observation maps onto the server's keys.
 
-    ``state_key=none`` leaves the state out; ``resize`` is ``N`` or ``HxW``; ``timeout`` is
-    seconds per reply; the API key, if any, is read from the environment variable
+    ``preset`` (``libero``, ``droid``, ``aloha``) sets the options of openpi's example server of
+    that name (`OPENPI_PRESETS`); options given beside it override the preset's. Without a preset
+    the client sends the newest frame, the state and the prompt under openpi's LIBERO key names.
+
+    * ``image_key``: where the newest frame goes. ``cameras``: more image keys,
+      ``KEY[:zeros|copy],...``, filled with black or with a copy of the main view (default ``fill``).
+    * ``layout``: ``hwc`` or ``chw`` (channels first) for every image; images stay uint8.
+      ``resize`` is ``N`` or ``HxW`` (with ``pad``: keep the aspect ratio and pad with black).
+    * ``state_key``: ``KEY`` sends the environment's state as it is (left out where there is
+      none); ``KEY:N,KEY:N,...`` sends a float32 vector of the sizes' sum, split across those
+      keys in order: the environment's state cut or zero-padded to that size, zeros where there is
+      no state. ``none`` leaves the state out.
+    * ``extra``: constant fields, ``KEY:VALUE,...`` (values parsed like option values).
+    * ``nest``: a separator that makes keys nested maps (``nest=/``: ``images/cam_high`` is
+      ``{"images": {"cam_high": ...}}``); none sends flat keys.
+
+    ``timeout`` is seconds per reply; the API key, if any, is read from the environment variable
     ``api_key_env`` so it never appears in a spec.
     """
 
+    preset: str | None = None
     image_key: str = "observation/image"
+    cameras: str | None = None
+    fill: str = "zeros"
+    layout: str = "hwc"
     state_key: str | None = "observation/state"
+    extra: str | None = None
+    nest: str | None = None
     prompt_key: str = "prompt"
     actions_key: str = "actions"
     resize: int | str | None = None
@@ -241,9 +309,76 @@ class OpenPIConfig:
     action_dim: int | None = None
 
     def __post_init__(self) -> None:
+        if self.preset is not None and self.preset not in OPENPI_PRESETS:
+            raise ValueError(f"preset: unknown preset {self.preset!r}; expected one of {sorted(OPENPI_PRESETS)}")
         self.size = _size(self.resize)
         if self.timeout <= 0 or self.connect_timeout <= 0:
             raise ValueError(f"timeouts must be positive, got {self.timeout}, {self.connect_timeout}")
+        if self.fill not in _FILLS:
+            raise ValueError(f"fill: expected one of {list(_FILLS)}, got {self.fill!r}")
+        if str(self.layout).lower() not in _LAYOUTS:
+            raise ValueError(f"layout: expected one of {list(_LAYOUTS)}, got {self.layout!r}")
+        self.layout = str(self.layout).lower()
+        if self.nest is not None and (not isinstance(self.nest, str) or not self.nest):
+            raise ValueError(f"nest: expected a separator such as '/' or none, got {self.nest!r}")
+        self.image_key, self.prompt_key = str(self.image_key), str(self.prompt_key)
+        self.camera_fills: list[tuple[str, str]] = []
+        for key, fill in _items("cameras", self.cameras):
+            if fill is not None and fill not in _FILLS:
+                raise ValueError(f"cameras: fill of {key!r} must be one of {list(_FILLS)}, got {fill!r}")
+            self.camera_fills.append((key, fill or self.fill))
+        self.state_parts: list[tuple[str, int | None]] = []
+        for key, n in _items("state_key", self.state_key):
+            if n is not None and not (n.isdigit() and int(n) > 0):
+                raise ValueError(f"state_key: size of {key!r} must be a positive int, got {n!r}")
+            self.state_parts.append((key, None if n is None else int(n)))
+        sized = [n is not None for _, n in self.state_parts]
+        if sized and (any(sized) != all(sized) or (not any(sized) and len(sized) > 1)):
+            raise ValueError(
+                f"state_key: expected one KEY (the state as it is) or KEY:N,KEY:N,... (every key sized), "
+                f"got {self.state_key!r}"
+            )
+        self.state_size = sum(n for _, n in self.state_parts) if all(sized) and self.state_parts else None
+        self.extra_fields: dict[str, Any] = {}
+        for key, value in _items("extra", self.extra):
+            if value is None:
+                raise ValueError(f"extra: {key!r} has no value; expected KEY:VALUE, comma-separated")
+            self.extra_fields[key] = parse_value(value)
+        keys = [self.image_key, *(k for k, _ in self.camera_fills), *(k for k, _ in self.state_parts)]
+        keys += [*self.extra_fields, self.prompt_key]
+        if dup := sorted({k for k in keys if keys.count(k) > 1}):
+            raise ValueError(f"key(s) {dup} are given twice among image_key, cameras, state_key, extra, prompt_key")
+        _nest(dict.fromkeys(keys), self.nest)  # refuses a key that is both a field and a map
+
+
+def _nest(flat: dict[str, Any], sep: str | None) -> dict[str, Any]:
+    """``{"a/b": x}`` -> ``{"a": {"b": x}}`` with ``sep="/"``; flat keys as they are without one."""
+    if sep is None:
+        return dict(flat)
+    out: dict[str, Any] = {}
+    for key, value in flat.items():
+        *parents, leaf = key.split(sep)
+        node = out
+        for i, p in enumerate(parents):
+            node = node.setdefault(p, {})
+            if not isinstance(node, dict):
+                raise ValueError(f"nest: key {key!r} nests under {sep.join(parents[: i + 1])!r}, which is a field")
+        if not leaf or not all(parents):
+            raise ValueError(f"nest: key {key!r} has an empty part between separators {sep!r}")
+        if leaf in node:
+            raise ValueError(f"nest: key {key!r} names a map that other keys nest under")
+        node[leaf] = value
+    return out
+
+
+def openpi_config(opts: dict[str, Any], spec: str) -> OpenPIConfig:
+    """The config of an ``openpi:`` spec: its preset's options, overridden by those given."""
+    preset = opts.get("preset")
+    if preset is not None and preset not in OPENPI_PRESETS:
+        raise PolicyError(
+            spec, BAD_SPEC, f"preset: unknown preset {preset!r}; expected one of {sorted(OPENPI_PRESETS)}"
+        )
+    return configure(OpenPIConfig, {**OPENPI_PRESETS.get(preset, {}), **opts}, spec)
 
 
 class OpenPIPolicy(Policy):
@@ -329,11 +464,33 @@ class OpenPIPolicy(Policy):
     def reset(self, instruction: str, seed: int | None = None) -> None:
         """Nothing to do: openpi servers keep no per-episode state."""
 
+    def observation(self, frames: np.ndarray, instruction: str, state: np.ndarray | None = None) -> dict[str, Any]:
+        """The map sent to the server (see `OpenPIConfig`)."""
+        c = self.config
+        main = _newest_frame(frames, c.size, c.pad)
+        images = {c.image_key: main}
+        for key, fill in c.camera_fills:
+            images[key] = np.zeros_like(main) if fill == "zeros" else main.copy()
+        obs: dict[str, Any] = {
+            k: np.ascontiguousarray(v.transpose(2, 0, 1)) if c.layout == "chw" else v for k, v in images.items()
+        }
+        if c.state_size is not None:
+            vector = np.zeros(c.state_size, np.float32)
+            if state is not None:
+                s = np.asarray(state, dtype=np.float32).ravel()[: c.state_size]
+                vector[: len(s)] = s
+            offsets = np.cumsum([0] + [n for _, n in c.state_parts])
+            for (key, _), a, b in zip(c.state_parts, offsets[:-1], offsets[1:]):
+                obs[key] = vector[a:b].copy()
+        elif c.state_parts and state is not None:
+            obs[c.state_parts[0][0]] = np.asarray(state, dtype=np.float32)
+        obs.update(c.extra_fields)
+        obs[c.prompt_key] = instruction
+        return _nest(obs, c.nest)
+
     def act(self, frames: np.ndarray, instruction: str, state: np.ndarray | None = None) -> np.ndarray:
         c = self.config
-        obs: dict[str, Any] = {c.image_key: _newest_frame(frames, c.size, c.pad), c.prompt_key: instruction}
-        if c.state_key is not None and state is not None:
-            obs[c.state_key] = np.asarray(state, dtype=np.float32)
+        obs = self.observation(frames, instruction, state)
         reply = self._decode(self._roundtrip(msgpack_dumps(obs)), "actions")
         if c.actions_key not in reply:
             raise PolicyError(self.name, BAD_REPLY, f"reply has no {c.actions_key!r}; keys: {sorted(map(str, reply))}")
@@ -427,5 +584,5 @@ def build(scheme: str, spec: str, url: str, opts: dict[str, Any], ctx: dict[str,
         opts.setdefault("action_dim", ctx["action_dim"])
     name = scrub_spec(spec)
     if scheme == "openpi":
-        return OpenPIPolicy(url, configure(OpenPIConfig, opts, spec), name)
+        return OpenPIPolicy(url, openpi_config(opts, spec), name)
     return HttpPolicy(url, configure(HttpConfig, opts, spec), name)

@@ -36,6 +36,8 @@ Info (arrays of length B): ``instruction`` (object), ``seed``, ``step`` (raw ste
 clipped to the valid range in this step), ``clipped_total`` (since reset), ``active`` (the
 rollout advanced in this step or was reset by this call). Each environment may add its own keys
 (Meta-World: ``success``, ``success_any``, ``state``, ``task``; world model: ``episode_id``).
+``state(i)`` gives rollout i's current proprioceptive state where the environment has one (Meta-World:
+its 39-dim observation vector), else None (the world model), so a loop passes it to policies alike.
 
 Bad input raises `RolloutError` naming the environment and the rollout: wrong action shape,
 NaN/inf actions, a chunk that is not a multiple of k, step before reset, reset without
@@ -165,6 +167,11 @@ class RolloutVectorEnv(VectorEnv):
 
     def _extra_info(self) -> dict[str, np.ndarray]:
         return {}
+
+    def state(self, index: int) -> np.ndarray | None:
+        """float32 (S,): rollout ``index``'s current proprioceptive state, for policies that read one
+        (``Policy.act(..., state)``), or None where the environment has none (the world model)."""
+        return None
 
     def video(self, index: int) -> np.ndarray:
         """uint8 (T, H, W, 3): rollout ``index`` at world-model frame rate, first observation first."""

@@ -11,7 +11,7 @@ applies anyway) and counted.
 its first frame; passing those frames to ``WorldModelEnv.reset(options={"frames": obs})``
 starts the world model from the same images. Extra info keys: ``success`` (any raw step of
 this env step succeeded), ``success_any`` (at any step since reset), ``state`` (B, 39)
-simulator states (what scripted experts read), ``task``. `video` gives the frames at
+simulator states (what scripted experts read; ``state(i)`` gives rollout i's), ``task``. `video` gives the frames at
 world-model frame rate; `video(i, raw=True)` every raw step's frame; `masks` the
 segmentation masks where ``masks=True``.
 """
@@ -135,6 +135,11 @@ class MetaWorldVectorEnv(RolloutVectorEnv):
             "state": self._state.copy(),
             "task": np.array(self.tasks, dtype=object),
         }
+
+    def state(self, index: int) -> np.ndarray:
+        """float32 (39,): Meta-World's observation vector of rollout ``index`` after its last step (hand
+        xyz, gripper opening, object poses, the previous step's copy of those, goal)."""
+        return self._state[index].copy()
 
     def video(self, index: int, raw: bool = False) -> np.ndarray:
         """uint8 (T, H, W, 3): frames at world-model frame rate (every k-th raw step), or every

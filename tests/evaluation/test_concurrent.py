@@ -1,0 +1,42 @@
+"""Two `wpe evaluate` processes on one store split its work: together they store exactly the plan,
+and no episode is run by both."""
+
+from __future__ import annotations
+
+import os
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+from wpe.evaluation.store import ResultStore
+
+HERE = Path(__file__).parent
+
+
+def test_two_evaluations_of_one_store_split_the_work(tmp_path):
+    store = tmp_path / "s.db"
+    episodes, tasks = 6, ("reach-v3", "push-v3")
+    args = [
+        "evaluate", "--env", "metaworld", "--policy", "random:", "--tasks", ",".join(tasks),
+        "--episodes", str(episodes), "--max-steps", "8", "--batch-size", "1", "--no-videos", "--store", str(store),
+    ]  # fmt: skip
+    path = [str(HERE), *filter(None, os.environ.get("PYTHONPATH", "").split(os.pathsep))]
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(path), "OMP_NUM_THREADS": "1"}
+    cmd = [sys.executable, "-m", "wpe.cli.main", *args]
+    procs = [subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for _ in "ab"]
+    outs = [p.communicate(timeout=300) for p in procs]
+    for p, (_, err) in zip(procs, outs):
+        assert p.returncode == 0, err
+    ran = [int(re.search(r"^ran (\d+) episodes", out, re.M).group(1)) for out, _ in outs]
+    with ResultStore(store, readonly=True) as s:
+        planned = {k for k, _ in s.planned("eval")}
+        rows = s.results()
+    assert len(planned) == episodes * len(tasks)
+    assert sorted(r.key for r in rows) == sorted(planned) and all(r.status == "ok" for r in rows)
+    # Each episode was run by exactly one of them (today both run all 12 and the second's rows are dropped).
+    assert sum(ran) == len(planned), (ran, [err for _, err in outs])
+    # One that left episodes to the other says so, naming the store and the other process.
+    for (_, err), n in zip(outs, ran):
+        if n < len(planned) and "were left to another evaluation" in err:
+            assert str(store) in err and re.search(r"by pid \d+ on ", err)
