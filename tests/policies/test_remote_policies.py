@@ -415,6 +415,7 @@ def test_hostile_reply_is_an_error_row_and_the_batch_goes_on(openpi_server, tmp_
     assert "errors 1 ({'bad_reply': 1})" in proc.stdout
     with ResultStore(store) as s:
         rows = {r.key.policy: r for r in s.results()}
+    good, bad = (spec.removesuffix("?timeout=20") for spec in (good, bad))  # stored by identity: no client options
     assert set(rows) == {good, bad}
     assert rows[good].status == "ok" and rows[good].success is not None and rows[good].error is None
     assert rows[bad].status == "error" and rows[bad].success is None

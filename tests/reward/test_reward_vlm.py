@@ -281,3 +281,22 @@ def test_credentials_in_the_url_are_used_but_never_shown(fake_vlm, caplog):
     with make_reward(f"vlm:test-vlm@{user}", n=1) as r:
         v = r.judge(colour_video(GREEN), "paint it")
     assert "HTTP 400" in v.error and "http://***@127.0.0.1" in v.error and "pa55" not in v.error
+
+
+def test_a_401_says_whether_a_key_was_sent(fake_vlm, monkeypatch):
+    fake_vlm.api_key = "sk-right-key-0123"
+    monkeypatch.delenv("WPE_TEST_KEY", raising=False)
+    # No key sent: the server wants one, and the message says where it is read from.
+    with pytest.raises(
+        RewardError, match="requires an API key and none was sent: set the environment variable WPE_TEST_KEY"
+    ):
+        judge(fake_vlm, api_key_env="WPE_TEST_KEY").judge(colour_video(GREEN), "x")
+    with pytest.raises(RewardError, match="none was sent: put it in an environment variable .*api_key_env") as e:
+        judge(fake_vlm).judge(colour_video(GREEN), "x")
+    assert "refused" not in str(e.value) and "HTTP 401" in str(e.value)
+    assert all("Authorization" not in r["headers"] for r in fake_vlm.requests)
+    # A key sent and refused keeps its message.
+    monkeypatch.setenv("WPE_TEST_KEY", "sk-wrong-key-4567")
+    with pytest.raises(RewardError, match="the API key was refused") as e:
+        judge(fake_vlm, api_key_env="WPE_TEST_KEY").judge(colour_video(GREEN), "x")
+    assert "none was sent" not in str(e.value) and "sk-wrong-key-4567" not in str(e.value)

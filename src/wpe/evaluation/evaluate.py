@@ -174,17 +174,22 @@ class Evaluator:
             from wpe.reward.factory import make_reward
 
             self._reward = make_reward(cfg.reward, **cfg.reward_options)
-        # Store keys hold specs scrubbed of credentials; policies are built from the raw ones.
+        # Store keys hold policy identities (specs without client-only options such as ?timeout=,
+        # so changing one resumes a run) scrubbed of credentials; policies are built from the raw specs.
+        from wpe.policies.factory import policy_identity
+
         self._specs: dict[str, str] = {}
         for spec in cfg.policies:
-            key = scrub_spec(spec)
+            key = scrub_spec(policy_identity(spec))
             if self._specs.setdefault(key, spec) != spec:
-                raise EvaluationError(f"two policy specs differ only in credentials and would share results: {key}")
+                raise EvaluationError(
+                    f"two policy specs differ only in credentials or client-only options and would share results: {key}"
+                )
             make_policy(spec, action_dim=self.action_dim, seed=cfg.seed).close()  # fail now, not hours later
 
     def plan(self) -> list[tuple[EpisodeKey, int]]:
         c = self.cfg
-        entries = plan_grid(c.run_id, c.policies, c.tasks, c.seeds, c.env, c.reward)
+        entries = plan_grid(c.run_id, list(self._specs), c.tasks, c.seeds, c.env, c.reward)  # keys: identities
         return list(select_shard(entries, c.shard)) if c.shard else entries
 
     # --- environments ----------------------------------------------------------------------

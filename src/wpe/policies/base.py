@@ -12,6 +12,7 @@ scheme module alike.
 from __future__ import annotations
 
 import abc
+from types import MappingProxyType
 from typing import Any
 
 import numpy as np
@@ -134,6 +135,27 @@ def split_url(rest: str, spec: str) -> tuple[str, dict[str, Any]]:
     if args:
         raise PolicyError(spec, BAD_SPEC, f"URL options must be key=value, got {args}")
     return url, kwargs
+
+
+def drop_url_options(rest: str, drop: frozenset[str]) -> str:
+    """``URL?k=v&k=v`` without the options named in ``drop``; the others keep their text and order,
+    and the ``?`` goes when none is left."""
+    url, q, query = rest.partition("?")
+    if not q:
+        return rest
+    kept = [p.strip() for p in query.split("&") if p.strip() and p.partition("=")[0].strip() not in drop]
+    return url + ("?" + "&".join(kept) if kept else "")
+
+
+# Field metadata of a config option that only changes how the client talks to its server
+# (timeouts, where the API key is read from), never which policy answers: such options are left
+# out of the policy's identity, the ``policy`` of the results store's keys.
+CLIENT_ONLY = MappingProxyType({"client_only": True})
+
+
+def client_only_options(cls: type) -> frozenset[str]:
+    """The options of config dataclass ``cls`` marked client-only (``CLIENT_ONLY``)."""
+    return frozenset(name for name, f in cls.__dataclass_fields__.items() if f.metadata.get("client_only"))
 
 
 def configure(cls: type, kwargs: dict[str, Any], spec: str) -> Any:

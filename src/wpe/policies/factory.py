@@ -43,11 +43,41 @@ from __future__ import annotations
 import re
 from typing import Any
 
-from wpe.policies.base import BAD_SPEC, Policy, PolicyError, parse_options, split_url
+from wpe.policies.base import (
+    BAD_SPEC,
+    Policy,
+    PolicyError,
+    client_only_options,
+    drop_url_options,
+    parse_options,
+    split_url,
+)
 
 _WRAPPER = re.compile(r"^(noise|chunk)\(([^()]*)\):(.+)$", re.S)
 _IMPORT = re.compile(r"^([A-Za-z_][\w.]*):([A-Za-z_]\w*)(?:\?(.*))?$", re.S)
 _SCHEMES = ("openpi", "http", "replay", "sweep", "random", "bc", "suite", "py")
+
+
+def policy_identity(spec: str) -> str:
+    """The policy ``spec`` names, as the results store keys it: ``spec`` without its client-only
+    options (``?timeout=``, ``connect_timeout``, ``api_key_env``: fields marked ``CLIENT_ONLY``
+    in the scheme's config), at any depth of wrappers; every other option keeps its text and place.
+
+    Two specs with one identity are one policy, so an evaluation started with ``?timeout=5``
+    resumes with ``?timeout=30``. Specs that are not valid are returned as they are (stripped):
+    ``make_policy`` names what is wrong with them.
+    """
+    spec = spec.strip()
+    if m := _WRAPPER.match(spec):
+        kind, args, inner = m.groups()
+        return f"{kind}({args}):{policy_identity(inner)}"
+    scheme, colon, rest = spec.partition(":")
+    if colon and scheme in ("openpi", "http"):
+        from wpe.policies import remote
+
+        config = remote.OpenPIConfig if scheme == "openpi" else remote.HttpConfig
+        return f"{scheme}:{drop_url_options(rest, client_only_options(config))}"
+    return spec
 
 
 def make_policy(spec: str, **ctx: Any) -> Policy:

@@ -28,7 +28,7 @@ import math
 import os
 import urllib.error
 import urllib.request
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import msgpack
@@ -39,6 +39,7 @@ from wpe.data.resize import resize_image
 from wpe.policies.base import (
     BAD_REPLY,
     BAD_SPEC,
+    CLIENT_ONLY,
     DISCONNECT,
     SERVER_ERROR,
     TIMEOUT,
@@ -303,9 +304,11 @@ class OpenPIConfig:
     actions_key: str = "actions"
     resize: int | str | None = None
     pad: bool = True
-    timeout: float = 30.0
-    connect_timeout: float = 10.0
-    api_key_env: str | None = None
+    # Client-only (CLIENT_ONLY): how we talk to the server, not which policy it is; left out of
+    # the policy's identity (wpe.policies.factory.policy_identity), so changing them resumes a run.
+    timeout: float = field(default=30.0, metadata=CLIENT_ONLY)
+    connect_timeout: float = field(default=10.0, metadata=CLIENT_ONLY)
+    api_key_env: str | None = field(default=None, metadata=CLIENT_ONLY)
     action_dim: int | None = None
 
     def __post_init__(self) -> None:
@@ -515,7 +518,7 @@ class HttpConfig:
     action_key: str | None = None
     resize: int | str | None = None
     pad: bool = True
-    timeout: float = 30.0
+    timeout: float = field(default=30.0, metadata=CLIENT_ONLY)  # client-only, as in OpenPIConfig
     action_dim: int | None = None
 
     def __post_init__(self) -> None:

@@ -183,6 +183,18 @@ class VLMReward(RewardModel):
         # Kept only to scrub them from any text we log, record or cache.
         self._secrets = sorted({key, *_url_secrets(c.base_url)} - {""}, key=len, reverse=True)
         headers = {"Authorization": f"Bearer {key}"} if key else {}
+        # What a 401 means: a key that was refused, or none sent (then: where to put one).
+        self._unauthorized = (
+            "the API key was refused"
+            if key
+            else "the server requires an API key and none was sent: "
+            + (
+                f"set the environment variable {env}"
+                if env
+                else "put it in an environment variable and name that with the api_key_env option "
+                "(wpe evaluate --judge-api-key-env, wpe validate-reward --api-key-env)"
+            )
+        )
         self._client = httpx.Client(headers=headers, timeout=httpx.Timeout(c.timeout_s))
         self._cache = VerdictCache(c.cache) if c.cache else None
         self._lock = threading.Lock()
@@ -308,7 +320,8 @@ class VLMReward(RewardModel):
                 else:
                     error = f"HTTP {r.status_code}: {_error_message(r)}"
                     if r.status_code in _FATAL_STATUS:
-                        raise RewardError(self._scrub(f"{self._url}: {_FATAL_STATUS[r.status_code]} ({error})"))
+                        why = self._unauthorized if r.status_code == 401 else _FATAL_STATUS[r.status_code]
+                        raise RewardError(self._scrub(f"{self._url}: {why} ({error})"))
                     if r.status_code == 404:
                         raise RewardError(
                             self._scrub(f"{self._url}: model '{c.model}' not found, or wrong base URL ({error})")
