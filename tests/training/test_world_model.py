@@ -58,6 +58,11 @@ def test_train_writes_a_loadable_run(grid_data, identity_codec, tmp_path):
     assert list((run / "tensorboard").iterdir()), "no TensorBoard events"
     wm = load_world_model(run)
     assert wm.step == 4 and wm.frame_skip == 2 and wm.action_dim == 2
+    # The validation scored the EMA weights: scoring the saved EMA again gives the same figures, and
+    # each figure is the one its name says (the ratio is model over repeat-last-frame).
+    again = FidelityValidation(grid_data)(wm, 4, tmp_path / "again")
+    assert again == {k: v for k, v in metrics.items() if k.startswith("val/")}
+    assert again["val/mse_ratio"] == pytest.approx(again["val/mse"] / again["val/mse_repeat_last"], rel=1e-6)
     # latents were cached: a second run with the same codec and data reads them back
     assert len(list((tmp_path / "cache").glob("*.safetensors"))) == 1
 
