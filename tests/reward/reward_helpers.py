@@ -44,13 +44,16 @@ class FakeVLM:
     ("status", code, headers) | ("sleep", seconds) | ("answers", [texts]) | ("garbage",).
     ``fail_status``: answer every request with this status (Retry-After 0) while set.
     ``echo``: every answer also repeats the Authorization header and the path and query it got,
-    as a careless or hostile server might."""
+    as a careless or hostile server might. ``reported``: the model name a response reports for the
+    one asked for (an alias resolved to a dated snapshot); by default the name asked for.
+    Unscripted answers say 'Final Score: 1/0' to a prompt asking for one, else 'Answer: Yes/No'."""
 
     models: set[str] = field(default_factory=lambda: {"gpt-4o", "test-vlm"})
     api_key: str | None = None
     ignore_n: bool = False
     fail_status: int | None = None
     echo: bool = False
+    reported: dict[str, str] = field(default_factory=dict)
     script: list[tuple] = field(default_factory=list)
     requests: list[dict[str, Any]] = field(default_factory=list)
     lock: threading.Lock = field(default_factory=threading.Lock)
@@ -59,6 +62,10 @@ class FakeVLM:
     def images(self, i: int = -1) -> list[bytes]:
         """JPEG bytes of the images in request i."""
         return image_parts(self.requests[i]["body"])
+
+    def prompt(self, i: int = -1) -> str:
+        """The text part of request i (the judges send one, before the images)."""
+        return self.requests[i]["body"]["messages"][0]["content"][0]["text"]
 
 
 class _Handler(BaseHTTPRequestHandler):
@@ -102,16 +109,17 @@ class _Handler(BaseHTTPRequestHandler):
         elif action[0] == "garbage":
             texts = ["I am not sure what is happening in these images."] * n
         else:
-            verdict = "Yes" if is_mostly_green(image_parts(body)[-1]) else "No"
-            texts = [f"The last frame shows the result. Answer: {verdict}"] * n
+            green = is_mostly_green(image_parts(body)[-1])
+            asks_score = "Final Score: X" in body["messages"][0]["content"][0]["text"]
+            answer = f"Final Score: {int(green)}" if asks_score else f"Answer: {'Yes' if green else 'No'}"
+            texts = [f"The last frame shows the result. {answer}"] * n
         if fake.echo:
             heard = f"You sent {self.headers.get('Authorization')!r} to {self.path!r}. "
             texts = [heard + t for t in texts]
         choices = [{"index": i, "message": {"role": "assistant", "content": t}} for i, t in enumerate(texts)]
         usage = {"prompt_tokens": 100, "completion_tokens": 10 * len(texts), "total_tokens": 100 + 10 * len(texts)}
-        self._reply(
-            200, {"id": "x", "object": "chat.completion", "model": body["model"], "choices": choices, "usage": usage}
-        )
+        model = fake.reported.get(body["model"], body["model"])
+        self._reply(200, {"id": "x", "object": "chat.completion", "model": model, "choices": choices, "usage": usage})
 
 
 class _Server(ThreadingHTTPServer):

@@ -18,7 +18,8 @@ from reward_helpers import GREEN, RED, FakeVLM, colour_video, episode, is_mostly
 from wpe.data import Episode
 from wpe.reward import RewardError
 from wpe.reward.factory import make_reward
-from wpe.reward.vlm import OPENAI_URL, VLMConfig, VLMReward, frame_indices, parse_answer
+from wpe.reward.protocols import frame_indices, parse_answer
+from wpe.reward.vlm import OPENAI_URL, VLMConfig, VLMReward
 
 FAST = {"backoff_s": 0.01, "max_backoff_s": 0.02, "timeout_s": 5.0}
 

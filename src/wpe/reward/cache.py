@@ -2,9 +2,10 @@
 
 SQLite gives the consistency needed for free: each put is one transaction, so a crash
 leaves the old or the new row, never half of one, and several threads or processes can
-share the file. Rows hold only the key hash, the model name, n and the verdict; never
-a URL or a key: every text of a verdict (a server's answers, which may echo what it was sent)
-is scrubbed of credentials before it is written.
+share the file. The key hash covers every input of a verdict, the judge protocol and its
+threshold included, so protocols never share rows. Rows hold only the key hash, the model
+name, n and the verdict; never a URL or a key: every text of a verdict (a server's answers,
+which may echo what it was sent) is scrubbed of credentials before it is written.
 """
 
 from __future__ import annotations

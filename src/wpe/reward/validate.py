@@ -8,6 +8,10 @@ a failure. Accuracy, TPR, TNR, FPR and FNR are over decided verdicts only; the u
 are counted separately (by true label), and ``accuracy_unknown_as_wrong`` gives the
 strict figure in which every unknown counts as an error.
 
+Several reward models (e.g. one VLM under each judge protocol) are compared on the same episodes
+by `format_comparison`: their rates side by side, and on how many episodes each one's verdict
+differs from the first one's.
+
 Standard errors: the labelled episodes, in the dataset's stable order, are cut into
 consecutive groups of ``group_size`` (the last may be smaller); a rate is computed per
 group and its SE is std(ddof=1) / sqrt(groups), over the groups where the rate is defined
@@ -160,6 +164,12 @@ def validate_reward(
     return result
 
 
+def _rate(r: dict[str, Any]) -> str:
+    if r["value"] is None:
+        return "-"
+    return f"{r['value']:.3f}" + ("" if r["se"] is None else f" ± {r['se']:.3f}")
+
+
 def format_table(result: dict[str, Any]) -> str:
     cols = result["columns"]
     names = [Path(c["data"]).name or c["data"] for c in cols]
@@ -167,18 +177,13 @@ def format_table(result: dict[str, Any]) -> str:
         names = [c["data"] for c in cols]
     width = max(18, *(len(n) + 2 for n in names))
 
-    def rate(r: dict[str, Any]) -> str:
-        if r["value"] is None:
-            return "-"
-        return f"{r['value']:.3f}" + ("" if r["se"] is None else f" ± {r['se']:.3f}")
-
     def line(label: str, cells: list[str]) -> str:
         return f"{label:<22}" + "".join(f"{c:>{width}}" for c in cells)
 
     lines = [f"reward {result['reward']}  (SE over groups of {result['group_size']} episodes)", line("", names)]
     lines.append(line("labelled episodes", [str(c["episodes"]) for c in cols]))
     for name in RATES:
-        lines.append(line(name.upper() if len(name) == 3 else name, [rate(c[name]) for c in cols]))
+        lines.append(line(name.upper() if len(name) == 3 else name, [_rate(c[name]) for c in cols]))
     lines.append(line("TP / FN", [f"{c['confusion']['tp']} / {c['confusion']['fn']}" for c in cols]))
     lines.append(line("TN / FP", [f"{c['confusion']['tn']} / {c['confusion']['fp']}" for c in cols]))
     lines.append(
@@ -188,4 +193,21 @@ def format_table(result: dict[str, Any]) -> str:
     )
     lines.append(line("unlabelled, skipped", [str(c["unlabelled"]) for c in cols]))
     lines.append(f"unknowns: {result['unknown_rule']}")
+    return "\n".join(lines)
+
+
+def format_comparison(results: Sequence[dict[str, Any]]) -> str:
+    """Rewards validated on the same datasets, one line each per dataset; ``differs``: episodes
+    whose verdict (success, failure or unknown) is not the first reward's."""
+    width = max(len(r["reward"]) for r in results) + 2
+    head = f"{'':<{width}}{'accuracy':>18}{'TPR':>18}{'TNR':>18}{'unknown':>10}{'differs':>10}"
+    lines = ["rewards on the same episodes (differs: verdicts unlike the first reward's)"]
+    for k, col in enumerate(results[0]["columns"]):
+        lines += [f"{col['data']}  ({col['episodes']} labelled episodes)", head]
+        first = {v["episode_id"]: v["success"] for v in col["verdicts"]}
+        for r in results:
+            c = r["columns"][k]
+            differs = sum(v["success"] != first[v["episode_id"]] for v in c["verdicts"])
+            rates = "".join(f"{_rate(c[name]):>18}" for name in ("accuracy", "tpr", "tnr"))
+            lines.append(f"{r['reward']:<{width}}{rates}{c['unknown']:>10}{differs:>10}")
     return "\n".join(lines)

@@ -1,11 +1,13 @@
 """A VLM judge over any OpenAI-compatible chat-completions server (after WorldGym, Sec. 3.3, App. B).
 
-Frames subsampled across the whole video go to the model as JPEG data URLs together with
-the prompt; ``n`` sampled answers are parsed for 'Answer: Yes' / 'Answer: No' and
-majority-voted. Anything that prevents a decision gives ``success=None``, never a success:
-answers that decide nothing (a tie, unparsable answers) are a verdict of their own, a server
-that kept failing past ``attempts`` (or answered without choices) gives a verdict with an
-``error``, which an evaluation stores as a reward error and can judge again.
+Frames of the video go to the model as JPEG data URLs together with the prompt; ``n`` sampled
+replies are parsed and voted. Which frames, how encoded, the prompt, the parsing and the vote
+are the judge protocol's (`wpe.reward.protocols`: wpe's own, the paper's, WorldGym's), chosen by
+the reward spec and recorded with every verdict, together with the model name the server reports.
+Anything that prevents a decision gives ``success=None``, never a success: replies that decide
+nothing under wpe's rule (a tie, unparsable replies) are a verdict of their own, a server that
+kept failing past ``attempts`` (or answered without choices) gives a verdict with an ``error``,
+which an evaluation stores as a reward error and can judge again.
 
 Credentials never leave the request: the API key (read from an environment variable) and any
 in the URL (``https://user:secret@host/v1``, ``?api_key=...``) are scrubbed from the spec, from
@@ -20,25 +22,23 @@ and test, and it talks to vLLM/SGLang/Ollama the same way.
 from __future__ import annotations
 
 import base64
-import io
 import logging
 import os
 import random
-import re
 import threading
 import time
 from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from typing import Any
 from urllib.parse import parse_qsl, urlsplit, urlunsplit
 
 import httpx
 import numpy as np
-from PIL import Image
 
 from wpe.reward.base import RewardError, RewardModel, Verdict, check_text, check_video
 from wpe.reward.cache import VerdictCache, cache_key
+from wpe.reward.protocols import PROMPT, WPE, check_protocol, make_protocol
 from wpe.secrets import scrub_spec
 
 log = logging.getLogger(__name__)
@@ -57,22 +57,6 @@ if not any(isinstance(f, _ScrubLog) for f in logging.getLogger("httpx").filters)
 
 OPENAI_URL = "https://api.openai.com/v1"
 
-# The content of the paper's judge prompt (App. B and the world-model-eval code): frames of
-# a policy rollout; did the robot do the task; reason, then answer Yes/No; and, because
-# GPT-4o otherwise gives many false negatives on low-resolution video, do not be strict
-# about object identity.
-PROMPT = (
-    "The following images are frames, in order, from the video of a robot policy rollout. "
-    "Help me decide whether the policy succeeded: does the robot successfully complete the task below?\n"
-    "Task: {task}\n"
-    "(The task text may be slightly truncated.)\n"
-    "Explain your reasoning first, then end with a final line that is exactly 'Answer: Yes' or 'Answer: No'.\n"
-    "Note: the video is low resolution, so the particular objects named in the task can be hard to make out. "
-    "If the robot completed the task apart from the exact identity of the objects involved, give it the "
-    "benefit of the doubt."
-)
-
-_ANSWER = re.compile(r"answer\s*[:：]\s*\**\s*(yes|no)\b", re.IGNORECASE)
 _RETRY_STATUS = {408, 409, 429}  # plus every 5xx
 _FATAL_STATUS = {401: "the API key was refused", 403: "access denied"}
 _TOKENS = ("prompt_tokens", "completion_tokens", "total_tokens")
@@ -91,12 +75,19 @@ _COUNTERS = (
 
 @dataclass
 class VLMConfig:
-    model: str = "gpt-4o"
+    model: str = "gpt-4o"  # an alias that moves between snapshots: pin a dated one to reproduce
     base_url: str = OPENAI_URL
     # The key is read from this variable only, never from config. None: OPENAI_API_KEY, sent only
     # to OpenAI's own host, so a local server URL never receives the user's OpenAI key.
     api_key_env: str | None = None
-    n: int = 5  # sampled answers per video, majority-voted (the reference code's 5)
+    # The judge protocol (wpe.reward.protocols), set by the spec: "wpe" (vlm:...), "paper" or "worldgym"
+    # (vlm[paper]:..., vlm[worldgym,threshold=X]:...). The fields from temperature to prompt are wpe's
+    # own protocol's; the other two fix them.
+    protocol: str = WPE
+    threshold: float | None = None  # worldgym: the score that is a success (None: 1, full completion)
+    # worldgym: task id -> partial-credit criterion, which makes that task's rubric 0 / 0.5 / 1
+    partial_criteria: dict[str, str] | None = None
+    n: int = 5  # sampled answers per video, voted (the reference code's 5)
     use_n_param: bool = True  # False for servers that reject `n`: then one request per sample
     temperature: float | None = None  # None: the server's default (1.0 at OpenAI), so samples differ
     max_tokens: int | None = 512
@@ -134,32 +125,7 @@ class VLMConfig:
             raise RewardError(f"VLM config: prompt must contain {{task}} and no other fields: {e}") from e
         if "{task}" not in self.prompt:
             raise RewardError("VLM config: prompt must contain {task}")
-
-
-def frame_indices(t: int, num_frames: int, stride: int | None = None) -> list[int]:
-    """Which frames to send: spread over the whole video, always ending on the last frame."""
-    if stride:
-        idx = list(range(0, t, stride))
-        return idx if idx[-1] == t - 1 else [*idx, t - 1]
-    return sorted({int(i) for i in np.linspace(0, t - 1, min(num_frames, t)).round()})
-
-
-def encode_jpeg(frame: np.ndarray, resize: int | None, quality: int) -> bytes:
-    img = Image.fromarray(frame)
-    if resize is not None and max(img.size) != resize:
-        scale = resize / max(img.size)
-        img = img.resize(
-            (max(1, round(img.width * scale)), max(1, round(img.height * scale))), Image.Resampling.BICUBIC
-        )
-    buf = io.BytesIO()
-    img.save(buf, format="JPEG", quality=quality)
-    return buf.getvalue()
-
-
-def parse_answer(text: str | None) -> bool | None:
-    """The last 'Answer: Yes/No' in a reply (the final answer follows the reasoning); None if absent."""
-    matches = _ANSWER.findall(text or "")
-    return None if not matches else matches[-1].lower() == "yes"
+        check_protocol(self, {f.name: f.default for f in fields(self)})
 
 
 class _Unjudgeable(Exception):
@@ -169,7 +135,8 @@ class _Unjudgeable(Exception):
 class VLMReward(RewardModel):
     def __init__(self, config: VLMConfig | None = None):
         self.config = c = config or VLMConfig()
-        self.spec = scrub_spec(f"vlm:{c.model}@{c.base_url}")
+        self.protocol = make_protocol(c)
+        self.spec = scrub_spec(f"vlm{self.protocol.tag}:{c.model}@{c.base_url}")
         url = urlsplit(c.base_url)
         # The endpoint under the base URL's path; a query (?api-version=..., ?api_key=...) stays last.
         self._url = urlunsplit(url._replace(path=url.path.rstrip("/") + "/chat/completions"))
@@ -199,6 +166,7 @@ class VLMReward(RewardModel):
         self._cache = VerdictCache(c.cache) if c.cache else None
         self._lock = threading.Lock()
         self._stats: dict[str, int] = dict.fromkeys(_COUNTERS, 0)
+        self._server_models: set[str] = set()
 
     def close(self) -> None:
         self._client.close()
@@ -207,7 +175,8 @@ class VLMReward(RewardModel):
 
     def stats(self) -> dict[str, Any]:
         with self._lock:
-            return {"model": self.config.model, **self._stats}
+            models = sorted(self._server_models)
+            return {"model": self.config.model, **self.protocol.record(), "server_models": models, **self._stats}
 
     def _count(self, **inc: int) -> None:
         with self._lock:
@@ -217,52 +186,48 @@ class VLMReward(RewardModel):
     def judge_many(
         self, videos: Sequence[np.ndarray], instructions: Sequence[str], tasks: Sequence[str] | None = None
     ) -> list[Verdict]:
-        if len(videos) != len(instructions):
-            raise RewardError(f"judge_many: {len(videos)} videos but {len(instructions)} instructions")
+        tasks = tasks if tasks is not None else [""] * len(videos)
+        if not len(videos) == len(instructions) == len(tasks):
+            raise RewardError(f"judge_many: {len(videos)} videos but {len(instructions)} instructions/tasks")
         with ThreadPoolExecutor(max_workers=self.config.concurrency) as pool:
-            return list(pool.map(self.judge, videos, instructions))
+            return list(pool.map(self.judge, videos, instructions, tasks))
 
     def judge(self, frames: np.ndarray, instruction: str, task: str = "") -> Verdict:
-        c = self.config
+        c, p = self.config, self.protocol
         frames = check_video(frames)
-        prompt = c.prompt.format(task=check_text(instruction))
-        idx = frame_indices(frames.shape[0], c.num_frames, c.stride)
-        jpegs = [encode_jpeg(frames[i], c.resize, c.jpeg_quality) for i in idx]
-        sampling = f"{c.temperature}|{c.max_tokens}|{c.image_detail}"
-        key = cache_key("wpe-vlm-v1", c.base_url, c.model, str(c.n), sampling, prompt, *jpegs)
+        prompt = p.prompt(check_text(instruction), task)
+        idx = p.select(frames)
+        jpegs = [p.encode(frames[i]) for i in idx]
+        sampling = f"{p.temperature}|{p.max_tokens}|{p.image_detail}"
+        # wpe's keys are those of the versions before protocols, so existing caches still hit.
+        key = cache_key("wpe-vlm-v1" + p.tag, c.base_url, c.model, str(c.n), sampling, prompt, *jpegs)
         self._count(judgements=1)
         if self._cache is not None and (hit := self._cache.get(key)) is not None:
             self._count(cache_hits=1, unknown=int(hit["success"] is None))
             return Verdict(hit["success"], hit["score"], {**hit["detail"], "cached": True, "requests": 0})
+        head = {**p.record(), "model": c.model, "n": c.n, "frames": idx}
         try:
-            answers, usage, requests = self._sample(prompt, jpegs)
+            if not idx:  # the authors' rule stops at an all-black frame: here the first one
+                raise _Unjudgeable("no frame to send: the first frame is all black")
+            answers, usage, requests, server_model = self._sample(prompt, jpegs)
         except _Unjudgeable as e:
             self._count(errors=1, unknown=1)
-            detail = {"model": c.model, "n": c.n, "frames": idx, "error": str(e), "cached": False}
-            return Verdict(None, None, detail, error=str(e))
-        votes = [parse_answer(a) for a in answers]
+            return Verdict(None, None, {**head, "error": str(e), "cached": False}, error=str(e))
+        votes = [p.parse(a, task) for a in answers]
         answers = [self._scrub(a) for a in answers]  # a server may echo the key or URL it was sent
-        yes, no = votes.count(True), votes.count(False)
-        unparsed = len(votes) - yes - no
-        success = True if yes > no else False if no > yes else None  # a tie decides nothing
-        score = yes / (yes + no) if yes + no else None
-        detail = {
-            "model": c.model,
-            "n": c.n,
-            "frames": idx,
-            "votes": {"yes": yes, "no": no, "unparsed": unparsed},
-            "answers": answers,
-            "usage": usage,
-        }
-        self._count(unknown=int(success is None), answers=len(votes), unparsed_answers=unparsed, **usage)
+        d = p.decide(votes, c.n)
+        detail = {**head, "server_model": server_model, "votes": d.votes, "answers": answers, "usage": usage}
+        unparsed = votes.count(None)
+        self._count(unknown=int(d.success is None), answers=len(votes), unparsed_answers=unparsed, **usage)
         if self._cache is not None:
-            self._cache.put(key, c.model, c.n, {"success": success, "score": score, "detail": detail})
-        return Verdict(success, score, {**detail, "cached": False, "requests": requests})
+            self._cache.put(key, c.model, c.n, {"success": d.success, "score": d.score, "detail": detail})
+        return Verdict(d.success, d.score, {**detail, "cached": False, "requests": requests})
 
-    def _sample(self, prompt: str, jpegs: list[bytes]) -> tuple[list[str], dict[str, int], int]:
-        """Collect n answers: by `n`, topped up by further requests where a server returns fewer."""
-        c = self.config
-        image = {"detail": c.image_detail} if c.image_detail else {}
+    def _sample(self, prompt: str, jpegs: list[bytes]) -> tuple[list[str], dict[str, int], int, str | None]:
+        """Collect n answers: by `n`, topped up by further requests where a server returns fewer.
+        Also returns the model name(s) the server reports (an alias resolves to a dated snapshot)."""
+        c, p = self.config, self.protocol
+        image = {"detail": p.image_detail} if p.image_detail else {}
         content: list[dict[str, Any]] = [{"type": "text", "text": prompt}] + [
             {
                 "type": "image_url",
@@ -271,13 +236,14 @@ class VLMReward(RewardModel):
             for j in jpegs
         ]
         body: dict[str, Any] = {"model": c.model, "messages": [{"role": "user", "content": content}]}
-        if c.temperature is not None:
-            body["temperature"] = c.temperature
-        if c.max_tokens is not None:
-            body["max_tokens"] = c.max_tokens
+        if p.temperature is not None:
+            body["temperature"] = p.temperature
+        if p.max_tokens is not None:
+            body["max_tokens"] = p.max_tokens
         answers: list[str] = []
         usage = dict.fromkeys(_TOKENS, 0)
         requests = 0
+        reported: list[str] = []
         while len(answers) < c.n and requests < c.n:  # each round adds >= 1 answer, so this ends
             want = c.n - len(answers)
             if c.use_n_param and want > 1:
@@ -296,7 +262,12 @@ class VLMReward(RewardModel):
             for k, v in (data.get("usage") or {}).items():
                 if k in usage and isinstance(v, int):
                     usage[k] += v
-        return answers, usage, requests
+            name = data.get("model")
+            if isinstance(name, str) and name and (name := self._scrub(name[:200])) not in reported:
+                reported.append(name)
+        with self._lock:
+            self._server_models.update(reported)
+        return answers, usage, requests, ", ".join(reported) or None
 
     def _post(self, body: dict[str, Any]) -> tuple[Any, int]:
         """POST with retries; returns (parsed JSON, attempts made). Config errors raise RewardError."""
