@@ -10,11 +10,10 @@ from wpe.evaluation.agreement import (
     AgreementError,
     agreement,
     format_table,
-    mmrv,
-    regret_at_1,
     scatter_plot,
     write_table,
 )
+from wpe.evaluation.metrics import mmrv, regret_at_1
 
 
 def _episodes(rate: float, n: int = 10) -> list[float]:

@@ -1,54 +1,33 @@
 """How well world-model values (WPE) agree with true simulator values over a set of policies.
 
-Per task, over the policies' values (mean success of their rollouts):
-
-* ``pearson``, ``spearman``, ``kendall`` (tau-b): scipy.stats correlations.
-* ``mmrv``: Mean Maximum Rank Violation (SIMPLER, Li et al. 2024), as in simpler-env's
-  ``mean_maximum_rank_violation``: for each policy i, the largest |true_i - true_j| over
-  policies j with (wpe_i > wpe_j) != (true_i > true_j), averaged over i. Violations are
-  weighted by true values; a tie in WPE against a true gap counts as a violation.
-* ``regret@1``: best true value minus the true value of the policy WPE ranks first (the
-  mean over policies tied for first, i.e. the expected regret of a random tie-break).
-* ``mae``: mean |wpe - true|; ``nmae``: the same divided by the task's range of true values
-  (max - min over policies; Fu et al. 2021), undefined (NaN) when that range is 0.
-* ``bias``: mean (wpe - true).
-
-Pooled: correlations, MAE, normalised MAE and bias over all (policy, task) points (each
-point normalised by its own task's range); MMRV and regret@1, which compare policies on
-one task, as the mean over tasks. Bias is also reported per policy (mean over tasks).
+The metrics (correlations, MMRV, regret@1, MAE, normalised MAE, bias; per task and pooled) are
+those of `wpe.evaluation.metrics`, with WPE as the estimate and the true values as the reference.
 
 Every metric carries a percentile bootstrap interval: each replicate resamples, with
 replacement, the episodes of every (policy, task) cell of both sources independently, and
-recomputes everything. Seeded, so reports are reproducible.
+recomputes everything. Seeded, so reports are reproducible. Beside each metric stands the
+truth's own noise ceiling (`wpe.evaluation.ceiling`): what a perfect world model could score.
 """
 
 from __future__ import annotations
 
-import warnings
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import scipy.stats
 
 from wpe.errors import WpeError
+from wpe.evaluation.ceiling import UNCORRECTED, noise_ceiling
+from wpe.evaluation.metrics import METRICS, Estimate, all_metrics, interval
 from wpe.evaluation.stats import GROUP_SIZE, success_rate
 from wpe.io import atomic_path, write_bytes
 
-METRICS = ("pearson", "spearman", "kendall", "mmrv", "regret@1", "mae", "nmae", "bias")
 Outcomes = Mapping[tuple[str, str], Sequence[float | bool | None]]  # (policy, task) -> per-episode
 
 
 class AgreementError(WpeError, ValueError):
     """The WPE and true results do not cover the same policies and tasks."""
-
-
-@dataclass
-class Estimate:
-    value: float
-    low: float
-    high: float
 
 
 @dataclass
@@ -62,6 +41,10 @@ class Agreement:
     per_task: dict[str, dict[str, Estimate]]
     pooled: dict[str, Estimate]
     bias_per_policy: dict[str, Estimate]
+    # The truth's agreement with itself at full count (MMRV, regret@1 at half count): what a
+    # perfect world model with as many rollouts as the truth would score on average.
+    ceiling_per_task: dict[str, dict[str, Estimate]]
+    ceiling: dict[str, Estimate]
     n_boot: int
     confidence: float
     seed: int
@@ -83,69 +66,10 @@ class Agreement:
             "per_task": {t: {m: est(e) for m, e in ms.items()} for t, ms in self.per_task.items()},
             "pooled": {m: est(e) for m, e in self.pooled.items()},
             "bias_per_policy": {p: est(e) for p, e in self.bias_per_policy.items()},
+            "ceiling_per_task": {t: {m: est(e) for m, e in ms.items()} for t, ms in self.ceiling_per_task.items()},
+            "ceiling": {m: est(e) for m, e in self.ceiling.items()}, "ceiling_half_count": list(UNCORRECTED),
             "n_boot": self.n_boot, "confidence": self.confidence, "seed": self.seed,
         }  # fmt: skip
-
-
-# --- metrics on batches: w, t of shape (B, P) -------------------------------------------
-
-
-def _correlations(w: np.ndarray, t: np.ndarray) -> dict[str, np.ndarray]:
-    if w.shape[-1] < 2:
-        nan = np.full(w.shape[0], np.nan)
-        return {"pearson": nan, "spearman": nan, "kendall": nan}
-    with warnings.catch_warnings():  # constant inputs give NaN, which is the honest answer
-        warnings.simplefilter("ignore")
-        rank = scipy.stats.rankdata
-        return {
-            "pearson": scipy.stats.pearsonr(w, t, axis=-1).statistic,
-            # Spearman's rho is Pearson's r of the (average-tie) ranks, batched here.
-            "spearman": scipy.stats.pearsonr(rank(w, axis=-1), rank(t, axis=-1), axis=-1).statistic,
-            "kendall": np.atleast_1d(scipy.stats.kendalltau(w, t, axis=-1).statistic),
-        }
-
-
-def mmrv(w: np.ndarray, t: np.ndarray) -> np.ndarray:
-    """Mean Maximum Rank Violation over the last axis (see the module docstring)."""
-    flipped = (w[..., :, None] > w[..., None, :]) != (t[..., :, None] > t[..., None, :])
-    return (np.abs(t[..., :, None] - t[..., None, :]) * flipped).max(axis=-1).mean(axis=-1)
-
-
-def regret_at_1(w: np.ndarray, t: np.ndarray) -> np.ndarray:
-    top = w == w.max(axis=-1, keepdims=True)
-    return t.max(axis=-1) - (t * top).sum(axis=-1) / top.sum(axis=-1)
-
-
-def _task_metrics(w: np.ndarray, t: np.ndarray) -> dict[str, np.ndarray]:
-    span = t.max(axis=-1) - t.min(axis=-1)
-    mae = np.abs(w - t).mean(axis=-1)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        nmae = np.where(span > 0, mae / span, np.nan)
-    return _correlations(w, t) | {
-        "mmrv": mmrv(w, t),
-        "regret@1": regret_at_1(w, t),
-        "mae": mae,
-        "nmae": nmae,
-        "bias": (w - t).mean(axis=-1),
-    }
-
-
-def _all_metrics(w: np.ndarray, t: np.ndarray) -> tuple[list[dict], dict, np.ndarray]:
-    """w, t: (B, T, P) -> per-task metric dicts, pooled dict, bias per policy (B, P)."""
-    per_task = [_task_metrics(w[:, i], t[:, i]) for i in range(w.shape[1])]
-    B = w.shape[0]
-    pooled = _correlations(w.reshape(B, -1), t.reshape(B, -1))
-    span = t.max(axis=-1, keepdims=True) - t.min(axis=-1, keepdims=True)
-    with warnings.catch_warnings(), np.errstate(divide="ignore", invalid="ignore"):
-        warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN slices stay NaN
-        pooled |= {
-            "mmrv": np.nanmean([m["mmrv"] for m in per_task], axis=0),
-            "regret@1": np.nanmean([m["regret@1"] for m in per_task], axis=0),
-            "mae": np.abs(w - t).mean(axis=(1, 2)),
-            "nmae": np.nanmean(np.where(span > 0, np.abs(w - t) / span, np.nan).reshape(B, -1), axis=1),
-            "bias": (w - t).mean(axis=(1, 2)),
-        }
-    return per_task, pooled, (w - t).mean(axis=1)
 
 
 # --- the report -------------------------------------------------------------------------
@@ -189,15 +113,11 @@ def agreement(
             [np.stack([c[rng.integers(0, len(c), size=(n_boot, len(c)))].mean(1) for c in row], -1) for row in cells], 1
         )
 
-    boot = _all_metrics(resample(cw), resample(ct))
-    value = _all_metrics(*point)
-    tail = 100 * (1 - confidence) / 2
+    boot = all_metrics(resample(cw), resample(ct))
+    value = all_metrics(*point)
 
     def estimate(v: np.ndarray, b: np.ndarray) -> Estimate:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", RuntimeWarning)
-            low, high = np.nanpercentile(b, [tail, 100 - tail])
-        return Estimate(float(v[0]), float(low), float(high))
+        return interval(float(v[0]), b, confidence)
 
     def se(cells: list[list[np.ndarray]]) -> dict[tuple[str, str], float]:
         return {
@@ -206,6 +126,7 @@ def agreement(
             for j, p in enumerate(policies)
         }
 
+    ceiling_per_task, ceiling = noise_ceiling(ct, n_boot=n_boot, confidence=confidence, seed=seed)
     return Agreement(
         policies=policies,
         tasks=tasks,
@@ -216,6 +137,8 @@ def agreement(
         per_task={t: {m: estimate(value[0][i][m], boot[0][i][m]) for m in METRICS} for i, t in enumerate(tasks)},
         pooled={m: estimate(value[1][m], boot[1][m]) for m in METRICS},
         bias_per_policy={p: estimate(value[2][:, j], boot[2][:, j]) for j, p in enumerate(policies)},
+        ceiling_per_task=dict(zip(tasks, ceiling_per_task)),
+        ceiling=ceiling,
         n_boot=n_boot,
         confidence=confidence,
         seed=seed,
@@ -227,7 +150,8 @@ def _fmt(e: Estimate) -> str:
 
 
 def format_table(result: Agreement) -> str:
-    """Markdown tables: metrics per task and pooled, then every policy's values and bias."""
+    """Markdown tables: metrics per task and pooled, each under the truth's noise ceiling, then
+    every policy's values and bias."""
     pct = round(100 * result.confidence)
     lines = [
         f"Agreement of WPE with true values; [{pct}% bootstrap interval, "
@@ -236,8 +160,15 @@ def format_table(result: Agreement) -> str:
         "| scope | " + " | ".join(METRICS) + " |",
         "|" + "---|" * (len(METRICS) + 1),
     ]
-    for task, metrics in [*result.per_task.items(), ("pooled", result.pooled)]:
+    ceilings = [*result.ceiling_per_task.values(), result.ceiling]
+    for (task, metrics), ceiling in zip([*result.per_task.items(), ("pooled", result.pooled)], ceilings):
         lines.append(f"| {task} | " + " | ".join(_fmt(metrics[m]) for m in METRICS) + " |")
+        lines.append("| ↳ truth ceiling | " + " | ".join(_fmt(ceiling[m]) for m in METRICS) + " |")
+    lines += [
+        "",
+        "Truth ceiling: the true episodes' agreement with themselves (split halves, corrected to the full "
+        f"count; {' and '.join(UNCORRECTED)} at half count), what a perfect world model would score on average.",
+    ]
     lines += ["", "| policy | task | WPE ± SE | true ± SE |", "|---|---|---|---|"]
     for p in result.policies:
         for t in result.tasks:

@@ -1,0 +1,100 @@
+"""The truth's agreement with itself: the best agreement any world model could reach with it.
+
+A perfect world model with as many rollouts per cell as the truth is, statistically, a second
+measurement of the truth; its expected agreement with the truth is this noise ceiling. It is
+estimated by splitting each (policy, task) cell's true episodes at random into two halves of
+m = floor(n/2) (one episode left out when n is odd), computing every metric of
+`wpe.evaluation.metrics` between the halves' values, averaging over splits, and correcting
+from half to full count:
+
+* Pearson and Spearman: Spearman-Brown, r_full = 2 r / (1 + r) (the halves' correlation is the
+  reliability of a half; exact for Pearson under classical test theory, the usual approximation
+  for ranks). A negative split-half correlation (halves agreeing less than chance, where noise
+  swamps the differences between policies) has no reliability to correct and is kept as it is.
+* Kendall: the same through Greiner's relation r = sin(pi tau / 2) and back.
+* MAE, normalised MAE, bias: times 1/sqrt(2), since the difference of two means of 2m episodes
+  has 1/sqrt(2) the spread of that of two means of m (exact for the spread; for the mean
+  absolute value where differences are near normal).
+* MMRV and regret@1 have no such correction: they are the halves' values, a ceiling for a truth
+  of m episodes per cell, so lower (worse) than the full-count ceiling.
+
+The interval is a bootstrap over episodes: each replicate draws both halves of every cell with
+replacement from its episodes. Resampled halves vary around the cell means, which already
+carry noise, so the replicates lean towards agreement; the percentile interval is shifted by
+that lean (replicate mean minus the split-half value), a first-order bias correction.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+
+from wpe.evaluation.metrics import METRICS, Estimate, all_metrics, interval
+
+UNCORRECTED = ("mmrv", "regret@1")  # reported at half count
+
+
+def _spearman_brown(r: np.ndarray) -> np.ndarray:
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.where(r >= 0, 2 * r / (1 + r), r)
+
+
+def _to_full_count(metric: str, value: np.ndarray) -> np.ndarray:
+    if metric in ("pearson", "spearman"):
+        return _spearman_brown(value)
+    if metric == "kendall":
+        return 2 / np.pi * np.arcsin(_spearman_brown(np.sin(np.pi * value / 2)))
+    if metric in ("mae", "nmae", "bias"):
+        return value / np.sqrt(2)
+    return value
+
+
+def _halves(cells: Sequence[Sequence[np.ndarray]], draw) -> tuple[np.ndarray, np.ndarray]:
+    """Both halves' means, (B, T, P) each; ``draw(x, m)`` gives (B, 2m) episode picks of cell x."""
+    a, b = [], []
+    for row in cells:
+        picks = [draw(x, len(x) // 2) for x in row]
+        a.append(np.stack([p[:, : p.shape[1] // 2].mean(1) for p in picks], -1))
+        b.append(np.stack([p[:, p.shape[1] // 2 :].mean(1) for p in picks], -1))
+    return np.stack(a, 1), np.stack(b, 1)
+
+
+def _half_count_metrics(a: np.ndarray, b: np.ndarray) -> tuple[list[dict], dict]:
+    """Every metric between the halves, per task and pooled, (B,) each."""
+    per_task, pooled, _ = all_metrics(a, b)
+    return per_task, pooled
+
+
+def noise_ceiling(
+    cells: Sequence[Sequence[np.ndarray]],
+    n_splits: int = 200,
+    n_boot: int = 1000,
+    confidence: float = 0.95,
+    seed: int = 0,
+) -> tuple[list[dict[str, Estimate]], dict[str, Estimate]]:
+    """Per task and pooled ceiling of every metric, from the true episodes of each cell
+    (``cells[task][policy]``, valid outcomes). NaN where a cell has fewer than 2 episodes."""
+    if any(len(x) < 2 for row in cells for x in row):
+        nan = Estimate(float("nan"), float("nan"), float("nan"))
+        return [dict.fromkeys(METRICS, nan) for _ in cells], dict.fromkeys(METRICS, nan)
+    rng = np.random.default_rng(seed)
+
+    def split(x: np.ndarray, m: int) -> np.ndarray:  # without replacement: a split of the episodes
+        return x[np.argsort(rng.random((n_splits, len(x))), axis=1)[:, : 2 * m]]
+
+    def resample(x: np.ndarray, m: int) -> np.ndarray:  # with replacement: the bootstrap
+        return x[rng.integers(0, len(x), size=(n_boot, 2 * m))]
+
+    point = _half_count_metrics(*_halves(cells, split))
+    boot = _half_count_metrics(*_halves(cells, resample))
+
+    def estimate(metric: str, v: np.ndarray, b: np.ndarray) -> Estimate:
+        # Averaged over splits first, then corrected: the correction is not linear.
+        value = float(_to_full_count(metric, np.nanmean(v))) if np.isfinite(v).any() else float("nan")
+        b = _to_full_count(metric, b)
+        lean = np.nanmean(b) - value if np.isfinite(b).any() else 0.0
+        return interval(value, b - lean, confidence)
+
+    per_task = [{m: estimate(m, point[0][i][m], boot[0][i][m]) for m in METRICS} for i in range(len(cells))]
+    return per_task, {m: estimate(m, point[1][m], boot[1][m]) for m in METRICS}
