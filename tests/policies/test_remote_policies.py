@@ -3,18 +3,29 @@
 from __future__ import annotations
 
 import base64
+import http
 import json
 import os
 import re
 import socket
 import subprocess
 import sys
+import threading
 import time
 
 import msgpack
 import numpy as np
 import pytest
-from policy_servers import ACTION_DIM, EXAMPLE_ACTION_DIMS, HORIZON, check_example_input, openpi_actions, openvla_action
+from policy_servers import (
+    ACTION_DIM,
+    EXAMPLE_ACTION_DIMS,
+    HORIZON,
+    OpenPIServer,
+    check_example_input,
+    openpi_actions,
+    openvla_action,
+)
+from websockets.sync.server import serve
 
 from wpe.data.resize import resize_image
 from wpe.policies import remote
@@ -312,6 +323,37 @@ def test_openpi_no_server():
         with pytest.raises(PolicyError) as err:
             policy.act(FRAMES, "x")
     assert err.value.reason == DISCONNECT
+
+
+def test_openpi_refused_handshake_is_no_disconnect(monkeypatch):
+    # A server behind a key check (openpi's api_key): the handshake is answered with HTTP 401.
+    state, handshakes = OpenPIServer(), []
+
+    def check_key(connection, request):
+        handshakes.append(request.headers.get("Authorization"))
+        if request.headers.get("Authorization") != "Api-Key s3cret":
+            return connection.respond(http.HTTPStatus.UNAUTHORIZED, "bad key\n")
+        return None
+
+    server = serve(state.handler, "127.0.0.1", 0, compression=None, process_request=check_key)
+    url = f"ws://127.0.0.1:{server.socket.getsockname()[1]}"
+    threading.Thread(target=server.serve_forever, daemon=True).start()
+    try:
+        with make_policy(f"openpi:{url}") as policy, pytest.raises(PolicyError) as err:
+            policy.act(FRAMES, "x")
+        assert err.value.reason == SERVER_ERROR and handshakes == [None]  # refused once, not retried
+        assert re.search("HTTP 401; no key was sent: .* api_key_env=VAR", str(err.value))
+        monkeypatch.setenv("WPE_TEST_OPENPI_KEY", "wrong")
+        with make_policy(f"openpi:{url}?api_key_env=WPE_TEST_OPENPI_KEY") as policy, pytest.raises(PolicyError) as err:
+            policy.act(FRAMES, "x")
+        assert "the key in $WPE_TEST_OPENPI_KEY (api_key_env) was refused" in str(err.value)
+        assert "wrong" not in str(err.value)
+        monkeypatch.setenv("WPE_TEST_OPENPI_KEY", "s3cret")
+        with make_policy(f"openpi:{url}?api_key_env=WPE_TEST_OPENPI_KEY", action_dim=ACTION_DIM) as policy:
+            actions = policy.act(FRAMES, "x")
+        np.testing.assert_allclose(actions, openpi_actions(state.received[-1]), rtol=1e-6)
+    finally:
+        server.shutdown()
 
 
 def test_openpi_missing_actions_key(openpi_server):

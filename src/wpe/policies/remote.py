@@ -444,8 +444,20 @@ class OpenPIPolicy(Policy):
             raise PolicyError(self.name, BAD_REPLY, f"expected a map as {what}, got {type(out).__name__}")
         return {k.decode() if isinstance(k, bytes) else k: v for k, v in out.items()}
 
+    def _refused(self, status: int) -> PolicyError:
+        """A server that answers the handshake with an HTTP error is up and has said no: retrying
+        will not help, so it is no disconnect. 401/403 usually mean a missing or refused key."""
+        why = f"{self.url} refused the websocket connection with HTTP {status}"
+        if status in (401, 403):
+            why += (
+                f"; the key in ${self.config.api_key_env} (api_key_env) was refused"
+                if self.config.api_key_env
+                else "; no key was sent: put it in an environment variable and name it with api_key_env=VAR"
+            )
+        return PolicyError(self.name, SERVER_ERROR, why)
+
     def _roundtrip(self, data: bytes) -> Any:
-        from websockets.exceptions import ConnectionClosed, InvalidHandshake
+        from websockets.exceptions import ConnectionClosed, InvalidHandshake, InvalidStatus
 
         for attempt in (1, 2):
             try:
@@ -453,6 +465,8 @@ class OpenPIPolicy(Policy):
                     self._connect()
                 self._ws.send(data)
                 return self._ws.recv(timeout=self.config.timeout)
+            except InvalidStatus as exc:
+                raise self._refused(exc.response.status_code) from None
             except TimeoutError:
                 self._drop()  # a late reply would otherwise answer the next request
                 raise PolicyError(self.name, TIMEOUT, f"no reply from {self.url} in {self.config.timeout} s") from None
