@@ -1,13 +1,24 @@
 """Torch helpers that several packages share, kept in one place so none imports another's private
-names: the pixel-CNN stage, thread limits, bf16 autocast and device choice."""
+names: the pixel-CNN stage, thread limits, bf16 autocast, device choice and host-to-device copies."""
 
 from __future__ import annotations
 
 import contextlib
+import os
+import re
 from collections.abc import Iterator
 
 import torch
 from torch import nn
+
+from wpe.errors import WpeError
+
+DEVICE_CHOICES = "auto|cpu|cuda|cuda:N"
+DEVICE_HELP = (
+    "torch device: auto (the local rank's GPU when CUDA is present, else the CPU), cpu, cuda (the local "
+    "rank's GPU: LOCAL_RANK under torchrun, else 0) or cuda:N"
+)
+_DEVICE = re.compile(r"auto|cpu|cuda(:\d+)?")
 
 
 def conv_stage(cin: int, cout: int, patch: bool = False) -> nn.Module:
@@ -37,11 +48,37 @@ def bf16_autocast(device: torch.device | str, enabled: bool = True) -> torch.aut
     return torch.autocast(torch.device(device).type, dtype=torch.bfloat16, enabled=enabled)
 
 
-def resolve_device(name: str | None = None) -> torch.device:
-    """``name`` if given, else the current CUDA device if there is one, else the CPU. The current
-    device rather than plain "cuda", so each process of a torchrun job uses the GPU it selected."""
-    if name:
-        return torch.device(name)
-    if torch.cuda.is_available():
-        return torch.device("cuda", torch.cuda.current_device())
-    return torch.device("cpu")
+def resolve_device(name: str | torch.device | None = "auto") -> torch.device:
+    """The device every command runs on, from ``--device`` (`DEVICE_CHOICES`; None is auto).
+
+    auto is the local rank's GPU when CUDA is present, else the CPU; a bare "cuda" is the local
+    rank's GPU too (LOCAL_RANK, which torchrun sets, else 0), so the processes of a torchrun job
+    spread over the node's GPUs rather than all landing on cuda:0. Choosing a CUDA device also
+    lets fp32 matmuls and convolutions use TF32, as PyTorch's own default did before 1.12: bf16
+    training and sampling are unaffected, fp32 gets Ampere's tensor cores at ~1e-3 relative error.
+    """
+    if isinstance(name, torch.device):
+        name = str(name)
+    name = (name or "auto").strip().lower()
+    if not _DEVICE.fullmatch(name):
+        raise WpeError(f"--device {name!r}: expected {DEVICE_CHOICES}")
+    if name == "cpu" or (name == "auto" and not torch.cuda.is_available()):
+        return torch.device("cpu")
+    if not torch.cuda.is_available():
+        raise WpeError(f"--device {name}: CUDA is not available here (torch {torch.__version__}); use cpu or auto")
+    index = int(name[5:]) if name.startswith("cuda:") else int(os.environ.get("LOCAL_RANK", "0"))
+    count = torch.cuda.device_count()
+    if index >= count:
+        where = f"cuda:{index}" if name.startswith("cuda:") else f"LOCAL_RANK {index} (--device {name})"
+        raise WpeError(f"{where}: this machine has {count} GPU(s); run at most {count} processes per node")
+    torch.backends.cuda.matmul.allow_tf32 = True
+    torch.backends.cudnn.allow_tf32 = True
+    return torch.device("cuda", index)
+
+
+def to_device(x: torch.Tensor, device: torch.device) -> torch.Tensor:
+    """``x`` on ``device``. To a GPU through pinned memory without blocking, so the copy overlaps
+    the work already queued instead of waiting for it (the stream orders later kernels after it)."""
+    if device.type != "cuda" or x.device.type != "cpu":
+        return x.to(device)
+    return x.pin_memory().to(device, non_blocking=True)

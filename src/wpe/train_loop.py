@@ -9,9 +9,9 @@ policy). A trainer builds one over its network and writes its own step:
             if loop.due(cfg.eval_every):
                 ...
 
-The loop owns what is the same everywhere: AdamW, the learning-rate schedule, bf16 autocast on the
-network's device, the update, the step count and the progress bar. Data, losses, validation and
-checkpoint formats stay with each trainer. It draws no random numbers, so a trainer's random
+The loop owns what is the same everywhere: AdamW (fused on CUDA), the learning-rate schedule,
+bf16 autocast on the network's device, the update, the step count and the progress bar. Data,
+losses, validation and checkpoint formats stay with each trainer. It draws no random numbers, so a trainer's random
 stream is the one it writes. It lives outside `wpe.training` because the reward and
 policy modules that train with it are also what evaluation loads, and evaluation must not depend
 on training.
@@ -58,7 +58,10 @@ class TrainLoop:
         progress: bool = True,
     ):
         self.model, self.steps, self.step = model, steps, 0
-        self.opt = torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=weight_decay, betas=betas)
+        # Fused on CUDA: one kernel for the whole update instead of a few per parameter. Not on the
+        # CPU, where the default (for-loop) implementation keeps results as they were.
+        fused = True if next(model.parameters()).device.type == "cuda" else None
+        self.opt = torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=weight_decay, betas=betas, fused=fused)
         self.schedule = schedule(self.opt) if schedule else None
         self.grad_clip, self.bf16 = grad_clip, bf16
         self.desc, self.progress = desc, progress

@@ -10,6 +10,7 @@ from typing import Any, TypeVar
 
 from wpe.errors import WpeError
 from wpe.rollout.config import SamplerConfig
+from wpe.torch_utils import DEVICE_HELP
 
 _NAMES = {int: "integers", float: "numbers", str: "names"}
 T = TypeVar("T")
@@ -27,6 +28,11 @@ def comma_list(cast: Callable[[str], Any] = str) -> Callable[[str], tuple]:
             ) from None
 
     return parse
+
+
+def add_device_arg(parser: argparse.ArgumentParser | argparse._ArgumentGroup, default: str = "auto") -> None:
+    """``--device``, the one device rule of every command (`wpe.torch_utils.resolve_device`)."""
+    parser.add_argument("--device", default=default, help=f"{DEVICE_HELP} (default {default})")
 
 
 SAMPLER = "sampler."  # argparse dest prefix of the SamplerConfig flags

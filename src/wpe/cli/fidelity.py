@@ -9,7 +9,7 @@ import time
 from dataclasses import asdict, replace
 from pathlib import Path
 
-from wpe.cli.args import add_sampler_args, comma_list, config_from_args, sampler_config
+from wpe.cli.args import add_device_arg, add_sampler_args, comma_list, config_from_args, sampler_config
 from wpe.rollout.config import OPEN_LOOP
 from wpe.studies.action_encoding import SCORING
 from wpe.training.config import TrainConfig
@@ -32,7 +32,7 @@ def _shared_parents() -> tuple[argparse.ArgumentParser, argparse.ArgumentParser]
     run = argparse.ArgumentParser(add_help=False)
     run.add_argument("--run", required=True, help="world-model run directory")
     run.add_argument("--weights", choices=["ema", "model"], default="ema")
-    run.add_argument("--device", default=None, help="torch device (default: cuda if available, else cpu)")
+    add_device_arg(run)
     data = argparse.ArgumentParser(add_help=False)
     data.add_argument("--data", required=True, help="dataset the episodes come from (same resolution and actions)")
     data.add_argument("--split", default="test")
@@ -84,6 +84,7 @@ def _register_replay(sub: argparse._SubParsersAction) -> None:
     g.add_argument("--episodes-per-task", type=int, default=None, help="at most this many episodes per task")
     g.add_argument("--batch-size", type=int, default=8)
     g.add_argument("--out", required=True, help="native dataset to write (resumable)")
+    add_device_arg(g)
     add_sampler_args(g.add_argument_group("sampling"))
     g.set_defaults(func=run_replay)
 
@@ -150,7 +151,7 @@ def _register_action_encoding(ssub: argparse._SubParsersAction) -> None:
     ae.add_argument("--precision", choices=["bf16", "fp32"], default="bf16")
     ae.add_argument("--workers", type=int, default=2, help="collection worker processes")
     ae.add_argument("--seed", type=int, default=0)
-    ae.add_argument("--device", default=None, help="torch device for scoring (default: cuda if available, else cpu)")
+    add_device_arg(ae)
     ae.add_argument("--out", required=True, help="output directory: data, runs and the report (re-running resumes)")
     # --precision is the training's; the scoring sampler takes it too
     add_sampler_args(ae.add_argument_group("scoring"), SCORING, exclude=("precision",))
@@ -178,7 +179,7 @@ def _register_data_size(ssub: argparse._SubParsersAction) -> None:
     ds.add_argument("--seed", type=int, default=0)
     ds.add_argument("--episodes-per-task", type=int, default=4, help="held-out test episodes per task")
     ds.add_argument("--frames", type=int, default=32, help="frames generated open-loop per test episode")
-    ds.add_argument("--device", default=None, help="torch device for scoring (default: cuda if available, else cpu)")
+    add_device_arg(ds)
     ds.add_argument("--out", required=True, help="output directory: runs and the report (re-running resumes)")
     add_sampler_args(ds.add_argument_group("scoring"), OPEN_LOOP, exclude=("precision",))
     ds.set_defaults(func=run_data_size)
@@ -188,7 +189,14 @@ def run_replay(args: argparse.Namespace) -> int:
     from wpe.rollout.replay import replay_dataset
 
     n = replay_dataset(
-        args.run, args.data, args.out, args.split, args.episodes_per_task, args.batch_size, sampler_config(args)
+        args.run,
+        args.data,
+        args.out,
+        args.split,
+        args.episodes_per_task,
+        args.batch_size,
+        sampler_config(args),
+        device=args.device,
     )
     print(f"{args.out}: {n} episodes replayed in the world model {args.run}")
     return 0

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from wpe.cli.args import comma_list
+from wpe.cli.args import add_device_arg, comma_list
 from wpe.policies.bc import BCConfig, train_bc
 
 
@@ -34,13 +34,14 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--threads", type=int, default=d.threads, help="torch threads while training (0: torch's choice)")
     p.add_argument("--seed", type=int, default=d.seed)
     p.add_argument("--bf16", action="store_true", help="bf16 autocast (faster only on CPUs with bf16 units)")
+    add_device_arg(p, d.device)
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
     names = (
         "steps save_at max_noise demos_per_task chunk history frame_stride width batch_size lr schedule "
-        "threads seed bf16"
+        "threads seed bf16 device"
     ).split()
     saved = train_bc(args.data, args.out, BCConfig(**{k: getattr(args, k) for k in names}), progress=True)
     last = saved[-1]

@@ -9,6 +9,7 @@ import os
 from pathlib import Path
 from typing import Any
 
+from wpe.cli.args import add_device_arg
 from wpe.io import write_json
 from wpe.reward.base import RewardError
 from wpe.reward.classifier import ClassifierConfig, train_classifier
@@ -46,6 +47,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     t.add_argument("--bf16", action="store_true", help="bf16 autocast (faster only on CPUs with bf16 units)")
     t.add_argument("--threads", type=int, default=d.threads, help="torch threads while training (0: torch's choice)")
     t.add_argument("--seed", type=int, default=d.seed)
+    add_device_arg(t, d.device)
     t.set_defaults(func=run_train)
 
     v = sub.add_parser("validate-reward", help="agreement of a reward model with true labels, per dataset")
@@ -81,7 +83,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run_train(args: argparse.Namespace) -> int:
-    names = "frames resolution width steps batch_size lr val_fraction max_fpr bf16 threads seed".split()
+    names = "frames resolution width steps batch_size lr val_fraction max_fpr bf16 threads seed device".split()
     cfg = ClassifierConfig(**{k: getattr(args, k) for k in names})
     meta = train_classifier(args.data, args.out, cfg, progress=True)
     v = meta["validation"]

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 
-from wpe.cli.args import config_from_args
+from wpe.cli.args import add_device_arg, config_from_args
 from wpe.model.presets import PRESETS, get_preset
 from wpe.training.codec import CodecTrainConfig
 from wpe.training.config import TrainConfig
@@ -23,6 +23,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--batch-size", type=int, default=c.batch_size)
     p.add_argument("--lr", type=float, default=c.lr)
     p.add_argument("--precision", choices=["bf16", "fp32"], default=c.precision)
+    add_device_arg(p, c.device)
     p.set_defaults(func=run_train_codec)
 
     t = TrainConfig()
@@ -59,6 +60,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--val-every", type=int, default=t.val_every)
     p.add_argument("--ckpt-every", type=int, default=t.ckpt_every)
     p.add_argument("--seed", type=int, default=t.seed)
+    add_device_arg(p, t.device)
     p.add_argument("--model", default="{}", help="JSON overrides of the preset, e.g. '{\"dim\": 192}'")
     p.add_argument("--no-cache", action="store_true", help="re-encode latents instead of using the cache")
     p.add_argument("--init-from", help="fine-tune: start from this run's weights, architecture and action scaling")

@@ -22,12 +22,33 @@ import math
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
+from torch.nn.attention.bias import CausalBias, causal_lower_right
 
 from wpe.model.kv_cache import KV, KVCache
 from wpe.model.presets import DiTConfig
 from wpe.model.rope import apply_rope, rope_2d, rope_angles
 
 # --- building blocks -------------------------------------------------------------------------
+
+# Most (batch x heads) one SDPA call gets. CUDA's flash and memory-efficient kernels put the batch
+# (and heads) on grid dimensions capped at 65,535 blocks, and some torch versions fail above that
+# ("invalid configuration argument") instead of falling back: temporal attention has one sequence
+# per (rollout, token), so B x tokens per frame reaches it at B = 256 at the paper preset.
+SDPA_MAX_ROWS = 65_535
+
+
+def attention(q: Tensor, k: Tensor, v: Tensor, mask: CausalBias | None, causal: bool) -> Tensor:
+    """SDPA over (N, heads, L, head_dim), in consecutive runs of at most `SDPA_MAX_ROWS` // heads
+    sequences: sequences are independent, so the split changes nothing but the kernel's grid."""
+    rows = max(1, SDPA_MAX_ROWS // q.shape[1])
+    if q.shape[0] <= rows:
+        return F.scaled_dot_product_attention(q, k, v, attn_mask=mask, is_causal=causal)
+    return torch.cat(
+        [
+            F.scaled_dot_product_attention(q[i : i + rows], k[i : i + rows], v[i : i + rows], mask, is_causal=causal)
+            for i in range(0, q.shape[0], rows)
+        ]
+    )
 
 
 class Attention(nn.Module):
@@ -52,11 +73,13 @@ class Attention(nn.Module):
         if past_kv is not None:
             past = past_kv[0].shape[2]
             k, v = torch.cat([past_kv[0], k], dim=2), torch.cat([past_kv[1], v], dim=2)
-            if causal:  # SDPA's is_causal aligns top-left, wrong when queries start at `past`
-                query_pos = torch.arange(past, past + length, device=x.device)
-                mask = torch.arange(past + length, device=x.device)[None, :] <= query_pos[:, None]
+            # SDPA's is_causal aligns top-left, wrong when queries start at `past`. A lower-right
+            # causal bias rather than a boolean mask, which would rule out the flash kernel (on the
+            # CPU it is that mask); one query (a rollout step's single new frame) sees every key.
+            if causal and length > 1:
+                mask = causal_lower_right(length, past + length)
             causal = False
-        out = F.scaled_dot_product_attention(q, k, v, attn_mask=mask, is_causal=causal)
+        out = attention(q, k, v, mask, causal)
         return self.proj(out.transpose(1, 2).reshape(n, length, dim)), (k, v)
 
 

@@ -29,10 +29,14 @@ class EMA:
     def update(self, model: nn.Module) -> None:
         decay = min(self.decay, (1 + self.updates) / (10 + self.updates))
         self.updates += 1
-        for ema_p, p in zip(self.module.parameters(), model.parameters(), strict=True):
-            ema_p.lerp_(p.detach().to(ema_p.dtype), 1.0 - decay)
-        for ema_b, b in zip(self.module.buffers(), model.buffers(), strict=True):
-            ema_b.copy_(b)
+        # One multi-tensor kernel per list rather than one kernel per tensor (~300 at the paper
+        # preset); on the CPU it runs the same per-tensor lerp, so the same numbers.
+        ema_params = list(self.module.parameters())
+        params = [p.detach().to(e.dtype) for e, p in zip(ema_params, model.parameters(), strict=True)]
+        torch._foreach_lerp_(ema_params, params, 1.0 - decay)
+        pairs = list(zip(self.module.buffers(), model.buffers(), strict=True))
+        if pairs:
+            torch._foreach_copy_([e for e, _ in pairs], [b for _, b in pairs])
 
     def state_dict(self) -> dict[str, torch.Tensor]:
         return self.module.state_dict()

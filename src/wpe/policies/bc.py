@@ -50,7 +50,7 @@ from wpe.io import atomic_path, write_json
 from wpe.policies.base import BAD_SPEC, WRONG_SHAPE, Policy, PolicyError, configure
 from wpe.reward.classifier import task_key
 from wpe.secrets import scrub_spec
-from wpe.torch_utils import bf16_autocast, conv_stage, torch_threads
+from wpe.torch_utils import bf16_autocast, conv_stage, resolve_device, to_device, torch_threads
 from wpe.train_loop import TrainLoop
 
 FORMAT = "wpe-bc-policy"
@@ -77,6 +77,7 @@ class BCConfig:
     bf16: bool = False  # bf16 autocast; only faster on CPUs with bf16 units (AMX/AVX512-BF16)
     threads: int | None = 1  # torch threads while training (0/None: torch's choice); see ClassifierConfig
     seed: int = 0
+    device: str = "auto"  # auto|cpu|cuda|cuda:N (`wpe.torch_utils.resolve_device`)
 
     def __post_init__(self) -> None:
         self.save_at = tuple(sorted({int(s) for s in self.save_at}))
@@ -267,10 +268,12 @@ def train_bc(data: str | Path, out: str | Path, cfg: BCConfig | None = None, pro
 
 def _mse(net: BCNet, samples: Samples, bf16: bool, batch: int = 256) -> float:
     net.eval()
+    device = next(net.parameters()).device
     total = 0.0
-    with torch.no_grad(), bf16_autocast(samples.frames.device, enabled=bf16):
+    with torch.no_grad(), bf16_autocast(device, enabled=bf16):
         for i in range(0, len(samples), batch):
-            frames, tasks, target = samples.get(torch.arange(i, min(i + batch, len(samples))))
+            rows = torch.arange(i, min(i + batch, len(samples)))
+            frames, tasks, target = (to_device(x, device) for x in samples.get(rows))
             total += F.mse_loss(net(frames, tasks).float(), target, reduction="sum").item()
     return total / (len(samples) * samples.chunk * samples.actions.shape[1])
 
@@ -282,7 +285,7 @@ def _lr_factor(cfg: BCConfig, step: int) -> float:
 def _save(out: Path, name: str, net: BCNet, meta: dict[str, Any]) -> None:
     path = out / f"{name}.safetensors"
     with atomic_path(path) as tmp:
-        tensors = {k: v.detach().contiguous() for k, v in net.state_dict().items()}
+        tensors = {k: v.detach().cpu().contiguous() for k, v in net.state_dict().items()}
         save_file(tensors, str(tmp), metadata={META_KEY: json.dumps(meta)})
     write_json(path.with_suffix(".json"), meta)
 
@@ -307,8 +310,9 @@ def _train(data: str | Path, out: Path, cfg: BCConfig, progress: bool) -> list[d
     train = load_samples(ds, train_recs, vocab, normalizer, cfg, progress)
     test = load_samples(ds, test_recs, vocab, normalizer, cfg, progress) if test_recs else None
 
-    net = BCNet(len(vocab), cfg.history, cfg.chunk, info.action_dim, cfg.width)
-    gen = torch.Generator().manual_seed(cfg.seed)
+    device = resolve_device(cfg.device)
+    net = BCNet(len(vocab), cfg.history, cfg.chunk, info.action_dim, cfg.width).to(device)
+    gen = torch.Generator().manual_seed(cfg.seed)  # on the CPU, where the samples are drawn
     base = {
         "format": FORMAT,
         "version": 1,
@@ -327,7 +331,8 @@ def _train(data: str | Path, out: Path, cfg: BCConfig, progress: bool) -> list[d
         "demos_per_task": demos,
         "test_episodes": len(test_recs),
         "samples": {"train": len(train), "test": len(test) if test else 0},
-        "config": {**asdict(cfg), "save_at": list(cfg.save_at)},  # as JSON reads it back
+        # as JSON reads it back, with the device type it trained on
+        "config": {**asdict(cfg), "save_at": list(cfg.save_at), "device": device.type},
     }
     saved, losses = [], []
     with TrainLoop(
@@ -340,7 +345,8 @@ def _train(data: str | Path, out: Path, cfg: BCConfig, progress: bool) -> list[d
         schedule=lambda opt: LambdaLR(opt, functools.partial(_lr_factor, cfg)),
     ) as loop:
         while not loop.done:
-            frames, tasks, target = train.get(torch.randint(len(train), (cfg.batch_size,), generator=gen))
+            batch = train.get(torch.randint(len(train), (cfg.batch_size,), generator=gen))
+            frames, tasks, target = (to_device(x, device) for x in batch)  # uint8 frames: 4x less to copy
             with loop.forward():
                 pred = net(random_shift(frames, cfg.shift, gen), tasks)
             loss = F.mse_loss(pred.float(), target)
@@ -407,7 +413,7 @@ def load_checkpoint(path: str | Path, device: str = "cpu", name: str = "bc") -> 
 
 @dataclass
 class BCPolicyConfig:
-    device: str = "cpu"
+    device: str = "auto"  # auto|cpu|cuda|cuda:N (`wpe.torch_utils.resolve_device`)
 
 
 class BCPolicy(Policy):
@@ -420,10 +426,10 @@ class BCPolicy(Policy):
     The instruction may be a training task name or a training instruction.
     """
 
-    def __init__(self, path: str | Path, device: str = "cpu", name: str | None = None):
+    def __init__(self, path: str | Path, device: str = "auto", name: str | None = None):
         self.name = name or f"bc:{path}"
-        self.net, self.meta = load_checkpoint(path, device, self.name)
-        self.device = torch.device(device)
+        self.device = resolve_device(device)
+        self.net, self.meta = load_checkpoint(path, str(self.device), self.name)
         c = self.meta["config"]
         self.history, self.chunk, self.frame_stride = c["history"], c["chunk"], c["frame_stride"]
         self.action_dim = int(self.meta["action_dim"])

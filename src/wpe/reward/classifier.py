@@ -42,7 +42,7 @@ from wpe.data.formats import open_datasets
 from wpe.errors import DatasetError
 from wpe.io import atomic_path
 from wpe.reward.base import RewardError, RewardModel, Verdict, check_text, check_video
-from wpe.torch_utils import bf16_autocast, conv_stage, torch_threads
+from wpe.torch_utils import bf16_autocast, conv_stage, resolve_device, torch_threads
 from wpe.train_loop import TrainLoop
 
 FORMAT = "wpe-reward-classifier"
@@ -67,6 +67,7 @@ class ClassifierConfig:
     # two OpenMP threads ran 7x slower than one, and on 2 idle cores they can at best halve the time.
     threads: int | None = 1
     seed: int = 0
+    device: str = "auto"  # auto|cpu|cuda|cuda:N (`wpe.torch_utils.resolve_device`)
 
     def __post_init__(self) -> None:
         if self.frames < 2 or self.resolution < 16 or self.resolution % 16 or self.width < 8 or self.width % 8:
@@ -194,11 +195,13 @@ def _load_set(ds: Dataset, recs: list[EpisodeRecord], vocab: dict[str, int], cfg
 def _logits(
     net: VideoClassifier, videos: torch.Tensor, tasks: torch.Tensor, bf16: bool, batch: int = 64
 ) -> torch.Tensor:
+    """Logits on the CPU; computed on ``net``'s device, a batch at a time."""
     net.eval()
+    device = next(net.parameters()).device
     out = []
-    with torch.no_grad(), bf16_autocast(videos.device, enabled=bf16):
+    with torch.no_grad(), bf16_autocast(device, enabled=bf16):
         for i in range(0, len(videos), batch):
-            out.append(net(videos[i : i + batch], tasks[i : i + batch]).float())
+            out.append(net(videos[i : i + batch].to(device), tasks[i : i + batch].to(device)).float().cpu())
     return torch.cat(out) if out else torch.zeros(0)
 
 
@@ -230,7 +233,8 @@ def _train(
     train_set = _load_set(ds, train, vocab, cfg, progress)
     xv, tv, yv = _load_set(ds, val, vocab, cfg, progress)
 
-    net = VideoClassifier(len(vocab), cfg.frames, cfg.resolution, cfg.width)
+    device = resolve_device(cfg.device)
+    net = VideoClassifier(len(vocab), cfg.frames, cfg.resolution, cfg.width).to(device)
     best_loss, best_step = _fit(net, train_set, (xv, tv, yv), cfg, progress)
 
     lv, labels = _logits(net, xv, tv, cfg.bf16).numpy().astype(np.float64), yv.numpy()
@@ -258,11 +262,14 @@ def _train(
             "episodes": len(train),
             "seconds": round(time.time() - t0, 1),
             **asdict(cfg),
+            "device": device.type,
         },
     }
     with atomic_path(out, suffix=".safetensors") as tmp:
         save_file(
-            {k: v.contiguous() for k, v in net.state_dict().items()}, str(tmp), metadata={META_KEY: json.dumps(meta)}
+            {k: v.cpu().contiguous() for k, v in net.state_dict().items()},
+            str(tmp),
+            metadata={META_KEY: json.dumps(meta)},
         )
     return meta
 
@@ -276,8 +283,9 @@ def _fit(
 ) -> tuple[float, int]:
     """Train on shuffled epochs of ``train`` (videos, tasks, labels), validating every ``eval_every``
     steps; leaves ``net`` with the weights of the best validation loss and returns it and its step."""
-    (xt, tt, yt), (xv, tv, yv) = train, val
-    gen = torch.Generator().manual_seed(cfg.seed)
+    device = next(net.parameters()).device
+    (xt, tt, yt), (xv, tv, yv) = (x.to(device) for x in train), val  # `_logits` moves validation batches
+    gen = torch.Generator().manual_seed(cfg.seed)  # the CPU's: the batch order is drawn there
     best_loss, best_state, best_step = math.inf, copy.deepcopy(net.state_dict()), 0
     order = torch.randperm(len(xt), generator=gen)
     pos = 0
@@ -293,7 +301,7 @@ def _fit(
         while not loop.done:
             if pos + cfg.batch_size > len(order):  # a fresh shuffle each epoch
                 order, pos = torch.randperm(len(xt), generator=gen), 0
-            b = order[pos : pos + cfg.batch_size]
+            b = order[pos : pos + cfg.batch_size].to(device)
             pos += cfg.batch_size
             with loop.forward():
                 logits = net(xt[b], tt[b]).float()
@@ -312,7 +320,8 @@ class ClassifierReward(RewardModel):
         self.vocab = {t: i for i, t in enumerate(meta["tasks"])}
 
     @classmethod
-    def load(cls, path: str | Path) -> ClassifierReward:
+    def load(cls, path: str | Path, device: str = "auto") -> ClassifierReward:
+        """A `train_classifier` checkpoint on ``device`` (`wpe.torch_utils.resolve_device`)."""
         path = Path(path)
         if not path.is_file():
             raise RewardError(f"{path}: classifier checkpoint not found")
@@ -326,7 +335,7 @@ class ClassifierReward(RewardModel):
             net.load_state_dict(state, strict=True)
         except (SafetensorError, OSError, KeyError, TypeError, ValueError, RuntimeError) as e:
             raise RewardError(f"{path}: not a {FORMAT} checkpoint (safetensors with '{META_KEY}' metadata): {e}") from e
-        return cls(net, meta, spec=f"classifier:{path}")
+        return cls(net.to(resolve_device(device)), meta, spec=f"classifier:{path}")
 
     def _task_id(self, task: str, instruction: str) -> int:
         for key in (task, instruction, self.meta["instructions"].get(instruction, "")):

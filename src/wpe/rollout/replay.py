@@ -24,6 +24,7 @@ from wpe.errors import DatasetError
 from wpe.model.run import load_world_model
 from wpe.rollout.config import SamplerConfig
 from wpe.rollout.env import WorldModelEnv
+from wpe.torch_utils import resolve_device
 
 
 def replay_dataset(
@@ -35,10 +36,13 @@ def replay_dataset(
     batch_size: int = 8,
     sampler: SamplerConfig = SamplerConfig(),
     progress: bool = True,
+    device: str = "auto",
 ) -> int:
-    """Replay the labelled ``split`` episodes of ``data`` in the world model ``run`` into the native
-    dataset ``out`` (resumable: replayed episodes are kept). Returns episodes written now."""
-    wm = load_world_model(run)
+    """Replay the labelled ``split`` episodes of ``data`` in the world model ``run`` on ``device``
+    (`wpe.torch_utils.resolve_device`) into the native dataset ``out`` (resumable: replayed
+    episodes are kept). Returns episodes written now."""
+    on = resolve_device(device)
+    wm = load_world_model(run, on)
     ds = open_dataset(data)
     k = wm.frame_skip
     recs = [r for r in ds.records() if r.split == split and r.success is not None]
@@ -60,9 +64,13 @@ def replay_dataset(
         source=f"world model {run}",
     )
     # The dataset's provenance must match to resume: the settings every replay has recorded, and the
-    # others where they differ from their defaults, so outputs started before those existed resume.
+    # others where they differ from their defaults, so outputs started before those existed resume;
+    # so too the device where it is not the CPU, which every earlier replay ran on (CUDA samples
+    # other noise and rounds differently).
     settings, defaults = asdict(sampler), asdict(SamplerConfig())
     recorded = {k: v for k, v in settings.items() if k in ("ddim_steps", "precision") or v != defaults[k]}
+    if on.type != "cpu":
+        recorded["device"] = on.type
     provenance = {"writer": "wpe replay", "run": str(Path(run).resolve()), "data": str(ds.path), "split": split}
     writer = NativeWriter(out, info, {**provenance, **recorded})
     todo = [r for r in recs if not writer.has(r.episode_id)]

@@ -43,7 +43,7 @@ generator, so a rollout's frames do not depend on which other rollouts share its
 from __future__ import annotations
 
 import contextlib
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Iterable, Mapping
 from typing import TYPE_CHECKING
 
 import torch
@@ -283,6 +283,13 @@ class Rollouts:
             self._generators[index] = self._shared_generator
         else:
             self._generators[index] = torch.Generator(device=latents.device).manual_seed(int(seed))
+
+    def release(self, indices: Iterable[int]) -> None:
+        """Drop the rolling-cache k/v of rollouts that have ended (~67 MB each at the paper preset in
+        bf16), which would otherwise stay on the device until their next reset; their latents stay
+        (the video decodes them). A released rollout that is advanced again recomputes its context."""
+        for i in indices:
+            self._kv[i] = None
 
     def length(self, index: int) -> int:
         return len(self._latents[index])

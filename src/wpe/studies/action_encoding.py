@@ -33,7 +33,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -269,7 +269,7 @@ def action_encoding_study(
                 data,
                 codec,
                 run,
-                train_config(cfg, encoding),
+                replace(train_config(cfg, encoding), device=str(device)),
                 out / "cache",
                 progress,
                 validate=FidelityValidation(data),

@@ -16,6 +16,7 @@ from wpe.data import open_dataset
 from wpe.errors import WpeError
 from wpe.io import write_json
 from wpe.model.codecs import ConvAutoencoder, frames_to_unit
+from wpe.torch_utils import resolve_device, to_device
 from wpe.train_loop import TrainLoop
 
 
@@ -33,6 +34,7 @@ class CodecTrainConfig:
     val_frames: int = 256
     val_every: int = 250
     seed: int = 0
+    device: str = "auto"  # auto|cpu|cuda|cuda:N (`wpe.torch_utils.resolve_device`)
 
 
 def _frames(dataset, split: str, limit: int | None = None) -> np.ndarray:
@@ -55,10 +57,12 @@ def psnr(mse: float) -> float:
 
 @torch.no_grad()
 def reconstruction_mse(codec, frames: np.ndarray, chunk: int = 128) -> float:
-    """MSE on [0, 1] pixels after encode -> decode (uint8 round trip, as rollouts see it)."""
+    """MSE on [0, 1] pixels after encode -> decode (uint8 round trip, as rollouts see it), on the
+    codec's device."""
+    device = next(codec.parameters()).device
     errs = []
     for i in range(0, len(frames), chunk):
-        x = torch.from_numpy(frames[i : i + chunk])[None]
+        x = torch.from_numpy(frames[i : i + chunk])[None].to(device)
         rec = codec.decode(codec.encode(x))[0]
         errs.append(((rec.float() - x[0].float()) / 255).pow(2).mean().item() * len(x[0]))
     return sum(errs) / len(frames)
@@ -72,7 +76,8 @@ def train_codec(data: str | Path, out: str | Path, cfg: CodecTrainConfig, progre
     train = _frames(dataset, cfg.train_split)
     val_all = _frames(dataset, cfg.val_split, limit=cfg.val_frames)
     val = val_all[rng.choice(len(val_all), size=min(cfg.val_frames, len(val_all)), replace=False)]
-    codec = ConvAutoencoder(cfg.downsample, cfg.latent_channels, cfg.base_channels)
+    device = resolve_device(cfg.device)
+    codec = ConvAutoencoder(cfg.downsample, cfg.latent_channels, cfg.base_channels).to(device)
     codec.latent_shape(dataset.info.height, dataset.info.width)
     history = []
     start = time.perf_counter()
@@ -87,7 +92,9 @@ def train_codec(data: str | Path, out: str | Path, cfg: CodecTrainConfig, progre
         progress=progress,
     ) as loop:
         while not loop.done:
-            x = frames_to_unit(torch.from_numpy(train[rng.integers(len(train), size=cfg.batch_size)]))
+            x = frames_to_unit(
+                to_device(torch.from_numpy(train[rng.integers(len(train), size=cfg.batch_size)]), device)
+            )
             with loop.forward():
                 rec = codec(x)
             loss = F.mse_loss(rec.float(), x) + 0.1 * F.l1_loss(rec.float(), x)
@@ -100,9 +107,9 @@ def train_codec(data: str | Path, out: str | Path, cfg: CodecTrainConfig, progre
                 loop.write(f"step {loop.step}: val PSNR {val_psnr:.2f} dB")
     codec.eval()
     scale_frames = train[rng.choice(len(train), size=min(512, len(train)), replace=False)]
-    codec.fit_latent_scale(torch.from_numpy(scale_frames)[None])
+    codec.fit_latent_scale(torch.from_numpy(scale_frames)[None].to(device))
     result = {
-        "config": asdict(cfg),
+        "config": {**asdict(cfg), "device": device.type},
         "val_psnr": psnr(reconstruction_mse(codec, val)),
         "train_psnr": psnr(reconstruction_mse(codec, train[rng.choice(len(train), size=min(256, len(train)))])),
         "latent_shape": list(codec.latent_shape(dataset.info.height, dataset.info.width)),

@@ -46,6 +46,9 @@ class TrainConfig:
     ckpt_every: int = 250
     log_every: int = 10
     seed: int = 0
+    # auto|cpu|cuda|cuda:N (`wpe.torch_utils.resolve_device`). A run's config.json records the type
+    # it resolved to, cpu or cuda, which a resume must match: the two draw different noise from one seed.
+    device: str = "auto"
     model_overrides: dict = field(default_factory=dict)  # e.g. {"dim": 192, "depth": 3}
     # Fine-tune: start from this run's newest weights (raw and EMA), architecture and action
     # normalisation, on possibly other data; the optimiser and step count start afresh.

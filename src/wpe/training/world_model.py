@@ -39,7 +39,7 @@ from wpe.model.run import (
     load_weights,
     read_config,
 )
-from wpe.torch_utils import resolve_device
+from wpe.torch_utils import resolve_device, to_device
 from wpe.train_loop import TrainLoop
 from wpe.training.checkpoint import load_state, save_checkpoint
 from wpe.training.clips import ClipSampler
@@ -51,18 +51,22 @@ from wpe.training.latents import DEFAULT_CACHE, encode_episodes
 def _timesteps(
     cfg: TrainConfig, b: int, frames: int, n_t: int, g: torch.Generator
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Per-frame timesteps and loss mask: independent levels, or a near-clean context prefix."""
-    t = torch.randint(0, n_t, (b, frames), generator=g)
-    mask = torch.ones(b, frames)
-    use_ctx = torch.rand(b, generator=g) < cfg.context_prob
-    n_ctx = torch.randint(1, frames, (b,), generator=g)
-    prefix = (torch.arange(frames)[None] < n_ctx[:, None]) & use_ctx[:, None]
-    t = torch.where(prefix, torch.randint(0, cfg.context_max_t, (b, frames), generator=g), t)
+    """Per-frame timesteps and loss mask: independent levels, or a near-clean context prefix. Drawn
+    on ``g``'s device, so a GPU step waits for no host work or copy."""
+    d = g.device
+    t = torch.randint(0, n_t, (b, frames), generator=g, device=d)
+    mask = torch.ones(b, frames, device=d)
+    use_ctx = torch.rand(b, generator=g, device=d) < cfg.context_prob
+    n_ctx = torch.randint(1, frames, (b,), generator=g, device=d)
+    prefix = (torch.arange(frames, device=d)[None] < n_ctx[:, None]) & use_ctx[:, None]
+    t = torch.where(prefix, torch.randint(0, cfg.context_max_t, (b, frames), generator=g, device=d), t)
     return t, torch.where(prefix, 0.0, mask)
 
 
 TRAIN_LOG = "study_train.json"  # in a run trained by `ensure_trained`: steps and seconds over all calls
 _SCHEDULE_ONLY = ("steps", "val_every", "ckpt_every", "log_every")  # follow the step budget; may differ on resume
+# Asked for as auto|cpu|cuda|cuda:N, recorded as the device type it resolved to: `train` checks it.
+_DEVICE = ("device",)
 
 
 def ensure_trained(
@@ -84,7 +88,7 @@ def ensure_trained(
     if resume:
         # Through TrainConfig, so a setting added since the run was made counts at its default.
         have, want = (
-            {k: v for k, v in json.loads(json.dumps(asdict(c))).items() if k not in _SCHEDULE_ONLY}
+            {k: v for k, v in json.loads(json.dumps(asdict(c))).items() if k not in _SCHEDULE_ONLY + _DEVICE}
             for c in (TrainConfig(**read_config(run).train), cfg)
         )
         differ = sorted(k for k in want.keys() | have.keys() if want.get(k) != have.get(k))
@@ -119,11 +123,11 @@ def train(
     run = Path(run)
     paths = [Path(data)] if isinstance(data, (str, Path)) else [Path(d) for d in data]
     dd = init_distributed()
-    device = resolve_device()
+    device = resolve_device(cfg.device)
     torch.manual_seed(cfg.seed)  # the caller's seed, also on resume: the codec and DiT draw their init from it
     dataset = open_datasets(paths)
     info = dataset.info
-    start = _start_from(info, paths, Path(codec_dir), run, cfg, resume)
+    start = _start_from(info, paths, Path(codec_dir), run, cfg, resume, device)
     codec = load_codec(start.codec_dir).to(device).eval()
     latent_shape = codec.latent_shape(info.height, info.width)
     normalizer = _normalizer(start, info, data)
@@ -136,12 +140,12 @@ def train(
 
     # Rank 0 encodes (and fills the cache) first; the others then read the cache.
     if not dd.main:
-        dist.barrier()
+        dd.wait()
     latents, raw_actions = encode_episodes(
         dataset, train_ids, codec, start.codec_dir, cache_dir, progress=progress and dd.main
     )
-    if dd.main and dd.world > 1:
-        dist.barrier()
+    if dd.main:
+        dd.wait()
     sampler = ClipSampler(
         latents,
         [normalizer(a) for a in raw_actions],
@@ -149,7 +153,8 @@ def train(
         cfg.frame_skip,
         seed=cfg.seed + 1000 * dd.rank,
     )
-    run_config = start.base if start.resume else _run_config(cfg, model_cfg, info, normalizer, paths)
+    recorded = replace(cfg, device=device.type)  # the device a resume must match, not the request
+    run_config = start.base if start.resume else _run_config(recorded, model_cfg, info, normalizer, paths)
     return _Trainer(start, run_config, codec, sampler, run, dd, device, progress).fit(validate)
 
 
@@ -166,7 +171,13 @@ class _Start:
 
 
 def _start_from(
-    info: DatasetInfo, paths: list[Path], codec_dir: Path, run: Path, cfg: TrainConfig, resume: bool
+    info: DatasetInfo,
+    paths: list[Path],
+    codec_dir: Path,
+    run: Path,
+    cfg: TrainConfig,
+    resume: bool,
+    device: torch.device,
 ) -> _Start:
     start = _Start(cfg, codec_dir)
     if cfg.init_from and not resume:
@@ -181,6 +192,12 @@ def _start_from(
             raise CheckpointError(f"{run}: nothing to resume (no checkpoint)")
         run_cfg = read_config(run)
         run_cfg.data.check(info, paths[0])
+        recorded = run_cfg.train.get("device", "cpu")  # runs from before it was recorded drew CPU noise
+        if recorded != device.type:
+            raise TrainingError(
+                f"{run} was trained on {recorded} and would resume on {device}: CPU and CUDA draw different "
+                f"noise from one seed, so it would not continue the run exactly; pass --device {recorded}"
+            )
         return _Start(
             TrainConfig(**{**run_cfg.train, "steps": cfg.steps}),
             run / "codec",
@@ -283,7 +300,7 @@ class _Trainer:
             bf16=cfg.precision == "bf16",
             progress=progress and dd.main,
         )
-        self.g = torch.Generator().manual_seed(cfg.seed + 7919 * dd.rank)
+        self.g = torch.Generator(device=device).manual_seed(cfg.seed + 7919 * dd.rank)  # noise drawn where it is used
         self.last_saved = 0
         if start.resume:
             self._resume(start.ckpt)
@@ -347,18 +364,16 @@ class _Trainer:
         """One update of the diffusion-forcing loss; the random draws in a fixed order (resumes replay them)."""
         cfg, device = self.cfg, self.device
         x0, actions = self.sampler.sample(cfg.batch_size)
-        x0, actions = x0.to(device), actions.to(device)
+        x0, actions = to_device(x0, device), to_device(actions, device)
         t, mask = _timesteps(cfg, x0.shape[0], x0.shape[1], self.diffusion.num_timesteps, self.g)
-        noise = torch.randn(x0.shape, generator=self.g).to(device)
+        noise = torch.randn(x0.shape, generator=self.g, device=device)
         keep = None  # drawn only when used, so runs without dropout keep their random stream
         if cfg.action_dropout:
-            keep = (torch.rand(x0.shape[:2], generator=self.g) >= cfg.action_dropout).to(device)
+            keep = torch.rand(x0.shape[:2], generator=self.g, device=device) >= cfg.action_dropout
         for group in self.loop.opt.param_groups:
             group["lr"] = _lr(cfg, self.loop.step)
         with self.loop.forward():
-            loss = self.diffusion.training_loss(
-                lambda x, tt: self.net(x, tt, actions, keep), x0, t.to(device), noise, mask=mask.to(device)
-            )
+            loss = self.diffusion.training_loss(lambda x, tt: self.net(x, tt, actions, keep), x0, t, noise, mask=mask)
         grad_norm = self.loop.update(loss, check=self._check_finite)
         self.ema.update(self.model)
         return loss, grad_norm
