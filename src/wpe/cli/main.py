@@ -7,11 +7,11 @@ import os
 import sys
 
 from wpe import __version__
-from wpe.cli import calibrate, collect, data, demo, evaluate, fidelity, policy, report, reward, select, train
+from wpe.cli import calibrate, collect, data, demo, evaluate, fidelity, play, policy, report, reward, select, train
 from wpe.errors import WpeError
 from wpe.secrets import scrub_spec
 
-COMMANDS = [demo, data, collect, train, reward, evaluate, calibrate, select, policy, fidelity, report]
+COMMANDS = [demo, data, collect, train, reward, evaluate, calibrate, select, policy, fidelity, report, play]
 
 
 def build_parser() -> argparse.ArgumentParser:
