@@ -33,61 +33,67 @@ from pathlib import Path
 
 import numpy as np
 
-from wpe.evaluation.calibrate import PairedCell, cross_policy, paired_cells, ppi, true_only
+from wpe.evaluation.calibrate import Calibration, PairedCell, calibrate, cross_policy, paired_cells, ppi
 from wpe.evaluation.evaluate import SIM_REWARD
 from wpe.io import write_json
 from wpe.policies.suite import SUITE_DIR
 from wpe.suite import Suite
 
-ESTIMATORS = ("wpe", "true", "ppi", "ppi++")
+ESTIMATORS = ("wpe", "true", "ppi", "ppi++")  # "wpe": the world-model rollouts alone
 OUT = Path(__file__).with_name("results") / "calibration_study.json"
 
 
-def _estimates(cells: list[PairedCell]) -> dict[str, tuple[float, float, float, float]]:
-    """(value, low, high, ess) of each estimator over ``cells`` (their mean)."""
-    wpe = float(np.mean([np.mean(list(c.wpe.values())) for c in cells]))
-    out = {"wpe": (wpe, math.nan, math.nan, math.nan)}
-    for name, est in (("true", true_only(cells)), ("ppi", ppi(cells, 1.0)), ("ppi++", ppi(cells))):
-        out[name] = (est.value, est.low, est.high, est.ess)
-    return out
+def _scores(cal: Calibration, cell_truth: dict, policy_truth: dict) -> dict[str, dict[str, list]]:
+    """Absolute errors and interval hits of every estimator, per cell and per policy."""
+    out: dict[str, dict[str, list]] = {k: {e: [] for e in ESTIMATORS} for k in ("cell", "policy")}
+    hits: dict[str, dict[str, list]] = {k: {e: [] for e in ESTIMATORS[1:]} for k in ("cell", "policy")}
+    for scope, estimates, truth in (("cell", cal.per_cell, cell_truth), ("policy", cal.per_policy, policy_truth)):
+        for key, methods in estimates.items():
+            wpe = cal.wpe[key] if scope == "cell" else np.mean([v for (p, _), v in cal.wpe.items() if p == key])
+            out[scope]["wpe"].append(abs(wpe - truth[key]))
+            for e, est in methods.items():
+                out[scope][e].append(abs(est.value - truth[key]))
+                if math.isfinite(est.low):
+                    hits[scope][e].append(est.low <= truth[key] <= est.high)
+    return {"abs_error": out, "covered": hits}
+
+
+def _summary(runs: list[dict], gains: list[float], lams: list[float]) -> dict:
+    mean = lambda x: float(np.mean(x)) if len(x) else None  # noqa: E731
+    merged = {kind: {scope: {e: [v for r in runs for v in r[kind][scope][e]] for e in runs[0][kind][scope]}
+                     for scope in ("cell", "policy")} for kind in ("abs_error", "covered")}  # fmt: skip
+    return {
+        "mae": {scope: {e: mean(v) for e, v in d.items()} for scope, d in merged["abs_error"].items()},
+        "coverage": {scope: {e: mean(v) for e, v in d.items()} for scope, d in merged["covered"].items()},
+        "ppi++_gain_policy_median": float(np.median(gains)) if gains else None,
+        "ppi++_lambda_mean": mean(lams),
+    }
+
+
+def _truths(cells: dict) -> tuple[dict, dict]:
+    truth = {c: float(np.mean(list(x.true.values()))) for c, x in cells.items()}
+    tasks = sorted({t for _, t in cells})
+    return truth, {p: float(np.mean([truth[p, t] for t in tasks])) for p in sorted({p for p, _ in cells})}
+
+
+def _gain(cal: Calibration, n: int) -> list[float]:
+    return [d["ppi++"].ess / n for d in cal.per_policy.values() if math.isfinite(d["ppi++"].ess)]
 
 
 def subsample_study(cells: dict, n: int, reps: int, rng: np.random.Generator) -> dict:
     """Each estimator's errors with n true rollouts per cell drawn from the paired seeds."""
-    policies = sorted({p for p, _ in cells})
-    tasks = sorted({t for _, t in cells})
-    truth = {c: float(np.mean(list(x.true.values()))) for c, x in cells.items()}
-    truth_policy = {p: float(np.mean([truth[p, t] for t in tasks])) for p in policies}
-    cell_err = {e: [] for e in ESTIMATORS}
-    policy_err = {e: [] for e in ESTIMATORS}
-    covered = {e: [] for e in ESTIMATORS[1:]}
-    gain, lam = [], []
+    cell_truth, policy_truth = _truths(cells)
+    runs, gains, lams = [], [], []
     for _ in range(reps):
         drawn = {}
         for c, x in cells.items():
             seeds = rng.choice(x.paired, size=n, replace=False)
             drawn[c] = PairedCell(x.wpe, {int(s): x.true[int(s)] for s in seeds})
-        for c in cells:
-            for e, (v, *_) in _estimates([drawn[c]]).items():
-                cell_err[e].append(abs(v - truth[c]))
-        for p in policies:
-            est = _estimates([drawn[p, t] for t in tasks])
-            for e, (v, low, high, _) in est.items():
-                policy_err[e].append(abs(v - truth_policy[p]))
-                if e in covered and math.isfinite(low):
-                    covered[e].append(low <= truth_policy[p] <= high)
-            if math.isfinite(est["ppi++"][3]):
-                gain.append(est["ppi++"][3] / n)
-        lam.append(ppi(list(drawn.values())).lam)
-    mean = lambda x: float(np.mean(x)) if len(x) else None  # noqa: E731
-    return {
-        "n_true_per_cell": n,
-        "mae_cell": {e: mean(v) for e, v in cell_err.items()},
-        "mae_policy": {e: mean(v) for e, v in policy_err.items()},
-        "coverage_policy": {e: mean(v) for e, v in covered.items()},
-        "ppi++_gain_policy_median": float(np.median(gain)) if gain else None,
-        "ppi++_lambda_pooled_mean": mean(lam),
-    }
+        cal = calibrate(drawn)
+        runs.append(_scores(cal, cell_truth, policy_truth))
+        gains += _gain(cal, n)
+        lams.append(cal.pooled["ppi++"].lam)
+    return {"n_true_per_cell": n, **_summary(runs, gains, lams)}
 
 
 def cross_policy_study(cells: dict) -> dict:
@@ -107,38 +113,24 @@ def cross_policy_study(cells: dict) -> dict:
 
 
 def synthetic_study(cells: dict, agree: float, n: int, N: int, reps: int, rng: np.random.Generator) -> dict:
-    """PPI++ against true rollouts alone on a world model whose verdicts match the truth with
-    probability ``agree`` (else drawn from the shipped world model's value of the cell)."""
-    truth = {c: float(np.mean(list(x.true.values()))) for c, x in cells.items()}
+    """The estimators on a world model whose verdicts match the truth with probability ``agree``
+    (else drawn from the shipped world model's value of the cell)."""
+    cell_truth, policy_truth = _truths(cells)
     wpe = {c: float(np.mean(list(x.wpe.values()))) for c, x in cells.items()}
-    target = float(np.mean(list(truth.values())))
-    cell_err = {e: [] for e in ("wpe", "true", "ppi++")}
-    covered, gain, pooled_err, pooled_covered, rho = [], [], [], [], []
+    runs, gains, lams, rho = [], [], [], []
     for _ in range(reps):
         drawn = {}
         for c in cells:
-            y = rng.random(N) < truth[c]
+            y = rng.random(N) < cell_truth[c]
             f = np.where(rng.random(N) < agree, y, rng.random(N) < wpe[c])
             drawn[c] = PairedCell(dict(enumerate(f.astype(float))), dict(enumerate(y[:n].astype(float))))
-        for c, x in drawn.items():
-            est = _estimates([x])
-            for e in cell_err:
-                cell_err[e].append(abs(est[e][0] - truth[c]))
-            value, low, high, ess = est["ppi++"]
-            if math.isfinite(low):
-                covered.append(low <= truth[c] <= high)
-            if math.isfinite(ess):
-                gain.append(ess / n)
-        pooled = ppi(list(drawn.values()))
-        pooled_err.append(abs(pooled.value - target))
-        pooled_covered.append(pooled.low <= target <= pooled.high)
-        rho.append(pooled.rho)
-    return {
-        "agree": agree, "n_true_per_cell": n, "n_wpe_per_cell": N, "rho_mean": float(np.nanmean(rho)),
-        "mae_cell": {e: float(np.mean(v)) for e, v in cell_err.items()},
-        "coverage_cell_ppi++": float(np.mean(covered)), "ppi++_gain_cell_median": float(np.median(gain)),
-        "abs_error_pooled_ppi++": float(np.mean(pooled_err)), "coverage_pooled_ppi++": float(np.mean(pooled_covered)),
-    }  # fmt: skip
+        cal = calibrate(drawn)
+        runs.append(_scores(cal, cell_truth, policy_truth))
+        gains += _gain(cal, n)
+        lams.append(cal.pooled["ppi++"].lam)
+        rho.append(cal.pooled["ppi++"].rho)
+    return {"agree": agree, "n_true_per_cell": n, "n_wpe_per_cell": N, "rho_mean": float(np.nanmean(rho)),
+            **_summary(runs, gains, lams)}  # fmt: skip
 
 
 def main() -> None:

@@ -19,13 +19,14 @@ lambda = 1 is classical PPI, lambda = 0 the true rollouts alone. With N = n it i
 whatever lambda; with N >> n and a world model whose verdicts track the truth it approaches
 Var(y)(1 - rho^2)/n. What it is worth is the effective sample size, the number of true
 rollouts alone that would give the same interval width, Var(y) / Var(theta), driven by rho,
-the per-episode correlation of paired outcomes. Intervals are normal (CLT) intervals. With a
-handful of success/failure outcomes the sample variance is often 0 (two failures in a row), so
-Var(y) is kept at least p(1 - p) at the Laplace estimate (successes + 1)/(n + 2); even so, per
-cell and with n <= 4 they undercover, which benchmarks/calibration_study.py measures.
+the per-episode correlation of paired outcomes. Intervals are normal (CLT) intervals from the
+sample moments, as in the PPI papers; they need n >= 2 per cell, and with a handful of
+success/failure outcomes (two failures in a row show no variance at all) they undercover per
+cell, which benchmarks/calibration_study.py measures.
 
-Pooling cells (a policy over its tasks, or everything) averages the cells' estimates; PPI++
-then tunes one lambda for the group, sum_c c_c Cov_c / sum_c c_c Var_c(f), and the variances add.
+Pooling cells (a policy over its tasks, or everything) averages the cells' estimates, and the
+variances add; PPI++ tunes one lambda for a group, sum_c c_c Cov_c / sum_c c_c Var_c(f), and
+`calibrate` uses the one of all paired cells for every cell and group.
 Variances come from the paired seeds (y, and its covariance with f) and from all N seeds (f).
 True rollouts of seeds the world model did not run are not used by PPI (run the world model on
 them); they are counted, and the true-only estimate uses them.
@@ -118,16 +119,6 @@ def _var(x: np.ndarray) -> float:
     return float(np.var(x, ddof=1)) if len(x) >= 2 else float("nan")
 
 
-def _var_outcomes(y: np.ndarray) -> float:
-    """Variance of true outcomes. For success/failure outcomes it is at least p(1 - p) at the
-    Laplace estimate p = (successes + 1) / (n + 2): two agreeing rollouts do not show a cell
-    without variance, and one rollout gets an interval at all."""
-    if len(y) and np.isin(y, (0.0, 1.0)).all():
-        p = (y.sum() + 1) / (len(y) + 2)
-        return max(float(np.var(y, ddof=1)) if len(y) >= 2 else 0.0, float(p * (1 - p)))
-    return _var(y)
-
-
 def _moments(cell: PairedCell) -> _Moments:
     seeds = cell.paired
     if not seeds:
@@ -136,9 +127,7 @@ def _moments(cell: PairedCell) -> _Moments:
     fp = np.array([cell.wpe[s] for s in seeds], dtype=np.float64)
     f = np.array(list(cell.wpe.values()), dtype=np.float64)
     cov = float(np.cov(y, fp)[0, 1]) if len(y) >= 2 else float("nan")
-    return _Moments(
-        len(y), len(f), float(y.mean()), float(fp.mean()), float(f.mean()), _var_outcomes(y), cov, _var(f), _var(fp)
-    )
+    return _Moments(len(y), len(f), float(y.mean()), float(fp.mean()), float(f.mean()), _var(y), cov, _var(f), _var(fp))
 
 
 def _rho(ms: list[_Moments]) -> float:
@@ -191,7 +180,7 @@ def true_only(cells: Iterable[PairedCell], confidence: float = 0.95) -> Calibrat
         raise CalibrationError("a cell has no true outcomes")
     k = len(ys)
     value = sum(float(y.mean()) for y in ys) / k
-    variance = sum(_var_outcomes(y) / len(y) for y in ys) / k**2
+    variance = sum(_var(y) / len(y) for y in ys) / k**2
     se, low, high = _interval(value, variance, confidence)
     return Calibrated(value, se, low, high, 0.0, sum(map(len, ys)), 0, float("nan"), float("nan"))
 
@@ -322,23 +311,26 @@ class Calibration:
         }  # fmt: skip
 
 
-def _all_methods(cells: list[PairedCell], confidence: float) -> dict[str, Calibrated]:
+def _all_methods(cells: list[PairedCell], lam: float, confidence: float) -> dict[str, Calibrated]:
     return {
         "true": true_only(cells, confidence),
         "ppi": ppi(cells, 1.0, confidence),
-        "ppi++": ppi(cells, None, confidence),
+        "ppi++": ppi(cells, lam, confidence),
     }
 
 
 def calibrate(cells: Mapping[Cell, PairedCell], confidence: float = 0.95) -> Calibration:
-    """Every estimate of every cell, of every policy over its tasks, and pooled."""
+    """Every estimate of every cell, of every policy over its tasks, and pooled. PPI++ uses one
+    lambda, tuned over all paired cells: a cell's few true rollouts (two failures, say) often
+    show no covariance at all, while the world model's relation to the truth is one property."""
     wpe = {c: float(np.mean(list(x.wpe.values()))) for c, x in cells.items() if x.wpe}
     paired = {c: x for c, x in cells.items() if x.paired}
-    per_cell = {c: _all_methods([x], confidence) for c, x in paired.items()}
+    lam = ppi(paired.values(), None, confidence).lam if paired else 0.0
+    per_cell = {c: _all_methods([x], lam, confidence) for c, x in paired.items()}
     tasks = sorted({t for _, t in cells})
     policies = sorted(p for p in {p for p, _ in cells} if all((p, t) in paired for t in tasks))
-    per_policy = {p: _all_methods([paired[p, t] for t in tasks], confidence) for p in policies}
-    pooled = _all_methods([paired[p, t] for p in policies for t in tasks], confidence) if policies else {}
+    per_policy = {p: _all_methods([paired[p, t] for t in tasks], lam, confidence) for p in policies}
+    pooled = _all_methods([paired[p, t] for p in policies for t in tasks], lam, confidence) if policies else {}
     true_values = {c: float(np.mean(list(x.true.values()))) for c, x in cells.items() if x.true}
     cross = cross_policy(wpe, true_values, confidence) if len(true_values) < len(wpe) else None
     unpaired = sum(len(set(x.true) - set(x.wpe)) for x in cells.values())
