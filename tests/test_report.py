@@ -19,6 +19,7 @@ from wpe.cli.main import main
 from wpe.data.video import read_video, video_info
 from wpe.errors import WpeError
 from wpe.evaluation.agreement import agreement
+from wpe.evaluation.calibrate import calibrate, paired_cells
 from wpe.evaluation.evaluate import EvalConfig, evaluate
 from wpe.evaluation.store import EpisodeKey, EpisodeResult, ResultStore, StoreError
 from wpe.report import media, write_report
@@ -95,6 +96,13 @@ def test_report_shows_values_metrics_and_videos(store, tmp_path):
     for e in (result.pooled["mae"], result.pooled["bias"], result.bias_per_policy["random:"]):
         assert f"{e.value:.3f}" in text and f"[{e.low:.3f}, {e.high:.3f}]" in text
     assert str(store) in text and "1000–1002 (3)" in text  # the store, and the WPE seeds with the errored one
+    # The truth's noise ceiling under every scope, and the calibrated values of the paired rollouts.
+    assert [r.get("class") for r in tags("tr")].count("ceiling") == 2  # pooled and reach-v3
+    e = result.ceiling["mae"]
+    assert f"{e.value:.3f}<span" in text
+    cal = calibrate(paired_cells([store], (WPE_ENV, WPE_REWARD), ("metaworld", "sim")))
+    ppi = cal.per_policy["random:"]["ppi++"]
+    assert "<h2>Calibrated values</h2>" in text and f'{ppi.value:.3f}<span class="ci">[{ppi.low:.3f}' in text
 
     # Every link is relative and resolves inside the folder, so it survives being moved or zipped.
     links = [a["src"] for a in tags("img") + tags("video")]

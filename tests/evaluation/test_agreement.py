@@ -6,13 +6,7 @@ import numpy as np
 import pytest
 import scipy.stats
 
-from wpe.evaluation.agreement import (
-    AgreementError,
-    agreement,
-    format_table,
-    scatter_plot,
-    write_table,
-)
+from wpe.evaluation.agreement import AgreementError, agreement, format_table, scatter_plot, write_table
 from wpe.evaluation.metrics import mmrv, regret_at_1
 
 

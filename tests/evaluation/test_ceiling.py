@@ -72,6 +72,9 @@ def test_halves_that_disagree_are_not_corrected():
     per_task, pooled = noise_ceiling(cells, n_splits=50, n_boot=50)
     assert pooled["pearson"].value == pytest.approx(-1) and pooled["spearman"].value == pytest.approx(-1)
     assert per_task[0]["kendall"].value == pytest.approx(-1)
+    for metrics in (*per_task, pooled):  # intervals stay within each metric's range
+        assert all(-1 <= metrics[m].low <= metrics[m].high <= 1 for m in ("pearson", "spearman", "kendall"))
+        assert all(metrics[m].low >= 0 for m in ("mae", "nmae", "mmrv", "regret@1"))
 
 
 def test_cells_of_one_episode_have_no_ceiling():

@@ -1,5 +1,5 @@
-"""`wpe evaluate`, `wpe compare`, `wpe rescore`, `wpe merge-results`: policy evaluation in the
-world model or the simulator, and how well the two agree."""
+"""`wpe evaluate`, `wpe compare`, `wpe flags`, `wpe rescore`, `wpe merge-results`: policy evaluation
+in the world model or the simulator, how well the two agree, and which world-model verdicts to trust."""
 
 from __future__ import annotations
 
@@ -60,6 +60,15 @@ def register(sub: argparse._SubParsersAction) -> None:
     w = e.add_argument_group("world model")
     add_sampler_args(w, d.sampler)
     w.add_argument("--weights", choices=["ema", "model"], default=d.weights)
+    w.add_argument(
+        "--samples",
+        type=int,
+        default=d.samples,
+        metavar="K",
+        help="world-model rollouts per start: the episode, and K-1 more of the same start under other sampling "
+        "noise, stored apart (never in a value) for `wpe flags`' disagreement; raising K later adds only "
+        f"the missing samples (default {d.samples})",
+    )
     w.add_argument("--device", help="torch device (default cpu; cuda:LOCAL_RANK under torchrun)")
     add_judge_args(e)
     e.set_defaults(func=run_evaluate)
@@ -68,6 +77,21 @@ def register(sub: argparse._SubParsersAction) -> None:
     add_comparison_args(c)
     c.add_argument("--out", help="directory for agreement.json, agreement.md and scatter.png")
     c.set_defaults(func=run_compare)
+
+    f = sub.add_parser(
+        "flags", help="trust flags of world-model verdicts (judge margin, sample disagreement, action distance)"
+    )
+    add_comparison_args(f)
+    f.add_argument(
+        "--train-data",
+        action="append",
+        default=[],
+        metavar="PATH",
+        help="the world model's training dataset(s) (repeat for several): action distance to the nearest training "
+        "frame action; without: the RMS z-score of the run's action statistics",
+    )
+    f.add_argument("--out", help="directory for flags.json and flags.md")
+    f.set_defaults(func=run_flags)
 
     r = sub.add_parser("rescore", help="judge stored rollout videos with another reward model (no re-rolling)")
     r.add_argument("--store", required=True)
@@ -155,6 +179,7 @@ def run_evaluate(args: argparse.Namespace) -> int:
     print(summary.table())
     print(
         f"ran {summary.ran} episodes in {summary.seconds:.1f} s"
+        + (f" ({summary.samples} of them extra world-model samples)" if summary.samples else "")
         + (f" ({summary.rejudged} re-judged from their stored videos)" if summary.rejudged else "")
         + f"; errors {summary.errors}"
         + (f" ({summary.error_reasons})" if summary.error_reasons else "")
@@ -195,6 +220,29 @@ def run_compare(args: argparse.Namespace) -> int:
         scatter_plot(result, out / "scatter.png", title=f"{args.wpe_env} vs {args.true_env}")
         write_json(out / "agreement.json", result.to_dict())
         print(f"wrote {out / 'agreement.md'}, {out / 'agreement.json'}, {out / 'scatter.png'}")
+    return 0
+
+
+def run_flags(args: argparse.Namespace) -> int:
+    from wpe.evaluation.flags import FlagConfig, compute_flags
+    from wpe.io import write_bytes, write_json
+
+    flags = compute_flags(
+        args.stores,
+        args.wpe_env,
+        args.wpe_reward,
+        args.true_env,
+        args.true_reward,
+        args.run_id,
+        args.train_data,
+        FlagConfig(n_boot=args.n_boot),
+    )
+    print(flags.table())
+    if args.out:
+        out = Path(args.out)
+        write_bytes(out / "flags.md", flags.table().encode())
+        write_json(out / "flags.json", flags.to_dict())
+        print(f"wrote {out / 'flags.md'}, {out / 'flags.json'}")
     return 0
 
 

@@ -83,6 +83,12 @@ class Calibrated:
     n_wpe: int  # world-model rollouts used
     rho: float  # per-episode correlation of paired world-model and true outcomes
     ess: float  # true rollouts alone that would give the same interval width (per cell, when pooled)
+    cells: int = 1  # cells averaged
+
+    @property
+    def gain(self) -> float:
+        """True rollouts the estimate is worth per true rollout used (1: the world model adds nothing)."""
+        return self.ess / (self.n_true / self.cells) if math.isfinite(self.ess) and self.n_true else float("nan")
 
     def to_dict(self) -> dict[str, float | None]:
         return {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in asdict(self).items()}
@@ -157,7 +163,7 @@ def _estimate(ms: list[_Moments], lam: float | None, confidence: float) -> Calib
     se, low, high = _interval(value, variance, confidence)
     var_true_only = sum(m.var_y for m in ms) / k**2
     ess = var_true_only / variance if variance > 0 else float("nan")
-    return Calibrated(value, se, low, high, lam, sum(m.n for m in ms), sum(m.N for m in ms), _rho(ms), ess)
+    return Calibrated(value, se, low, high, lam, sum(m.n for m in ms), sum(m.N for m in ms), _rho(ms), ess, k)
 
 
 def ppi(cells: Iterable[PairedCell], lam: float | None = None, confidence: float = 0.95) -> Calibrated:
@@ -182,7 +188,7 @@ def true_only(cells: Iterable[PairedCell], confidence: float = 0.95) -> Calibrat
     value = sum(float(y.mean()) for y in ys) / k
     variance = sum(_var(y) / len(y) for y in ys) / k**2
     se, low, high = _interval(value, variance, confidence)
-    return Calibrated(value, se, low, high, 0.0, sum(map(len, ys)), 0, float("nan"), float("nan"))
+    return Calibrated(value, se, low, high, 0.0, sum(map(len, ys)), 0, float("nan"), float("nan"), k)
 
 
 # --- across policies ----------------------------------------------------------------------
@@ -363,10 +369,9 @@ def format_calibration(cal: Calibration) -> str:
         )
         wpe = np.mean([cal.wpe[k] for k in keys])
         best = d["ppi++"]
-        gain = best.ess / (best.n_true / len(keys)) if math.isfinite(best.ess) else float("nan")
         lines.append(
             f"| {name} | {d['true'].n_true} | {wpe:.3f} | {_fmt(d['true'])} | {_fmt(d['ppi'])} | {_fmt(best)} | "
-            f"{best.lam:.2f} | {best.rho:.2f} | {gain:.2f} |"
+            f"{best.lam:.2f} | {best.rho:.2f} | {best.gain:.2f} |"
         )
     lines += [
         "",

@@ -21,7 +21,8 @@ from half to full count:
 The interval is a bootstrap over episodes: each replicate draws both halves of every cell with
 replacement from its episodes. Resampled halves vary around the cell means, which already
 carry noise, so the replicates lean towards agreement; the percentile interval is shifted by
-that lean (replicate mean minus the split-half value), a first-order bias correction.
+that lean (replicate mean minus the split-half value), a first-order bias correction, and kept
+within the metric's range.
 """
 
 from __future__ import annotations
@@ -33,6 +34,7 @@ import numpy as np
 from wpe.evaluation.metrics import METRICS, Estimate, all_metrics, interval
 
 UNCORRECTED = ("mmrv", "regret@1")  # reported at half count
+_CORRELATIONS = ("pearson", "spearman", "kendall")
 
 
 def _spearman_brown(r: np.ndarray) -> np.ndarray:
@@ -94,7 +96,9 @@ def noise_ceiling(
         value = float(_to_full_count(metric, np.nanmean(v))) if np.isfinite(v).any() else float("nan")
         b = _to_full_count(metric, b)
         lean = np.nanmean(b) - value if np.isfinite(b).any() else 0.0
-        return interval(value, b - lean, confidence)
+        # The shift must not carry replicates past what the metric can be.
+        low, high = (-1.0, 1.0) if metric in _CORRELATIONS else (-np.inf if metric == "bias" else 0.0, np.inf)
+        return interval(value, np.clip(b - lean, low, high), confidence)
 
     per_task = [{m: estimate(m, point[0][i][m], boot[0][i][m]) for m in METRICS} for i in range(len(cells))]
     return per_task, {m: estimate(m, point[1][m], boot[1][m]) for m in METRICS}

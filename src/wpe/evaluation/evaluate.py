@@ -14,6 +14,13 @@ gives no judgement (it raised, or a VLM judge got no answer past its retries): t
 stored as a ``reward_error`` with its video, and ``retry_errors`` judges that stored video again
 instead of rolling the episode out again.
 
+World-model rollouts also store the raw actions they executed (``actions/...npz`` beside the
+store, `rollout_file`), so how far a policy drove the world model from its training actions can
+be computed later (`wpe.evaluation.flags`) without rolling out again. ``samples`` K > 1 rolls every
+world-model start out K times: sample 0 is the episode (the same rows and values as with K = 1),
+samples 1..K-1 start from the same frame with the same policy seed under other sampling noise
+(`sample_seed`) and are stored apart (`ResultStore.samples`), never counted in a value.
+
 Policy and reward specs are scrubbed of credentials wherever they are stored or printed.
 """
 
@@ -34,6 +41,7 @@ from wpe.data.video import read_video, write_video
 from wpe.errors import WpeError
 from wpe.evaluation.stats import SuccessEstimate, success_rate
 from wpe.evaluation.store import REWARD_ERROR, EpisodeKey, EpisodeResult, ResultStore, plan_grid, select_shard
+from wpe.io import atomic_path
 from wpe.policies.base import RAISED, WRONG_SHAPE, Policy, PolicyError, validate_actions
 from wpe.policies.factory import make_policy
 from wpe.rollout.config import SamplerConfig
@@ -82,13 +90,18 @@ class EvalConfig:
     device: str | None = None
     history: int = 8  # most recent frames handed to the policy
     max_calls: int = 64  # policy calls allowed to fill one env step with whole world-model frames
+    # World-model rollouts per start: sample 0 is the episode, 1..K-1 the same start under other
+    # sampling noise, stored apart to measure the world model's disagreement. Not a setting of the
+    # run: raising it later adds the missing samples and re-runs nothing.
+    samples: int = 1
 
     def __post_init__(self) -> None:
         if not self.policies or not self.tasks:
             raise EvaluationError("evaluation needs at least one policy and one task")
-        if self.episodes < 1 or self.batch_size < 1 or self.history < 1:
+        if self.episodes < 1 or self.batch_size < 1 or self.history < 1 or self.samples < 1:
             raise EvaluationError(
-                f"episodes, batch_size and history must be >= 1, got {self.episodes}, {self.batch_size}, {self.history}"
+                "episodes, batch_size, history and samples must be >= 1, got "
+                f"{self.episodes}, {self.batch_size}, {self.history}, {self.samples}"
             )
         if self.env != "metaworld" and not (self.env.startswith(WORLD_MODEL) and len(self.env) > len(WORLD_MODEL)):
             raise EvaluationError(f"env must be 'metaworld' or 'worldmodel:RUN', got {self.env!r}")
@@ -103,6 +116,11 @@ class EvalConfig:
             raise EvaluationError(f"record: only true-simulator episodes are recorded as data, not {self.env!r}")
         if self.record and self.shard:
             raise EvaluationError("record: shards would overwrite each other's dataset index; record unsharded")
+        if self.samples > 1 and not self.world_model_run:
+            raise EvaluationError(
+                f"samples: only world-model rollouts have sampling noise to draw again, not {self.env!r} "
+                f"(got samples={self.samples})"
+            )
 
     @property
     def world_model_run(self) -> str | None:
@@ -125,6 +143,7 @@ class Summary:
     seconds: float
     error_reasons: dict[str, int] = field(default_factory=dict)
     rejudged: int = 0  # of ``ran``, reward errors judged again from their stored video, not re-rolled
+    samples: int = 0  # of ``ran``, extra world-model samples (not in ``estimates``)
 
     def table(self) -> str:
         lines = [
@@ -152,12 +171,31 @@ def _reason(exc: BaseException) -> str:
     return f"{reason}: {type(exc).__name__}: {exc}"
 
 
+VIDEOS, ACTIONS = "videos", "actions"
+
+
+def rollout_file(key: EpisodeKey, sample: int, kind: str) -> Path:
+    """Where a rollout's file lies, relative to its store's directory: ``kind`` VIDEOS (its video)
+    or ACTIONS (the raw actions a world-model rollout executed: ``actions`` float32 (n*k, A), n
+    generated frames of frame skip k, and ``frame_skip``). Sample k >= 1 of a start adds its index."""
+    suffix = f"-sample{sample}" if sample else ""
+    ext = ".mp4" if kind == VIDEOS else ".npz"
+    return Path(kind, _slug(key.run_id), _slug(key.env), _slug(key.policy), key.task, f"seed{key.seed}{suffix}{ext}")
+
+
+def sample_seed(seed: int, sample: int) -> int:
+    """The world model's noise seed of sample ``sample`` of the start of scene seed ``seed``:
+    the seed itself for sample 0 (the episode), else one drawn from (seed, sample), reproducible
+    and unrelated to the noise of any other start's samples."""
+    return seed if sample == 0 else int(np.random.SeedSequence([seed, sample]).generate_state(1)[0])
+
+
 class Evaluator:
     """Runs the pending episodes of an `EvalConfig` into a results store."""
 
     def __init__(self, cfg: EvalConfig, store: ResultStore, progress: bool = True):
         self.cfg, self.store, self.progress = cfg, store, progress
-        self.video_root = store.path.parent / "videos"
+        self.root = store.path.parent  # rollout files lie under it, at `rollout_file`
         self._wm = None
         self._sims: dict[tuple[str, int], Any] = {}
         self._reward = None
@@ -219,8 +257,9 @@ class Evaluator:
             self._sims[key] = env
         return self._sims[key]
 
-    def _start(self, task: str, seeds: list[int]):
-        """Reset the env a batch runs in; returns (env, first observations, info)."""
+    def _start(self, task: str, seeds: list[int], sample: int = 0):
+        """Reset the env a batch runs in (world-model noise: that of ``sample``); returns (env,
+        first observations, info)."""
         if self._wm is None:
             sim = self._sim(task, len(seeds))
             obs, info = sim.reset(seed=seeds)
@@ -233,7 +272,8 @@ class Evaluator:
         obs = np.concatenate([o for o, _ in starts])
         info = {"instruction": np.concatenate([i["instruction"] for _, i in starts])}
         env = WorldModelEnv(self._wm, len(seeds), max_steps=self.cfg.max_steps, sampler=self.cfg.sampler)
-        obs, info = env.reset(seed=seeds, options={"frames": obs, "instruction": info["instruction"]})
+        noise = [sample_seed(s, sample) for s in seeds]
+        obs, info = env.reset(seed=noise, options={"frames": obs, "instruction": info["instruction"]})
         return env, obs, info
 
     # --- episodes --------------------------------------------------------------------------
@@ -256,12 +296,12 @@ class Evaluator:
             f"{self.cfg.max_calls} calls gave {n} actions, not a multiple of the frame skip {k}",
         )
 
-    def run_batch(self, task: str, entries: list[tuple[EpisodeKey, int]]) -> Iterator[EpisodeResult]:
-        """Roll out one batch of episodes of ``task`` together (they end together) and yield each
-        one's result as soon as it is judged."""
+    def run_batch(self, task: str, entries: list[tuple[EpisodeKey, int]], sample: int = 0) -> Iterator[EpisodeResult]:
+        """Roll out one batch of episodes of ``task`` together (they end together; with ``sample``
+        k >= 1, their extra sample k) and yield each one's result as soon as it is judged."""
         seeds = [k.seed for k, _ in entries]
         t0 = time.perf_counter()
-        env, obs, info = self._start(task, seeds)
+        env, obs, info = self._start(task, seeds, sample)
         n, k = len(entries), env.frame_skip
         instructions = [str(s) for s in info["instruction"]]
         policy_s, errors = [0.0] * n, [None] * n
@@ -305,7 +345,7 @@ class Evaluator:
         for i, (key, index) in enumerate(entries):
             timings = {"policy_s": policy_s[i], "env_s": env_s / n}
             try:
-                yield self._finish(env, info, i, key, index, errors[i], timings, executed[i])
+                yield self._finish(env, info, i, key, index, errors[i], timings, executed[i], sample)
             except Exception as exc:  # e.g. disk full writing the video: this episode errs, the rest are kept
                 yield EpisodeResult(
                     key,
@@ -313,6 +353,7 @@ class Evaluator:
                     "error",
                     timings=timings,
                     error=f"{RAISED}: storing the episode failed: {type(exc).__name__}: {exc}",
+                    sample=sample,
                 )
 
     def _record(self, env, i: int, key: EpisodeKey, success: bool, executed: list[np.ndarray]) -> None:
@@ -371,25 +412,38 @@ class Evaluator:
         error: str | None,
         timings: dict[str, float],
         executed: list[np.ndarray],
+        sample: int = 0,
     ) -> EpisodeResult:
         if error is not None:
-            return EpisodeResult(key, index, "error", error=error, timings=timings)
+            return EpisodeResult(key, index, "error", error=error, timings=timings, sample=sample)
         if self.cfg.record:
             self._record(env, i, key, bool(info["success_any"][i]), executed)
+        if self._wm is not None:
+            # Past the episode's end a chunk's actions were not executed: n frames took n*k of them.
+            actions = np.concatenate(executed)[: int(info["frame"][i]) * env.frame_skip]
+            with atomic_path(self.root / rollout_file(key, sample, ACTIONS)) as tmp:
+                np.savez(tmp, actions=actions.astype(np.float32), frame_skip=np.int64(env.frame_skip))
         # World-model videos are decoded on demand: only when stored or judged.
         video = env.video(i) if self.cfg.save_videos or self._reward is not None else None
         path = None
         if self.cfg.save_videos:
-            rel = Path(_slug(key.run_id), _slug(key.env), _slug(key.policy), key.task, f"seed{key.seed}.mp4")
-            write_video(self.video_root / rel, video, fps=env.metadata["render_fps"])
-            path = str(Path("videos") / rel)
+            rel = rollout_file(key, sample, VIDEOS)
+            write_video(self.root / rel, video, fps=env.metadata["render_fps"])
+            path = str(rel)
         if self._reward is None:
             ok = bool(info["success_any"][i])
             return EpisodeResult(key, index, "ok", ok, float(ok), path, timings)
-        return self._judge(video, str(info["instruction"][i]), key, index, path, timings)
+        return self._judge(video, str(info["instruction"][i]), key, index, path, timings, sample)
 
     def _judge(
-        self, video: np.ndarray, instruction: str, key: EpisodeKey, index: int, path: str | None, timings: dict
+        self,
+        video: np.ndarray,
+        instruction: str,
+        key: EpisodeKey,
+        index: int,
+        path: str | None,
+        timings: dict,
+        sample: int = 0,
     ) -> EpisodeResult:
         """The reward model's verdict on a finished rollout. No judgement (the model raised, or
         gave a verdict with an error, e.g. a VLM judge past its retries) is a reward error that
@@ -402,8 +456,8 @@ class Evaluator:
             error = f"{REWARD_ERROR}: {type(exc).__name__}: {exc}"
         timings["reward_s"] = time.perf_counter() - start
         if error is not None:
-            return EpisodeResult(key, index, "error", video=path, timings=timings, error=error)
-        return EpisodeResult(key, index, "ok", verdict.success, verdict.score, path, timings)
+            return EpisodeResult(key, index, "error", video=path, timings=timings, error=error, sample=sample)
+        return EpisodeResult(key, index, "ok", verdict.success, verdict.score, path, timings, sample=sample)
 
     def _rejudgeable(self, row: EpisodeResult | None) -> bool:
         """A reward error whose rollout's video is stored: judged again, not rolled out again."""
@@ -412,18 +466,19 @@ class Evaluator:
             and row is not None
             and row.reward_error
             and row.video is not None
-            and (self.store.path.parent / row.video).is_file()
+            and (self.root / row.video).is_file()
         )
 
     def rejudge(self, row: EpisodeResult) -> EpisodeResult:
         """Judge the stored video of a reward-error row again (its rollout's timings are kept)."""
         timings = {k: v for k, v in row.timings.items() if k != "reward_s"}
+        key, index, sample = row.key, row.episode_index, row.sample
         try:
-            video = read_video(self.store.path.parent / row.video)
+            video = read_video(self.root / row.video)
         except Exception as exc:  # an unreadable video stays a reward error
             error = f"{REWARD_ERROR}: reading the stored video failed: {type(exc).__name__}: {exc}"
-            return EpisodeResult(row.key, row.episode_index, "error", video=row.video, timings=timings, error=error)
-        return self._judge(video, _instruction(row.key.task), row.key, row.episode_index, row.video, timings)
+            return EpisodeResult(key, index, "error", video=row.video, timings=timings, error=error, sample=sample)
+        return self._judge(video, _instruction(key.task), key, index, row.video, timings, sample)
 
     def settings(self) -> dict[str, Any]:
         """What shapes an episode's outcome besides its key; a resumed run must match them."""
@@ -448,13 +503,23 @@ class Evaluator:
         plan = self.plan()
         self.store.plan(plan)
         mine = {key for key, _ in plan}
-        pending = [(k, i) for k, i in self.store.pending(self.cfg.run_id, self.cfg.retry_errors) if k in mine]
+        run_id, retry = self.cfg.run_id, self.cfg.retry_errors
+        # The episodes (sample 0) first, then each extra sample of every planned start.
+        pending = [
+            (k, i, s) for s in range(self.cfg.samples) for k, i in self.store.pending(run_id, retry, s) if k in mine
+        ]
         # Retried reward errors with a stored video are judged again from it: the rollout finished.
-        stored = {r.key: r for r in self.store.results(run_id=self.cfg.run_id, status="error")} if pending else {}
-        rejudge = [stored[k] for k, _ in pending if self._rejudgeable(stored.get(k))]
-        again = {r.key for r in rejudge}
-        pending = [(k, i) for k, i in pending if k not in again]
-        ran = errors = 0
+        stored: dict[tuple[EpisodeKey, int], EpisodeResult] = {}
+        if pending:
+            failed = [
+                *self.store.results(run_id=run_id, status="error"),
+                *self.store.samples(run_id=run_id, status="error"),
+            ]
+            stored = {(r.key, r.sample): r for r in failed}
+        rejudge = [stored[k, s] for k, _, s in pending if self._rejudgeable(stored.get((k, s)))]
+        again = {(r.key, r.sample) for r in rejudge}
+        pending = [(k, i, s) for k, i, s in pending if (k, s) not in again]
+        ran = errors = samples = 0
         reasons: dict[str, int] = {}
         elsewhere: dict[str, int] = {}  # episodes another live evaluation of this store has claimed
         total = len(pending) + len(rejudge)
@@ -463,6 +528,7 @@ class Evaluator:
                 for result in self._claimed(rejudge, pending, bar, elsewhere):
                     self.store.record(result)
                     ran += 1
+                    samples += result.sample > 0
                     if result.status == "error":
                         errors += 1
                         reason = (result.error or "").split(":", 1)[0]
@@ -481,18 +547,23 @@ class Evaluator:
             time.perf_counter() - start,
             reasons,
             rejudged=len(rejudge),
+            samples=samples,
         )
 
     def _claimed(
-        self, rejudge: list[EpisodeResult], pending: list[tuple[EpisodeKey, int]], bar: tqdm, elsewhere: dict[str, int]
+        self,
+        rejudge: list[EpisodeResult],
+        pending: list[tuple[EpisodeKey, int, int]],
+        bar: tqdm,
+        elsewhere: dict[str, int],
     ) -> Iterator[EpisodeResult]:
         """The results of the episodes this process claims in the store, batch by batch (each claim
         is one transaction, just before its batch runs): evaluations of one store started together
         split its work, and an episode another live one claimed is left to it (counted in
-        ``elsewhere`` by holder) and taken off the progress bar."""
+        ``elsewhere`` by holder) and taken off the progress bar. ``pending``: (key, index, sample)."""
 
-        def claim(entries: list[tuple[EpisodeKey, int]]) -> list[tuple[EpisodeKey, int]]:
-            claimed, others = self.store.claim(entries, self.cfg.retry_errors)
+        def claim(entries: list[tuple[EpisodeKey, int]], sample: int) -> list[tuple[EpisodeKey, int]]:
+            claimed, others = self.store.claim(entries, self.cfg.retry_errors, sample)
             for holder, n in others.items():
                 elsewhere[holder] = elsewhere.get(holder, 0) + n
             if skipped := len(entries) - len(claimed):
@@ -501,21 +572,24 @@ class Evaluator:
             return claimed
 
         for row in rejudge:
-            if claim([(row.key, row.episode_index)]):
+            if claim([(row.key, row.episode_index)], row.sample):
                 yield self.rejudge(row)
-        for task, batch in self._batches(pending):
-            if claimed := claim(batch):
-                yield from self.run_batch(task, claimed)
+        for task, sample, batch in self._batches(pending):
+            if claimed := claim(batch, sample):
+                yield from self.run_batch(task, claimed, sample)
 
-    def _batches(self, pending: list[tuple[EpisodeKey, int]]) -> Iterable[tuple[str, list[tuple[EpisodeKey, int]]]]:
-        """Batches of one task each (a Meta-World env holds one scene per rollout), near-equal in size."""
-        by_task: dict[str, list[tuple[EpisodeKey, int]]] = {}
-        for entry in pending:
-            by_task.setdefault(entry[0].task, []).append(entry)
-        for task, entries in by_task.items():
+    def _batches(
+        self, pending: list[tuple[EpisodeKey, int, int]]
+    ) -> Iterable[tuple[str, int, list[tuple[EpisodeKey, int]]]]:
+        """Batches of one task and sample each (a Meta-World env holds one scene per rollout; the
+        episodes batch as they would without extra samples), near-equal in size."""
+        groups: dict[tuple[int, str], list[tuple[EpisodeKey, int]]] = {}
+        for key, index, sample in pending:
+            groups.setdefault((sample, key.task), []).append((key, index))
+        for (sample, task), entries in groups.items():
             count = -(-len(entries) // self.cfg.batch_size)
             for part in np.array_split(np.arange(len(entries)), count):
-                yield task, [entries[j] for j in part]
+                yield task, sample, [entries[j] for j in part]
 
     def estimates(self) -> dict[tuple[str, str], SuccessEstimate]:
         """Per (policy, task), over exactly the planned episodes (a store may hold more seeds)."""

@@ -6,6 +6,13 @@ killed and restarted asks ``pending()`` for what is left, so it ends with exactl
 planned episodes, none twice. Each insert is its own transaction in WAL mode, so a killed
 process loses at most the episode it was writing.
 
+Extra world-model samples (``wpe evaluate --samples K``: the same start rolled out again under
+other sampling noise, to measure the world model's disagreement with itself) live in a table of
+their own, ``samples``, one row per (key, sample >= 1); the episode itself is sample 0. Nothing
+that reads outcomes (``results``, ``outcomes``, ``compare``, reports) sees them, so they are never
+pooled into a value and every start keeps one episode row to pair with its true outcome; only
+``samples()`` reads them.
+
 Re-scoring stored videos with another reward model adds rows under the new reward source
 (same run, policy, task, seed, env) without re-rolling. An episode whose rollout finished but
 whose judge gave no verdict is an error row with a ``reward_error:`` reason and its video: it is
@@ -39,13 +46,25 @@ from typing import Any
 from wpe.errors import WpeError
 from wpe.secrets import scrub_spec
 
-SCHEMA_VERSION = 1
+# 2 added the samples and sample_claims tables (created on the first read-write open of a version-1
+# store; a version-1 store opened read-only simply has no samples).
+SCHEMA_VERSION = 2
 # The reason of an episode whose rollout finished but whose reward model gave no verdict (it
 # raised, or a VLM judge got no answer past its retries): the rollout is kept, only the judging
 # is retried.
 REWARD_ERROR = "reward_error"
 _KEY = ("run_id", "policy", "task", "seed", "env", "reward")
 _COLUMNS = _KEY + ("episode_index", "status", "success", "score", "video", "timings", "error", "created_at")
+_SAMPLE_KEY = _KEY + ("sample",)
+_SAMPLE_COLUMNS = _SAMPLE_KEY + _COLUMNS[len(_KEY) :]
+_ROW_COLUMNS = """episode_index INTEGER NOT NULL,
+    status TEXT NOT NULL CHECK (status IN ('ok', 'error')),
+    success INTEGER CHECK (success IN (0, 1)),
+    score REAL,
+    video TEXT,
+    timings TEXT NOT NULL DEFAULT '{}',
+    error TEXT,
+    created_at TEXT NOT NULL"""
 _SCHEMA = f"""
 CREATE TABLE IF NOT EXISTS plan (
     run_id TEXT NOT NULL, policy TEXT NOT NULL, task TEXT NOT NULL, seed INTEGER NOT NULL,
@@ -55,14 +74,7 @@ CREATE TABLE IF NOT EXISTS plan (
 CREATE TABLE IF NOT EXISTS episodes (
     id INTEGER PRIMARY KEY,
     run_id TEXT NOT NULL, policy TEXT NOT NULL, task TEXT NOT NULL, seed INTEGER NOT NULL,
-    env TEXT NOT NULL, reward TEXT NOT NULL, episode_index INTEGER NOT NULL,
-    status TEXT NOT NULL CHECK (status IN ('ok', 'error')),
-    success INTEGER CHECK (success IN (0, 1)),
-    score REAL,
-    video TEXT,
-    timings TEXT NOT NULL DEFAULT '{{}}',
-    error TEXT,
-    created_at TEXT NOT NULL,
+    env TEXT NOT NULL, reward TEXT NOT NULL, {_ROW_COLUMNS},
     UNIQUE ({", ".join(_KEY)})
 );
 CREATE INDEX IF NOT EXISTS episodes_by_cell ON episodes (env, reward, policy, task);
@@ -76,19 +88,38 @@ CREATE TABLE IF NOT EXISTS claims (
     owner TEXT NOT NULL, pid INTEGER NOT NULL, host TEXT NOT NULL, heartbeat REAL NOT NULL,
     UNIQUE ({", ".join(_KEY)})
 );
+CREATE TABLE IF NOT EXISTS samples (
+    id INTEGER PRIMARY KEY,
+    run_id TEXT NOT NULL, policy TEXT NOT NULL, task TEXT NOT NULL, seed INTEGER NOT NULL,
+    env TEXT NOT NULL, reward TEXT NOT NULL, sample INTEGER NOT NULL CHECK (sample >= 1), {_ROW_COLUMNS},
+    UNIQUE ({", ".join(_SAMPLE_KEY)})
+);
+CREATE TABLE IF NOT EXISTS sample_claims (
+    run_id TEXT NOT NULL, policy TEXT NOT NULL, task TEXT NOT NULL, seed INTEGER NOT NULL,
+    env TEXT NOT NULL, reward TEXT NOT NULL, sample INTEGER NOT NULL,
+    owner TEXT NOT NULL, pid INTEGER NOT NULL, host TEXT NOT NULL, heartbeat REAL NOT NULL,
+    UNIQUE ({", ".join(_SAMPLE_KEY)})
+);
 """
 # A claim whose owner's heartbeat is older than this is taken over (its process is gone or
 # hung); on the owner's own host a claim is taken over as soon as its process is gone.
 CLAIM_TTL_S = 600.0
 HEARTBEAT_S = 30.0
-# An error row gives way to a later ok row for the same key (a retry); nothing else is
-# ever overwritten, which keeps restarts and merges idempotent.
-_UPSERT = f"""
-INSERT INTO episodes ({", ".join(_COLUMNS)}) {{source}}
-ON CONFLICT ({", ".join(_KEY)}) DO UPDATE SET
-    {", ".join(f"{c} = excluded.{c}" for c in _COLUMNS[len(_KEY) :])}
-WHERE episodes.status = 'error' AND excluded.status = 'ok'
+
+
+def _upsert(table: str, columns: Sequence[str], key: Sequence[str]) -> str:
+    """The insert of a row into ``table``: an error row gives way to a later ok row for the same
+    key (a retry); nothing else is ever overwritten, which keeps restarts and merges idempotent."""
+    return f"""
+INSERT INTO {table} ({", ".join(columns)}) {{source}}
+ON CONFLICT ({", ".join(key)}) DO UPDATE SET
+    {", ".join(f"{c} = excluded.{c}" for c in columns[len(key) :])}
+WHERE {table}.status = 'error' AND excluded.status = 'ok'
 """
+
+
+_UPSERT = _upsert("episodes", _COLUMNS, _KEY)
+_UPSERT_SAMPLE = _upsert("samples", _SAMPLE_COLUMNS, _SAMPLE_KEY)
 
 
 class StoreError(WpeError, ValueError):
@@ -121,10 +152,13 @@ class EpisodeResult:
     timings: dict[str, float] = field(default_factory=dict)  # seconds: policy_s, env_s, reward_s, ...
     error: str | None = None  # "reason: message" of the failure
     created_at: str = ""  # UTC, set when stored
+    sample: int = 0  # 0: the episode; k >= 1: an extra world-model sample of its start (the samples table)
 
     def __post_init__(self) -> None:
         if self.status not in ("ok", "error"):
             raise StoreError(f"episode status must be 'ok' or 'error', got {self.status!r}")
+        if self.sample < 0:
+            raise StoreError(f"episode sample must be >= 0 (0: the episode itself), got {self.sample}")
 
     @property
     def outcome(self) -> float | None:
@@ -142,18 +176,29 @@ def _now() -> str:
 
 
 def _row(r: EpisodeResult) -> tuple[Any, ...]:
+    """The row of ``r`` in its table: episodes (sample 0) or samples (the sample after the key)."""
     k = r.key
     success = None if r.success is None else int(bool(r.success))
     error = None if r.error is None else scrub_spec(r.error)
-    return (k.run_id, k.policy, k.task, k.seed, k.env, k.reward, r.episode_index, r.status, success,
+    sample = (r.sample,) if r.sample else ()
+    return (k.run_id, k.policy, k.task, k.seed, k.env, k.reward, *sample, r.episode_index, r.status, success,
             r.score, r.video, json.dumps(r.timings, sort_keys=True), error, r.created_at or _now())  # fmt: skip
 
 
 def _result(row: sqlite3.Row) -> EpisodeResult:
     key = EpisodeKey(*(row[c] for c in _KEY))
     success = None if row["success"] is None else bool(row["success"])
+    sample = row["sample"] if "sample" in row.keys() else 0
     return EpisodeResult(key, row["episode_index"], row["status"], success, row["score"], row["video"],
-                         json.loads(row["timings"]), row["error"], row["created_at"])  # fmt: skip
+                         json.loads(row["timings"]), row["error"], row["created_at"], sample)  # fmt: skip
+
+
+def _tables(sample: int) -> tuple[str, str, str, tuple[int, ...]]:
+    """Where sample ``sample`` of an episode lives: (rows table, claims table, the SQL condition
+    that picks the sample, its parameters). Sample 0 is the episode row itself."""
+    if sample == 0:
+        return "episodes", "claims", "", ()
+    return "samples", "sample_claims", " AND sample = ?", (sample,)
 
 
 class ResultStore:
@@ -179,6 +224,7 @@ class ResultStore:
         self._owner, self._host = uuid.uuid4().hex, socket.gethostname()
         self._beat: threading.Thread | None = None
         self._stop = threading.Event()
+        self.has_samples = True  # a samples table (a version-1 store read read-only has none)
         try:
             version = self._db.execute("PRAGMA user_version").fetchone()[0]
             if version > SCHEMA_VERSION:
@@ -187,6 +233,7 @@ class ResultStore:
                 tables = {r[0] for r in self._db.execute("SELECT name FROM sqlite_master WHERE type = 'table'")}
                 if missing := sorted({"plan", "episodes", "settings"} - tables):
                     raise StoreError(f"{self.path}: not a results store (no table {', '.join(missing)})")
+                self.has_samples = "samples" in tables
                 return
             self._db.execute("PRAGMA journal_mode=WAL")
             # NORMAL is durable against a killed process in WAL mode; only power loss can
@@ -276,21 +323,24 @@ class ResultStore:
         )
         return [(EpisodeKey(*(r[c] for c in _KEY)), r["episode_index"]) for r in rows]
 
-    def done(self, run_id: str, include_errors: bool = True) -> set[EpisodeKey]:
-        """Keys of the run's stored episodes (without error rows if ``include_errors`` is False)."""
-        where = "" if include_errors else " AND status = 'ok'"
-        rows = self._db.execute(f"SELECT {', '.join(_KEY)} FROM episodes WHERE run_id = ?{where}", (run_id,))
+    def done(self, run_id: str, include_errors: bool = True, sample: int = 0) -> set[EpisodeKey]:
+        """Keys of the run's stored episodes (without error rows if ``include_errors`` is False);
+        with ``sample`` k >= 1, the keys whose extra sample k is stored."""
+        table, _, pick, params = _tables(sample)
+        where = pick + ("" if include_errors else " AND status = 'ok'")
+        rows = self._db.execute(f"SELECT {', '.join(_KEY)} FROM {table} WHERE run_id = ?{where}", (run_id, *params))
         return {EpisodeKey(*r) for r in rows}
 
-    def pending(self, run_id: str, retry_errors: bool = False) -> list[tuple[EpisodeKey, int]]:
-        """Planned episodes not yet stored; with ``retry_errors``, errored ones too."""
-        done = self.done(run_id, include_errors=not retry_errors)
+    def pending(self, run_id: str, retry_errors: bool = False, sample: int = 0) -> list[tuple[EpisodeKey, int]]:
+        """Planned episodes not yet stored; with ``retry_errors``, errored ones too. With ``sample``
+        k >= 1: the planned episodes whose extra sample k is not stored."""
+        done = self.done(run_id, include_errors=not retry_errors, sample=sample)
         return [(k, i) for k, i in self.planned(run_id) if k not in done]
 
     # --- claims: evaluations of one store split its work -------------------------------
 
     def claim(
-        self, entries: Iterable[tuple[EpisodeKey, int]], retry_errors: bool = False
+        self, entries: Iterable[tuple[EpisodeKey, int]], retry_errors: bool = False, sample: int = 0
     ) -> tuple[list[tuple[EpisodeKey, int]], dict[str, int]]:
         """Claim, for this store object, the planned ``entries`` that are not stored yet (with
         ``retry_errors``, errored ones count as not stored) and that no other live process holds,
@@ -298,27 +348,30 @@ class ResultStore:
         Returns the entries claimed and, for the rest still to run, who holds them
         (``{"pid N on HOST": count}``). A claim is held until ``release_claims`` (or ``close``);
         one whose process is gone (on this host: no such pid; elsewhere: no heartbeat for
-        CLAIM_TTL_S) is taken over, so a killed run never blocks a later one."""
+        CLAIM_TTL_S) is taken over, so a killed run never blocks a later one. With ``sample`` k >= 1
+        the same holds for the entries' extra sample k (its own claims, apart from the episodes')."""
         self._writing()
         entries = list(entries)
         if not entries:
             return [], {}
         now, pid = time.time(), os.getpid()
         run_ids = sorted({k.run_id for k, _ in entries})
+        _, claims, pick, params = _tables(sample)
         with self._tx(immediate=True):
             held: dict[EpisodeKey, str] = {}
             done: set[EpisodeKey] = set()
             for run_id in run_ids:
-                for r in self._db.execute("SELECT * FROM claims WHERE run_id = ?", (run_id,)):
+                for r in self._db.execute(f"SELECT * FROM {claims} WHERE run_id = ?{pick}", (run_id, *params)):
                     if r["owner"] != self._owner and not self._stale(r, now, pid):
                         held[EpisodeKey(*(r[c] for c in _KEY))] = f"pid {r['pid']} on {r['host']}"
-                done |= self.done(run_id, include_errors=not retry_errors)
+                done |= self.done(run_id, include_errors=not retry_errors, sample=sample)
             mine = [(k, i) for k, i in entries if k not in done and k not in held]
             self._db.executemany(
-                f"INSERT OR REPLACE INTO claims VALUES ({', '.join('?' * 10)})",
-                [(*(getattr(k, c) for c in _KEY), self._owner, pid, self._host, now) for k, _ in mine],
+                f"INSERT OR REPLACE INTO {claims} VALUES ({', '.join('?' * (10 + len(params)))})",
+                [(*(getattr(k, c) for c in _KEY), *params, self._owner, pid, self._host, now) for k, _ in mine],
             )
-            self._db.execute("UPDATE claims SET heartbeat = ? WHERE owner = ?", (now, self._owner))
+            for table in ("claims", "sample_claims"):
+                self._db.execute(f"UPDATE {table} SET heartbeat = ? WHERE owner = ?", (now, self._owner))
         others: dict[str, int] = {}
         for k, _ in entries:
             if k in held and k not in done:
@@ -339,7 +392,8 @@ class ResultStore:
             return
         try:
             with self._db:
-                self._db.execute("DELETE FROM claims WHERE owner = ?", (self._owner,))
+                for table in ("claims", "sample_claims"):
+                    self._db.execute(f"DELETE FROM {table} WHERE owner = ?", (self._owner,))
         except sqlite3.Error:  # e.g. disk full: the claims of a gone process are taken over anyway
             pass
 
@@ -359,7 +413,8 @@ class ResultStore:
             while not self._stop.wait(HEARTBEAT_S):
                 try:
                     with db:
-                        db.execute("UPDATE claims SET heartbeat = ? WHERE owner = ?", (time.time(), self._owner))
+                        for table in ("claims", "sample_claims"):
+                            db.execute(f"UPDATE {table} SET heartbeat = ? WHERE owner = ?", (time.time(), self._owner))
                 except sqlite3.Error:  # a missed beat; the next one tries again
                     pass
         finally:
@@ -368,16 +423,28 @@ class ResultStore:
     # --- episodes ---------------------------------------------------------------------
 
     def record(self, result: EpisodeResult) -> bool:
-        """Store one finished episode in its own transaction. Returns False when the key is
-        already stored (a duplicate), True when inserted or when it replaced an error row."""
+        """Store one finished episode (or extra sample, by ``result.sample``) in its own transaction.
+        Returns False when it is already stored (a duplicate), True when inserted or when it
+        replaced an error row."""
         self._writing()
+        upsert, n = (_UPSERT_SAMPLE, len(_SAMPLE_COLUMNS)) if result.sample else (_UPSERT, len(_COLUMNS))
         with self._tx():
-            cur = self._db.execute(_UPSERT.format(source=f"VALUES ({', '.join('?' * len(_COLUMNS))})"), _row(result))
+            cur = self._db.execute(upsert.format(source=f"VALUES ({', '.join('?' * n)})"), _row(result))
             return cur.rowcount > 0
 
     def results(self, **where: Any) -> list[EpisodeResult]:
-        """Stored episodes, filtered by any of run_id, policy, task, seed, env, reward, status."""
-        allowed = set(_KEY) | {"status"}
+        """Stored episodes, filtered by any of run_id, policy, task, seed, env, reward, status.
+        Extra world-model samples are not episodes: `samples` reads them."""
+        return self._select("episodes", set(_KEY) | {"status"}, where, "episode_index, seed")
+
+    def samples(self, **where: Any) -> list[EpisodeResult]:
+        """Stored extra world-model samples (sample >= 1), filtered as `results` and by sample; none
+        in a version-1 store opened read-only (it has no samples table)."""
+        if not self.has_samples:
+            return []
+        return self._select("samples", set(_SAMPLE_KEY) | {"status"}, where, "episode_index, seed, sample")
+
+    def _select(self, table: str, allowed: set[str], where: dict[str, Any], order: str) -> list[EpisodeResult]:
         if unknown := sorted(set(where) - allowed):
             raise StoreError(f"unknown filter(s) {unknown}; valid: {sorted(allowed)}")
         for name in ("policy", "reward"):  # stored scrubbed of credentials
@@ -385,8 +452,7 @@ class ResultStore:
                 where[name] = scrub_spec(where[name])
         clause = " AND ".join(f"{c} = ?" for c in where) or "1"
         rows = self._db.execute(
-            f"SELECT * FROM episodes WHERE {clause} ORDER BY policy, task, env, reward, episode_index, seed",
-            tuple(where.values()),
+            f"SELECT * FROM {table} WHERE {clause} ORDER BY policy, task, env, reward, {order}", tuple(where.values())
         )
         return [_result(r) for r in rows]
 
@@ -438,23 +504,27 @@ class ResultStore:
         return added
 
     def merge(self, sources: Iterable[str | Path]) -> int:
-        """Copy plans and episodes of other stores (e.g. shards) into this one; returns the
-        number of episode rows added or upgraded from error to ok."""
+        """Copy plans, episodes and extra samples of other stores (e.g. shards) into this one;
+        returns the number of episode and sample rows added or upgraded from error to ok."""
         self._writing()
         added = 0
         for src in sources:
             src = Path(src)
             if not src.is_file():
                 raise StoreError(f"{src}: no such results store")
-            ResultStore(src, readonly=True).close()  # checks the file is a store of a schema we read
+            with ResultStore(src, readonly=True) as source:  # checks the file is a store of a schema we read
+                tables = [("episodes", _UPSERT, _COLUMNS)] + (
+                    [("samples", _UPSERT_SAMPLE, _SAMPLE_COLUMNS)] if source.has_samples else []
+                )
             self._db.execute("ATTACH DATABASE ? AS src", (_readonly_uri(src),))
             try:
                 with self._tx():
                     self._db.execute("INSERT OR IGNORE INTO plan SELECT * FROM src.plan")
                     self._db.execute("INSERT OR IGNORE INTO settings SELECT * FROM src.settings")
                     before = self._db.total_changes
-                    cols = ", ".join(_COLUMNS)
-                    self._db.execute(_UPSERT.format(source=f"SELECT {cols} FROM src.episodes WHERE true"))
+                    for table, upsert, columns in tables:
+                        cols = ", ".join(columns)
+                        self._db.execute(upsert.format(source=f"SELECT {cols} FROM src.{table} WHERE true"))
                     added += self._db.total_changes - before
             finally:
                 self._db.execute("DETACH DATABASE src")

@@ -1,9 +1,9 @@
 """The evaluation report: one self-contained folder (``report.html`` + ``assets/``) with
 relative links only, so it can be zipped and opened anywhere, offline.
 
-Every number comes from ``wpe.evaluation.agreement`` over the stores' outcomes; this module
-only lays them out, plus per-policy values pooled over tasks (their mean) and the ranks
-those give.
+Every number comes from ``wpe.evaluation.agreement`` over the stores' outcomes (and the trust
+flags from ``wpe.evaluation.flags``); this module only lays them out, plus per-policy values
+pooled over tasks (their mean) and the ranks those give.
 """
 
 from __future__ import annotations
@@ -18,7 +18,10 @@ import scipy.stats
 
 from wpe import __version__
 from wpe.evaluation.agreement import METRICS, Agreement, Estimate, agreement, scatter_plot
+from wpe.evaluation.calibrate import Calibrated, Calibration, CalibrationError, calibrate, paired_cells
 from wpe.evaluation.evaluate import SIM_REWARD
+from wpe.evaluation.flags import FLAGS, FlagConfig, Flags, FlagsError, compute_flags
+from wpe.evaluation.flags import LABELS as FLAG_LABELS
 from wpe.evaluation.stats import GROUP_SIZE
 from wpe.io import write_bytes
 from wpe.report.media import transcode
@@ -45,6 +48,7 @@ code { font-size: .92em; background: #f5f5f5; padding: 0 .2em; overflow-wrap: br
 .ci { color: #666; font-size: .85em; display: block; } .bad { color: #b00; } .good { color: #070; }
 .clips { display: flex; flex-wrap: wrap; gap: 1.5em; }
 figure { margin: 0; border: 1px solid #ddd; padding: .6em; } figcaption { margin-bottom: .4em; }
+tr.flagged td { background: #fff1f1; } tr.ceiling td { color: #666; font-size: .9em; }
 .pair { display: flex; gap: .6em; } .pair > div { width: 16em; font-size: .9em; overflow-wrap: anywhere; }
 video, .pair img { width: 16em; height: auto; image-rendering: pixelated; background: #000; }
 """
@@ -76,8 +80,8 @@ def _e(x: object) -> str:
     return html.escape(str(x))
 
 
-def _num(x: float) -> str:
-    return "n/a" if np.isnan(x) else f"{x:.3f}"
+def _num(x: float | None) -> str:
+    return "n/a" if x is None or np.isnan(x) else f"{x:.3f}"
 
 
 def _est(e: Estimate) -> str:
@@ -160,17 +164,70 @@ def _summary(result: Agreement) -> str:
 
 
 def _metrics(result: Agreement) -> str:
-    scopes = [("pooled", result.pooled), *result.per_task.items()]
-    rows = [[f"<b>{_e(s)}</b>" if s == "pooled" else f"<code>{_e(s)}</code>", *(_est(m[k]) for k in METRICS)]
-            for s, m in scopes]  # fmt: skip
+    scopes = [("pooled", result.pooled, result.ceiling),
+              *((t, m, result.ceiling_per_task[t]) for t, m in result.per_task.items())]  # fmt: skip
+    rows, attrs = [], []
+    for s, m, ceiling in scopes:
+        rows.append([f"<b>{_e(s)}</b>" if s == "pooled" else f"<code>{_e(s)}</code>", *(_est(m[k]) for k in METRICS)])
+        rows.append(["↳ truth ceiling", *(_est(ceiling[k]) for k in METRICS)])
+        attrs += ["", ' class="ceiling"']
     pct = round(100 * result.confidence)
     note = (
         f"Value [{pct}% percentile bootstrap interval: {result.n_boot} resamples of every cell's "
         f"episodes, seed {result.seed}]. Pooled: correlations, MAE and bias over all (policy, task) "
         "points, MMRV and regret@1 as the mean over tasks; normalised MAE divides by each task's "
-        "range of true values (n/a when all policies tie)."
+        "range of true values (n/a when all policies tie). Under each scope, the truth ceiling: the true "
+        "episodes' agreement with themselves (random split halves, corrected to the full count; MMRV and "
+        "regret@1 at half count), what a perfect world model with as many rollouts would score on average."
     )
-    return "<h2>Agreement</h2>" + _table(["scope", *(_e(LABELS.get(m, m)) for m in METRICS)], rows, note)
+    head = ["scope", *(_e(LABELS.get(m, m)) for m in METRICS)]
+    return "<h2>Agreement</h2>" + _table(head, rows, note, attrs)
+
+
+def _calibration(cal: Calibration | str) -> str:
+    """World-model values corrected by the paired true rollouts, per policy (PPI++)."""
+    head = "<h2>Calibrated values</h2>"
+    if isinstance(cal, str):
+        return head + f'<p class="note">No calibration: {_e(cal)}</p>'
+    rows = []
+    for p, d in [*cal.per_policy.items(), *([("pooled", cal.pooled)] if cal.pooled else [])]:
+        best = d["ppi++"]
+        name = f"<b>{_e(p)}</b>" if p == "pooled" else f"<code>{_e(p)}</code>"
+        rows.append(
+            [name, str(d["true"].n_true), _ci(d["true"]), _ci(d["ppi"]), _ci(best), _num(best.rho), _num(best.gain)]
+        )
+    pct = round(100 * cal.confidence)
+    note = (
+        f"Per policy (mean over its tasks) [{pct}% normal interval]. PPI and PPI++ correct the world model's "
+        "rollouts with the true rollouts of the same seeds; PPI++ weighs the world model by a lambda tuned on "
+        f"the paired outcomes (here {cal.pooled['ppi++'].lam:.2f}; 0: the true rollouts alone). ρ: per-episode "
+        "correlation of paired world-model and true verdicts; gain: the true rollouts PPI++ is worth per one "
+        "used (1: the world model adds nothing). <code>wpe calibrate</code> gives every cell."
+        + (
+            f" {cal.unpaired_true} true rollouts have no world-model rollout of their seed: PPI leaves them out."
+            if cal.unpaired_true
+            else ""
+        )  # fmt: skip
+        if cal.pooled
+        else "No policy has paired true rollouts on every task."
+    )
+    table = _table(["policy", "true rollouts", "true only", "PPI", "PPI++", "ρ", "gain"], rows, note)
+    if cp := cal.cross_policy:
+        hw = "unbounded" if np.isinf(cp.half_width) else f"± {cp.half_width:.3f}"
+        cross = [[f"<code>{_e(p)}</code>", f"<code>{_e(t)}</code>", _num(cal.wpe[p, t]), _num(v)]
+                 for (p, t), v in sorted(cp.values.items())]  # fmt: skip
+        why = (
+            f"Policies without true rollouts, calibrated per task over those with some ({pct}% interval {hw}, "
+            f"from {len(cp.residuals)} leave-one-policy-out residuals)."
+        )
+        table += _table(["policy", "task", "WPE", "calibrated"], cross, why)
+    return head + table
+
+
+def _ci(c: Calibrated) -> str:
+    if not np.isfinite(c.low):
+        return _num(c.value)
+    return f'{c.value:.3f}<span class="ci">[{c.low:.3f}, {c.high:.3f}]</span>'
 
 
 def _breakdown(result: Agreement, wpe: Source, true: Source) -> str:
@@ -189,6 +246,52 @@ def _breakdown(result: Agreement, wpe: Source, true: Source) -> str:
         "than two groups, the episode-level SE) per cell; n = WPE / true episodes with a verdict."
     )
     return "<h2>Per task</h2>" + _table(["policy", *(f"<code>{_e(t)}</code>" for t in result.tasks)], rows, note)
+
+
+def _trust(flags: Flags | str) -> str:
+    """The trust flags: how well each predicts a wrong verdict, and every cell's flags."""
+    head = "<h2>Trust flags</h2>"
+    if isinstance(flags, str):
+        return head + f'<p class="note">No trust flags: {_e(flags)}</p>'
+    pct = round(100 * flags.config.confidence)
+    rows = []
+    for flag in FLAGS:
+        s = flags.scores[flag]
+        kind = f" ({flags.distance_kind})" if flag == "distance" and flags.distance_kind else ""
+        rows.append(
+            [_e(FLAG_LABELS[flag] + kind), str(s.n), str(s.n_wrong), _est(s.auroc), _num(s.p), _num(s.cell_spearman)]
+        )
+    note = (
+        "Per world-model rollout: the judge's margin (its score's distance from the decision point; low is unsure), "
+        "the share of extra world-model samples of the same start that disagree with its verdict "
+        "(<code>wpe evaluate --samples K</code>), and the distance of its actions from the world model's "
+        "training actions. AUROC: the chance that a rollout whose verdict differs from the paired true outcome "
+        f"(same policy, task and scene seed) is riskier by the flag than one whose verdict is right (0.5: no "
+        f"information) [{pct}% bootstrap interval over rollouts]; p: two-sided Mann-Whitney; cells: Spearman "
+        "correlation of a cell's mean flag with its share of wrong verdicts."
+    )
+    scores = _table(["flag", "rollouts", "wrong", "AUROC", "p", "cells ρ"], rows, note)
+    notes = "".join(f"<li>{_e(FLAG_LABELS[f])}: {_e(n)}</li>" for f, n in flags.notes.items())
+    t = flags.thresholds
+    cell_rows, attrs = [], []
+    for c in flags.cells:
+        marks = ", ".join(FLAG_LABELS[f] for f in c.flagged)
+        cell_rows.append([f"<code>{_e(c.policy)}</code>", f"<code>{_e(c.task)}</code>", f"{c.wrong} / {c.paired}",
+                          *(_num(c.means[f]) for f in FLAGS),
+                          f'<span class="bad">{_e(marks)}</span>' if marks else ""])  # fmt: skip
+        attrs.append(f' class="flagged" data-flags="{_e(",".join(c.flagged))}"' if c.flagged else "")
+    limits = (
+        f"margin &lt; {_num(t['margin'])}, disagreement &gt; {_num(t['disagreement'])}, distance &gt; "
+        f"{_num(t['distance'])}"
+    )
+    cell_note = (
+        f"Means over each cell's rollouts with a verdict; a cell is flagged by a flag when at least "
+        f"{flags.config.cell_share:g} of its rollouts raise it ({limits}). Wrong / paired: verdicts that differ "
+        "from the paired true outcome, of those with one."
+    )
+    head_cells = ["policy", "task", "wrong / paired", *(FLAG_LABELS[f] for f in FLAGS), "flagged"]
+    cells = _table(head_cells, cell_rows, cell_note, attrs)
+    return head + scores + (f'<ul class="note">{notes}</ul>' if notes else "") + cells
 
 
 def _verdict(row: Row | None, who: str) -> str:
@@ -268,8 +371,10 @@ def write_report(
     videos_per_task: int = 2,
     title: str = "World-model policy evaluation",
     n_boot: int = 1000,
+    train_data: Sequence[str | Path] = (),
 ) -> Path:
-    """Write ``out_dir/report.html`` and its ``assets/``; returns the html's path."""
+    """Write ``out_dir/report.html`` and its ``assets/``; returns the html's path. ``train_data``: the
+    world model's training datasets, for the trust flags' action distance (else from its statistics)."""
     out, paths = Path(out_dir), [Path(s) for s in stores]
     wpe_reward, true_reward = scrub_spec(wpe_reward), scrub_spec(true_reward)  # shown, and stored so
     if videos_per_task < 0:
@@ -279,6 +384,16 @@ def write_report(
     result = agreement(wpe.outcomes, true.outcomes, n_boot=n_boot)
     # The reward model's verdicts on the true videos, if they were re-scored (`wpe rescore`).
     judged = load_rows("judged", paths, true_env, wpe_reward, run_id) if wpe_reward != true_reward else None
+    try:
+        flags: Flags | str = compute_flags(
+            paths, wpe_env, wpe_reward, true_env, true_reward, run_id, train_data, FlagConfig(n_boot=n_boot)
+        )
+    except FlagsError as exc:  # e.g. a simulator-only comparison: the rest of the report stands
+        flags = str(exc)
+    try:
+        cal: Calibration | str = calibrate(paired_cells(paths, (wpe_env, wpe_reward), (true_env, true_reward), run_id))
+    except CalibrationError as exc:
+        cal = str(exc)
     scatter = out / "assets" / "scatter.png"
     scatter_plot(result, scatter, title=f"{wpe_env} vs {true_env}")
     body = "".join([
@@ -293,6 +408,8 @@ def write_report(
         f'<img id="scatter" src="{_e(scatter.relative_to(out).as_posix())}" alt="WPE against true success rate '
         'per (policy, task), grouped-SE error bars, y = x dashed" width="600">',
         _breakdown(result, wpe, true),
+        _calibration(cal),
+        _trust(flags),
         _clips(out, wpe, true, judged, result.tasks, videos_per_task),
     ])  # fmt: skip
     page = (
