@@ -13,7 +13,7 @@ import sys
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "reward"))
-from reward_helpers import FakeVLM, serve  # noqa: E402
+from reward_helpers import FakeVLM, jpeg95, serve  # noqa: E402
 
 from wpe.cli.main import main  # noqa: E402
 from wpe.evaluation.evaluate import EvalConfig, Evaluator, evaluate  # noqa: E402
@@ -208,3 +208,21 @@ def test_no_credential_reaches_any_file_or_the_output(tmp_path, monkeypatch, cap
     assert "reward vlm:test-vlm@http://***@127.0.0.1:" in out.out and "all 2 episodes of this run are errors" in out.err
     for text in (out.out, out.err):
         assert not any(secret in text for secret in secrets), text
+
+
+def test_paper_judge_in_evaluate_sees_the_stored_mp4(tmp_path):
+    # The authors' judge read their saved (H.264) videos: the first judgement inside `wpe evaluate`
+    # sends the decoded frames of the mp4 it just wrote, not the raw rendered ones.
+    from wpe.data.video import read_video
+
+    store = tmp_path / "s.db"
+    with serve(FakeVLM()) as fake:
+        assert main(_evaluate(store, f"vlm[paper]:test-vlm@{fake.url}")) == 0
+        sent = [fake.images(i) for i in range(len(fake.requests))]
+    with ResultStore(store) as s:
+        rows = s.results()
+    assert len(rows) == EPISODES and all(r.status == "ok" for r in rows)
+
+    # 8 steps at frame skip 4: frames 0-2, of which the paper rule sends frame 0.
+    decoded = {jpeg95(read_video(store.parent / r.video)[0]) for r in rows}
+    assert {images[0] for images in sent} == decoded and all(len(images) == 1 for images in sent)

@@ -212,3 +212,10 @@ def run_cli(argv: list[str]) -> int:
     reward_cli.register(parser.add_subparsers(dest="command", required=True))
     args = parser.parse_args(argv)
     return int(args.func(args) or 0)
+
+
+def jpeg95(frame: np.ndarray) -> bytes:
+    """A frame as the authors' judge encoded it (OpenCV's default JPEG quality, 95)."""
+    buf = io.BytesIO()
+    Image.fromarray(frame).save(buf, format="JPEG", quality=95)
+    return buf.getvalue()

@@ -11,7 +11,7 @@ import json
 import numpy as np
 import pytest
 from PIL import Image, JpegImagePlugin
-from reward_helpers import GREEN, RED, FakeVLM, colour_video, episode, run_cli, write_dataset
+from reward_helpers import GREEN, RED, FakeVLM, colour_video, episode, jpeg95, run_cli, write_dataset
 
 from wpe.data.video import read_video
 from wpe.reward import RewardError
@@ -89,12 +89,6 @@ def tables(quality: int) -> dict:
         buf, format="JPEG", quality=quality
     )
     return Image.open(buf).quantization
-
-
-def jpeg95(frame: np.ndarray) -> bytes:
-    buf = io.BytesIO()
-    Image.fromarray(frame).save(buf, format="JPEG", quality=95)
-    return buf.getvalue()
 
 
 # protocol, config, frames sent, image side, JPEG quality, prompt, request fields besides model/messages/n

@@ -32,7 +32,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     e.add_argument(
         "--reward",
         default=SIM_REWARD,
-        help="'sim' (simulator success; metaworld only), classifier:PATH or vlm[:MODEL[@URL]]",
+        help="'sim' (simulator success; metaworld only), classifier:PATH, or a VLM judge: vlm[:MODEL[@URL]] "
+        "(wpe's protocol), vlm[paper]:MODEL[@URL], vlm[worldgym(,threshold=X)]:MODEL[@URL] (docs/judge.md)",
     )
     e.add_argument("--store", required=True, help="results store (SQLite); videos go beside it")
     e.add_argument("--run-id", default=d.run_id, help="name of this evaluation inside the store")

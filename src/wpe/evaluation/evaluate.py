@@ -108,7 +108,7 @@ class EvalConfig:
         if self.env != "metaworld" and self.reward == SIM_REWARD:
             raise EvaluationError(
                 "reward 'sim' reads the simulator's success flag, which a world model does not "
-                "have: pass a reward model (classifier:PATH, vlm[:MODEL[@URL]])"
+                "have: pass a reward model (classifier:PATH, vlm[:MODEL[@URL]], vlm[paper]:..., vlm[worldgym]:...)"
             )
         if self.reward == SIM_REWARD and self.reward_options:
             raise EvaluationError(f"reward 'sim' takes no options, got {sorted(self.reward_options)}")
@@ -208,10 +208,13 @@ class Evaluator:
         from wpe.sim.metaworld import MetaWorldSim
 
         self.action_dim = self._wm.action_dim if self._wm else MetaWorldSim.action_dim
+        self._judges_mp4 = False
         if cfg.reward != SIM_REWARD:
-            from wpe.reward.factory import make_reward
+            from wpe.reward.factory import make_reward, vlm_protocol
+            from wpe.reward.protocols import PAPER
 
             self._reward = make_reward(cfg.reward, **cfg.reward_options)
+            self._judges_mp4 = (vlm_protocol(cfg.reward) or ("",))[0] == PAPER
         # Store keys hold policy identities (specs without client-only options such as ?timeout=,
         # so changing one resumes a run) scrubbed of credentials; policies are built from the raw specs.
         from wpe.policies.factory import policy_identity
@@ -430,6 +433,8 @@ class Evaluator:
             rel = rollout_file(key, sample, VIDEOS)
             write_video(self.root / rel, video, fps=env.metadata["render_fps"])
             path = str(rel)
+            if self._judges_mp4:  # the authors' judge saw their saved, H.264-compressed video
+                video = read_video(self.root / rel)
         if self._reward is None:
             ok = bool(info["success_any"][i])
             return EpisodeResult(key, index, "ok", ok, float(ok), path, timings)
