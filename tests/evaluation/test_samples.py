@@ -11,14 +11,11 @@ import numpy as np
 import pytest
 from flag_policies import expected
 
-from tiny_runs import TINY, train_tiny
-from wpe.collect import CollectConfig, collect
 from wpe.data.video import read_video
 from wpe.evaluation.evaluate import ACTIONS, EvalConfig, EvaluationError, evaluate, rollout_file, sample_seed
 from wpe.evaluation.flags import FlagConfig, compute_flags
 from wpe.evaluation.store import SCHEMA_VERSION, EpisodeKey, EpisodeResult, ResultStore, pooled_outcomes
 from wpe.model.run import read_config
-from wpe.reward.classifier import ClassifierConfig, train_classifier
 from wpe.rollout.config import SamplerConfig
 
 EPISODES = 2
@@ -33,26 +30,9 @@ V1_SETTINGS = {"max_steps", "history", "max_calls", "fovy", "context", "horizon"
 
 
 @pytest.fixture(scope="module")
-def wm(tmp_path_factory) -> dict[str, str]:
-    """A 2-step world model (identity codec, frame skip 4) on reach/push data, and a 3-step classifier."""
-    root = tmp_path_factory.mktemp("samples")
-    data, clf = root / "mw", root / "clf.safetensors"
-    collect(
-        CollectConfig(
-            env="metaworld",
-            tasks=("reach-v3", "push-v3"),
-            episodes=3,
-            max_steps=56,
-            workers=1,
-            test_fraction=0.34,
-            masks=False,
-        ),  # fmt: skip
-        data,
-        progress=False,
-    )
-    run = train_tiny(data, root, clip_length=6, frame_skip=4, model_overrides={**TINY, "patch_size": 8})
-    train_classifier(data, clf, ClassifierConfig(steps=3, batch_size=4, frames=4, width=8, eval_every=1))
-    return {"env": f"worldmodel:{run}", "reward": f"classifier:{clf}"}
+def wm(mw_run) -> dict[str, str]:
+    """The shared tiny world model and classifier (conftest.mw_run) as env and reward specs."""
+    return {"env": f"worldmodel:{mw_run['run']}", "reward": f"classifier:{mw_run['classifier']}"}
 
 
 def _cfg(wm: dict[str, str], samples: int = 1, **changes) -> EvalConfig:

@@ -6,6 +6,7 @@ import argparse
 import dataclasses
 import typing
 from collections.abc import Callable, Sequence
+from pathlib import Path
 from typing import Any, TypeVar
 
 from wpe.errors import WpeError
@@ -87,3 +88,13 @@ def config_from_args(cls: type[T], args: argparse.Namespace, **given: Any) -> T:
     names = {f.name for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
     flags = {k: v for k, v in vars(args).items() if k in names and k not in given}
     return cls(**flags, **given)
+
+
+def write_table_and_json(out: str | Path, name: str, table: str, data: dict) -> None:
+    """``out/NAME.md`` (the printed table) and ``out/NAME.json`` (its data), then say so."""
+    from wpe.io import write_bytes, write_json
+
+    out = Path(out)
+    write_bytes(out / f"{name}.md", table.encode())
+    write_json(out / f"{name}.json", data)
+    print(f"wrote {out / f'{name}.md'}, {out / f'{name}.json'}")

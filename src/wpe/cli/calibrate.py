@@ -4,8 +4,8 @@ and cross-policy calibration for policies that have none."""
 from __future__ import annotations
 
 import argparse
-from pathlib import Path
 
+from wpe.cli.args import write_table_and_json
 from wpe.cli.evaluate import add_comparison_args
 
 
@@ -21,15 +21,11 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def run_calibrate(args: argparse.Namespace) -> int:
     from wpe.evaluation.calibrate import calibrate, format_calibration, paired_cells
-    from wpe.io import write_bytes, write_json
 
     cells = paired_cells(args.stores, (args.wpe_env, args.wpe_reward), (args.true_env, args.true_reward), args.run_id)
     result = calibrate(cells, args.confidence)
     table = format_calibration(result)
     print(table)
     if args.out:
-        out = Path(args.out)
-        write_bytes(out / "calibration.md", table.encode())
-        write_json(out / "calibration.json", result.to_dict())
-        print(f"wrote {out / 'calibration.md'}, {out / 'calibration.json'}")
+        write_table_and_json(args.out, "calibration", table, result.to_dict())
     return 0

@@ -9,7 +9,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from wpe.cli.args import add_sampler_args, comma_list, config_from_args, sampler_config
+from wpe.cli.args import add_sampler_args, comma_list, config_from_args, sampler_config, write_table_and_json
 from wpe.evaluation.evaluate import SIM_REWARD, EvalConfig
 from wpe.secrets import scrub_spec
 
@@ -226,7 +226,6 @@ def run_compare(args: argparse.Namespace) -> int:
 
 def run_flags(args: argparse.Namespace) -> int:
     from wpe.evaluation.flags import FlagConfig, compute_flags
-    from wpe.io import write_bytes, write_json
 
     flags = compute_flags(
         args.stores,
@@ -238,12 +237,10 @@ def run_flags(args: argparse.Namespace) -> int:
         args.train_data,
         FlagConfig(n_boot=args.n_boot),
     )
-    print(flags.table())
+    table = flags.table()
+    print(table)
     if args.out:
-        out = Path(args.out)
-        write_bytes(out / "flags.md", flags.table().encode())
-        write_json(out / "flags.json", flags.to_dict())
-        print(f"wrote {out / 'flags.md'}, {out / 'flags.json'}")
+        write_table_and_json(args.out, "flags", table, flags.to_dict())
     return 0
 
 
