@@ -19,6 +19,17 @@ def one_thread():
     torch.set_num_threads(threads)
 
 
+@pytest.fixture
+def four_gpus(monkeypatch):
+    """A machine that reports 4 GPUs (nothing may run on them: this torch has no CUDA)."""
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    monkeypatch.setattr(torch.cuda, "device_count", lambda: 4)
+    flags = torch.backends.cuda.matmul.allow_tf32, torch.backends.cudnn.allow_tf32
+    yield
+    # resolve_device enables TF32 for CUDA (flags monkeypatch cannot undo: torch's getattr hooks)
+    torch.backends.cuda.matmul.allow_tf32, torch.backends.cudnn.allow_tf32 = flags
+
+
 @pytest.fixture(scope="session")
 def grid_run(tmp_path_factory) -> Path:
     """A real (tiny) trained world-model run, shared by the rollout and evaluation tests: gridworld at

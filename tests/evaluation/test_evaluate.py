@@ -166,6 +166,7 @@ def test_world_model_rollouts_start_from_the_simulator_frames(mw_run, tmp_path):
     with sqlite3.connect(store) as db:
         (value,) = db.execute("SELECT value FROM settings WHERE env = ?", (wm_env,)).fetchone()
         recorded = json.loads(value)
+        assert recorded["device"] == "cpu"  # auto, on this CPU-only machine
         old = {
             k: recorded[k]
             for k in (

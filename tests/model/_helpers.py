@@ -1,5 +1,6 @@
 """Shared helpers for the model tests."""
 
+import pytest
 import torch
 
 from wpe.model.dit import DiT
@@ -26,3 +27,20 @@ def inputs(config: DiTConfig, batch: int = 2, frames: int = 5, seed: int = 0):
     t = torch.randint(0, 1000, (batch, frames), generator=g)
     a = torch.randn(batch, frames, config.action_dim, generator=g)
     return x, t, a
+
+
+def tiny_autoencoder_kl(block_out_channels: tuple[int, ...] = (8, 16), latent_channels: int = 4):
+    """A random diffusers AutoencoderKL, downsampling 2^(levels - 1), with the SD3 VAE's scaling and shift."""
+    diffusers = pytest.importorskip("diffusers")
+    torch.manual_seed(0)
+    levels = len(block_out_channels)
+    return diffusers.AutoencoderKL(
+        block_out_channels=block_out_channels,
+        down_block_types=("DownEncoderBlock2D",) * levels,
+        up_block_types=("UpDecoderBlock2D",) * levels,
+        latent_channels=latent_channels,
+        norm_num_groups=4,
+        layers_per_block=1,
+        scaling_factor=1.5305,
+        shift_factor=0.0609,
+    ).eval()

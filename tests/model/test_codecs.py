@@ -4,7 +4,9 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from wpe.model.codecs import ConvAutoencoder, DiffusersVAE, IdentityCodec, frames_to_unit, load_codec
+from wpe.model.codecs import CodecError, ConvAutoencoder, DiffusersVAE, IdentityCodec, frames_to_unit, load_codec
+
+from ._helpers import tiny_autoencoder_kl
 
 
 def random_frames(b=2, t=3, h=16, w=16, seed=0):
@@ -78,21 +80,6 @@ def test_unknown_codec_type(tmp_path):
         load_codec(tmp_path)
 
 
-def tiny_autoencoder_kl():
-    diffusers = pytest.importorskip("diffusers")
-    torch.manual_seed(0)
-    return diffusers.AutoencoderKL(
-        block_out_channels=(8, 16),
-        down_block_types=("DownEncoderBlock2D",) * 2,
-        up_block_types=("UpDecoderBlock2D",) * 2,
-        latent_channels=4,
-        norm_num_groups=4,
-        layers_per_block=1,
-        scaling_factor=1.5305,
-        shift_factor=0.0609,
-    ).eval()
-
-
 def test_diffusers_vae_save_and_load(tmp_path):
     vae = tiny_autoencoder_kl()
     vae.save_pretrained(str(tmp_path / "raw"), safe_serialization=True)
@@ -118,5 +105,23 @@ def test_diffusers_vae_save_and_load(tmp_path):
 def test_diffusers_vae_refuses_pickled_weights(tmp_path):
     tiny_autoencoder_kl().save_pretrained(str(tmp_path), safe_serialization=False)
     assert not list(tmp_path.glob("*.safetensors"))
-    with pytest.raises(OSError, match="no file named diffusion_pytorch_model.safetensors"):
+    with pytest.raises(
+        CodecError, match="not a diffusers AutoencoderKL.*no file named diffusion_pytorch_model.safetensors"
+    ):
         DiffusersVAE.from_pretrained(tmp_path)
+
+
+def test_diffusers_vae_without_the_shift_scales_only_and_keeps_that_when_saved(tmp_path):
+    vae = tiny_autoencoder_kl()
+    vae.save_pretrained(str(tmp_path / "raw"), safe_serialization=True)
+    codec = DiffusersVAE.from_pretrained(tmp_path / "raw", shift=False)
+    frames = random_frames(h=16, w=16)
+    with torch.no_grad():
+        mean = vae.encode(frames_to_unit(frames.flatten(0, 1))).latent_dist.mean
+    z = codec.encode(frames)
+    torch.testing.assert_close(z.flatten(0, 1), mean * 1.5305)  # WorldGym's vae.py: no shift
+    codec.save(tmp_path / "codec")
+    loaded = load_codec(tmp_path / "codec")
+    assert loaded.shift is False
+    torch.testing.assert_close(loaded.encode(frames), z)
+    torch.testing.assert_close(loaded.decode(z), codec.decode(z))

@@ -60,10 +60,9 @@ def test_a_run_written_by_the_previous_format_loads():
     assert wm.frame_skip == 4 and wm.action_dim == 4 and wm.step == 1500
     # Written back, it is the same JSON but for the keys the old writer left out.
     again = cfg.to_json()
-    assert {k: again[k] for k in raw if k not in ("model", "data")} == {
-        k: raw[k] for k in raw if k not in ("model", "data")
-    }
-    for part in ("model", "data"):
+    parts = ("model", "data", "schedule")
+    assert {k: again[k] for k in raw if k not in parts} == {k: raw[k] for k in raw if k not in parts}
+    for part in parts:
         assert {k: again[part][k] for k in raw[part]} == raw[part]
 
 

@@ -23,17 +23,6 @@ from wpe.training.config import TrainingError
 from wpe.training.world_model import ensure_trained, train
 
 
-@pytest.fixture
-def four_gpus(monkeypatch):
-    """A machine that reports 4 GPUs (nothing runs on them: the resolver only names devices)."""
-    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
-    monkeypatch.setattr(torch.cuda, "device_count", lambda: 4)
-    flags = torch.backends.cuda.matmul.allow_tf32, torch.backends.cudnn.allow_tf32
-    yield
-    # resolve_device enables TF32 for CUDA (flags monkeypatch cannot undo: torch's getattr hooks)
-    torch.backends.cuda.matmul.allow_tf32, torch.backends.cudnn.allow_tf32 = flags
-
-
 def test_auto_and_cuda_are_the_local_ranks_gpu(four_gpus, monkeypatch):
     monkeypatch.setenv("LOCAL_RANK", "2")
     assert resolve_device("auto") == resolve_device(None) == resolve_device("cuda") == torch.device("cuda", 2)

@@ -9,8 +9,15 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from wpe.cli.args import add_sampler_args, comma_list, config_from_args, sampler_config, write_table_and_json
-from wpe.evaluation.evaluate import SIM_REWARD, EvalConfig
+from wpe.cli.args import (
+    add_device_arg,
+    add_sampler_args,
+    comma_list,
+    config_from_args,
+    sampler_config,
+    write_table_and_json,
+)
+from wpe.evaluation.evaluate import SIM_REWARD, EvalConfig, EvaluationError
 from wpe.secrets import scrub_spec
 
 
@@ -26,7 +33,15 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     e.add_argument("--env", required=True, help="'metaworld' (the true simulator) or 'worldmodel:RUN'")
     e.add_argument(
-        "--tasks", required=True, type=comma_list(), help="comma-separated Meta-World tasks, e.g. reach-v3,push-v3"
+        "--tasks",
+        type=comma_list(),
+        help="comma-separated Meta-World tasks, e.g. reach-v3,push-v3; with --starts, some of its tasks (default all)",
+    )
+    e.add_argument(
+        "--starts",
+        metavar="DIR",
+        help="world model only: start from the images under DIR (NAME.png + NAME.json with its 'instruction', "
+        "WorldGym's layout; each folder a task) instead of the simulator's first frames",
     )
     e.add_argument("--episodes", type=int, default=d.episodes, help="rollouts per (policy, task)")
     e.add_argument(
@@ -70,7 +85,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         "noise, stored apart (never in a value) for `wpe flags`' disagreement; raising K later adds only "
         f"the missing samples (default {d.samples})",
     )
-    w.add_argument("--device", help="torch device (default cpu; cuda:LOCAL_RANK under torchrun)")
+    add_device_arg(e, d.device)  # the world model, BC policies and the reward classifier
     add_judge_args(e)
     e.set_defaults(func=run_evaluate)
 
@@ -109,6 +124,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     r.add_argument("--env", help="only episodes of this env")
     r.add_argument("--run-id", help="only this evaluation run")
     add_judge_args(r)
+    add_device_arg(r)  # a classifier's
     r.set_defaults(func=run_rescore)
 
     m = sub.add_parser("merge-results", help="merge shard stores into one (idempotent)")
@@ -155,25 +171,24 @@ def _torchrun_shard() -> str | None:
     return None
 
 
-def _device(arg: str | None) -> str | None:
-    if arg or "LOCAL_RANK" not in os.environ:
-        return arg
-    import torch
-
-    return f"cuda:{os.environ['LOCAL_RANK']}" if torch.cuda.is_available() else None
-
-
 def run_evaluate(args: argparse.Namespace) -> int:
     from wpe.evaluation.evaluate import evaluate
 
+    tasks = args.tasks
+    if not tasks and args.starts:
+        from wpe.evaluation.starts import StartImages
+
+        tasks = sorted(StartImages(args.starts).tasks)
+    if not tasks:
+        raise EvaluationError("--tasks is needed (or --starts DIR, whose folders are the tasks)")
     cfg = config_from_args(
         EvalConfig,
         args,
+        tasks=tuple(tasks),
         policies=tuple(args.policies),
         shard=args.shard or _torchrun_shard(),
         save_videos=not args.no_videos,
         sampler=sampler_config(args),
-        device=_device(args.device),
         reward_options=judge_options(args),
     )
     summary = evaluate(cfg, args.store)
@@ -248,7 +263,9 @@ def run_rescore(args: argparse.Namespace) -> int:
     from wpe.evaluation.evaluate import rescore
 
     options = judge_options(args)
-    added = rescore(args.store, args.reward, args.from_reward, env=args.env, run_id=args.run_id, options=options)
+    added = rescore(
+        args.store, args.reward, args.from_reward, env=args.env, run_id=args.run_id, options=options, device=args.device
+    )
     print(f"{args.store}: {added} episodes judged with {scrub_spec(args.reward)}")
     return 0
 

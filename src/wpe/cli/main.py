@@ -7,11 +7,25 @@ import os
 import sys
 
 from wpe import __version__
-from wpe.cli import calibrate, collect, data, demo, evaluate, fidelity, play, policy, report, reward, select, train
+from wpe.cli import (
+    calibrate,
+    collect,
+    data,
+    demo,
+    evaluate,
+    fidelity,
+    play,
+    policy,
+    report,
+    reward,
+    select,
+    train,
+    worldgym,
+)
 from wpe.errors import WpeError
 from wpe.secrets import scrub_spec
 
-COMMANDS = [demo, data, collect, train, reward, evaluate, calibrate, select, policy, fidelity, report, play]
+COMMANDS = [demo, data, collect, train, worldgym, reward, evaluate, calibrate, select, policy, fidelity, report, play]
 
 
 def build_parser() -> argparse.ArgumentParser:

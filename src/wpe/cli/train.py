@@ -72,8 +72,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--dtype", choices=["bf16", "fp32"], default="bf16", help="storage type of the weights")
     p.set_defaults(func=run_export)
 
-    p = sub.add_parser("model-info", help="parameter count and per-frame FLOPs of a preset (no memory used)")
-    p.add_argument("--preset", choices=sorted(PRESETS), default="cpu")
+    p = sub.add_parser("model-info", help="parameter count and per-frame FLOPs of a preset or run (no memory used)")
+    where = p.add_mutually_exclusive_group()
+    where.add_argument("--preset", choices=sorted(PRESETS), default="cpu")
+    where.add_argument("--run", help="a run directory: its model's config (e.g. an imported one)")
     p.add_argument("--frames", type=int, default=None, help="temporal window (default: the preset's)")
     p.set_defaults(func=run_model_info)
 
@@ -121,9 +123,14 @@ def run_export(args: argparse.Namespace) -> int:
 def run_model_info(args: argparse.Namespace) -> int:
     from wpe.model.info import model_info
 
-    cfg = get_preset(args.preset)
+    if args.run:
+        from wpe.model.run import read_config
+
+        cfg = read_config(args.run).model
+    else:
+        cfg = get_preset(args.preset)
     info = model_info(cfg, args.frames)
-    print(f"preset            {args.preset}")
+    print(f"run               {args.run}" if args.run else f"preset            {args.preset}")
     print(f"parameters        {info.params:,} ({info.params / 1e6:.1f}M)")
     print(f"layers            {cfg.depth} (spatial + temporal block each), width {cfg.dim}, heads {cfg.num_heads}")
     print(

@@ -4,7 +4,9 @@ world model or in the true simulator, with one loop for both.
 The loop only sees the shared vector-env interface (`wpe.rollout.base`), so a policy meets the
 same frames, frame rate and chunk rules in both. World-model rollouts start from the
 simulator's first frame of the same scene seed the true run uses, and every policy instance
-is reset with that seed, so a noisy policy draws the same noise in both runs.
+is reset with that seed, so a noisy policy draws the same noise in both runs. Where there is no
+simulator (e.g. Bridge with the WorldGym model), ``starts`` names a directory of start images
+with their instructions (`wpe.evaluation.starts`), whose folders are the tasks.
 
 Episodes are planned in the results store first and each is stored as soon as its batch ends: a
 killed run started again runs only what is missing. A policy that fails (wrong shape, NaN,
@@ -85,9 +87,15 @@ class EvalConfig:
     camera: str = "corner2"
     fovy: float = 40.0
     frame_skip: int = 4
+    # World-model episodes start from these images (`wpe.evaluation.starts`: the WorldGym harness's
+    # layout, its folders the tasks) instead of the simulator's first frames of the scene seeds.
+    starts: str | None = None
     sampler: SamplerConfig = SamplerConfig()  # world-model sampling
     weights: str = "ema"
-    device: str | None = None
+    # auto|cpu|cuda|cuda:N (`wpe.torch_utils.resolve_device`): the world model, BC policies and the
+    # reward classifier run there. The run's settings record the type it resolved to, cpu or cuda,
+    # which a resume must match (stores from before it was recorded ran on the CPU).
+    device: str = "auto"
     history: int = 8  # most recent frames handed to the policy
     max_calls: int = 64  # policy calls allowed to fill one env step with whole world-model frames
     # World-model rollouts per start: sample 0 is the episode, 1..K-1 the same start under other
@@ -116,6 +124,8 @@ class EvalConfig:
             raise EvaluationError(f"record: only true-simulator episodes are recorded as data, not {self.env!r}")
         if self.record and self.shard:
             raise EvaluationError("record: shards would overwrite each other's dataset index; record unsharded")
+        if self.starts and not self.world_model_run:
+            raise EvaluationError(f"starts: only world-model rollouts start from images, not {self.env!r}")
         if self.samples > 1 and not self.world_model_run:
             raise EvaluationError(
                 f"samples: only world-model rollouts have sampling noise to draw again, not {self.env!r} "
@@ -200,11 +210,20 @@ class Evaluator:
         self._sims: dict[tuple[str, int], Any] = {}
         self._reward = None
         self._writer = None
+        from wpe.torch_utils import resolve_device
+
+        self.device = resolve_device(cfg.device)
         if run := cfg.world_model_run:
             from wpe.model.run import load_world_model
 
-            device = cfg.device or "cpu"
-            self._wm = load_world_model(run, device, weights=cfg.weights)
+            self._wm = load_world_model(run, self.device, weights=cfg.weights)
+        self._starts = None
+        if cfg.starts:
+            from wpe.evaluation.starts import StartImages
+
+            self._starts = StartImages(cfg.starts)
+            if unknown := sorted(set(cfg.tasks) - set(self._starts.tasks)):
+                raise EvaluationError(f"{cfg.starts}: no tasks {unknown}; its tasks are {sorted(self._starts.tasks)}")
         from wpe.sim.metaworld import MetaWorldSim
 
         self.action_dim = self._wm.action_dim if self._wm else MetaWorldSim.action_dim
@@ -213,10 +232,11 @@ class Evaluator:
             from wpe.reward.factory import make_reward, vlm_protocol
             from wpe.reward.protocols import PAPER
 
-            self._reward = make_reward(cfg.reward, **cfg.reward_options)
+            self._reward = make_reward(cfg.reward, str(self.device), **cfg.reward_options)
             self._judges_mp4 = (vlm_protocol(cfg.reward) or ("",))[0] == PAPER
         # Store keys hold policy identities (specs without client-only options such as ?timeout=,
-        # so changing one resumes a run) scrubbed of credentials; policies are built from the raw specs.
+        # so changing one resumes a run) scrubbed of credentials; policies are built from the raw specs,
+        # their weights on the evaluation's device unless a spec names one.
         from wpe.policies.factory import policy_identity
 
         self._specs: dict[str, str] = {}
@@ -226,7 +246,10 @@ class Evaluator:
                 raise EvaluationError(
                     f"two policy specs differ only in credentials or client-only options and would share results: {key}"
                 )
-            make_policy(spec, action_dim=self.action_dim, seed=cfg.seed).close()  # fail now, not hours later
+            self._make_policy(spec, cfg.seed).close()  # fail now, not hours later
+
+    def _make_policy(self, spec: str, seed: int) -> Policy:
+        return make_policy(spec, action_dim=self.action_dim, seed=seed, device=str(self.device))
 
     def plan(self) -> list[tuple[EpisodeKey, int]]:
         c = self.cfg
@@ -269,14 +292,19 @@ class Evaluator:
             return sim, obs, info
         from wpe.rollout.env import WorldModelEnv
 
-        # The world model starts from the simulator's first frames: one sim renders them all.
-        sim = self._sim(task, 1)
-        starts = [sim.reset(seed=[s]) for s in seeds]
-        obs = np.concatenate([o for o, _ in starts])
-        info = {"instruction": np.concatenate([i["instruction"] for _, i in starts])}
+        if self._starts is not None:  # episode i of a task: its start image i (`StartImages.trial`)
+            data = self._wm.config.data
+            episodes = [s - self.cfg.seed for s in seeds]
+            obs = np.stack([self._starts.frame(task, i, data.height, data.width) for i in episodes])
+            instructions = [self._starts.trial(task, i).instruction for i in episodes]
+        else:  # the simulator's first frames: one sim renders them all
+            sim = self._sim(task, 1)
+            starts = [sim.reset(seed=[s]) for s in seeds]
+            obs = np.concatenate([o for o, _ in starts])
+            instructions = list(np.concatenate([i["instruction"] for _, i in starts]))
         env = WorldModelEnv(self._wm, len(seeds), max_steps=self.cfg.max_steps, sampler=self.cfg.sampler)
         noise = [sample_seed(s, sample) for s in seeds]
-        obs, info = env.reset(seed=noise, options={"frames": obs, "instruction": info["instruction"]})
+        obs, info = env.reset(seed=noise, options={"frames": obs, "instruction": instructions})
         return env, obs, info
 
     # --- episodes --------------------------------------------------------------------------
@@ -312,7 +340,7 @@ class Evaluator:
         try:
             for i, (key, _) in enumerate(entries):
                 try:
-                    p = make_policy(self._specs[key.policy], action_dim=self.action_dim, seed=key.seed)
+                    p = self._make_policy(self._specs[key.policy], key.seed)
                     p.reset(instructions[i], key.seed)
                     policies.append(p)
                 except Exception as exc:  # e.g. a policy server that is down: this episode errs
@@ -483,27 +511,35 @@ class Evaluator:
         except Exception as exc:  # an unreadable video stays a reward error
             error = f"{REWARD_ERROR}: reading the stored video failed: {type(exc).__name__}: {exc}"
             return EpisodeResult(key, index, "error", video=row.video, timings=timings, error=error, sample=sample)
-        return self._judge(video, _instruction(key.task), key, index, row.video, timings, sample)
+        instruction = self._starts.trial(key.task, index).instruction if self._starts else _instruction(key.task)
+        return self._judge(video, instruction, key, index, row.video, timings, sample)
 
     def settings(self) -> dict[str, Any]:
         """What shapes an episode's outcome besides its key; a resumed run must match them."""
         c = self.cfg
-        out: dict[str, Any] = {"max_steps": c.max_steps, "history": c.history, "max_calls": c.max_calls, "fovy": c.fovy}
+        out: dict[str, Any] = {
+            "max_steps": c.max_steps,
+            "history": c.history,
+            "max_calls": c.max_calls,
+            "fovy": c.fovy,
+            "device": self.device.type,  # cpu or cuda: the two draw different noise and round differently
+        }
         if self._wm is None:
             out.update(resolution=c.resolution, camera=c.camera, frame_skip=c.frame_skip)
         else:
-            out.update(asdict(c.sampler), weights=c.weights, world_model_step=self._wm.step)
+            out.update(asdict(c.sampler), weights=c.weights, world_model_step=self._wm.step, starts=c.starts)
         return out
 
     def run(self) -> Summary:
         start = time.perf_counter()
-        # A sampler setting added since a store was written counts as recorded at its default.
+        # A sampler setting added since a store was written counts as recorded at its default; a
+        # store from before the device was recorded ran on the CPU.
         self.store.check_settings(
             self.cfg.run_id,
             self.cfg.env,
             self.cfg.reward,
             self.settings(),
-            defaults=asdict(SamplerConfig()) if self._wm else {},
+            defaults={**({**asdict(SamplerConfig()), "starts": None} if self._wm else {}), "device": "cpu"},
         )
         plan = self.plan()
         self.store.plan(plan)
@@ -651,22 +687,34 @@ def rescore(
     env: str | None = None,
     run_id: str | None = None,
     options: dict[str, Any] | None = None,
+    device: str = "auto",
 ) -> int:
     """Judge the stored videos of ``from_reward`` episodes with the reward model ``reward`` and
     store the verdicts under it (resumable: judged episodes are skipped, reward errors are judged
-    again; with ``reward`` equal to ``from_reward`` only those are). ``options``: the reward
-    model's client options, as `EvalConfig.reward_options`. Returns rows added or turned ok."""
+    again; with ``reward`` equal to ``from_reward`` only those are), against the instruction each
+    episode was run with. ``options``: the reward model's client options, as
+    `EvalConfig.reward_options`; a classifier runs on ``device``. Returns rows added or turned ok."""
     from wpe.reward.factory import make_reward
 
     path = Path(store_path)
     if not path.is_file():
         raise EvaluationError(f"{path}: no such results store")
     where = {k: v for k, v in (("env", env), ("run_id", run_id)) if v}
-    with ResultStore(path) as store, make_reward(reward, **(options or {})) as model:
+    with ResultStore(path) as store, make_reward(reward, device, **(options or {})) as model:
+        starts: dict[tuple[str, str, str], Any] = {}  # per source run: its start images, if it had them
+
+        def instruction(src: EpisodeResult) -> str:
+            k = src.key
+            if (run := (k.run_id, k.env, k.reward)) not in starts:
+                from wpe.evaluation.starts import StartImages
+
+                root = (store.run_settings(*run) or {}).get("starts")
+                starts[run] = StartImages(root) if root else None
+            images = starts[run]
+            return images.trial(k.task, src.episode_index).instruction if images else _instruction(k.task)
 
         def score(src: EpisodeResult) -> tuple[bool | None, float | None]:
-            instruction = _instruction(src.key.task)
-            verdict = model.judge(read_video(path.parent / src.video), instruction, src.key.task)
+            verdict = model.judge(read_video(path.parent / src.video), instruction(src), src.key.task)
             if verdict.error is not None:  # no judgement: a reward error, judged again next time
                 raise RewardNoVerdict(verdict.error)
             return verdict.success, verdict.score

@@ -289,6 +289,13 @@ class ResultStore:
             self._db.executemany(f"INSERT OR IGNORE INTO plan VALUES ({', '.join('?' * 7)})", rows)
             return self._db.total_changes - before
 
+    def run_settings(self, run_id: str, env: str, reward: str) -> dict[str, Any] | None:
+        """The settings a run was started with (`check_settings`), None for a run not in the store."""
+        row = self._db.execute(
+            "SELECT value FROM settings WHERE run_id = ? AND env = ? AND reward = ?", (run_id, env, scrub_spec(reward))
+        ).fetchone()
+        return None if row is None else json.loads(row["value"])
+
     def check_settings(
         self, run_id: str, env: str, reward: str, settings: dict[str, Any], defaults: dict[str, Any] | None = None
     ) -> None:

@@ -236,35 +236,47 @@ class DiffusersVAE(FrameCodec):
     """A diffusers `AutoencoderKL` (e.g. the SD3 VAE the paper uses: 16 channels, 8x, scaling
     1.5305, shift 0.0609), normalised as diffusers pipelines do: z = (mean - shift) * scaling.
 
-    Encodes to the posterior mean, so encoding is deterministic (WorldGym samples the posterior
-    and applies no shift). Requires the optional ``diffusers`` package.
+    Encodes to the posterior mean, so encoding is deterministic. ``shift`` False leaves the shift
+    out, z = mean * scaling, as WorldGym's vae.py does (which also samples the posterior rather than
+    taking its mean): models trained on its latents need it. Requires the optional ``diffusers``
+    package.
     """
 
     type_name = "diffusers_vae"
     VAE_SUBDIR = "vae"
 
-    def __init__(self, vae: nn.Module) -> None:
+    def __init__(self, vae: nn.Module, shift: bool = True) -> None:
         super().__init__()
         self.vae = vae.eval().requires_grad_(False)
         cfg = vae.config
         self.downsample = 2 ** (len(cfg.block_out_channels) - 1)
         self.channels = cfg.latent_channels
         self.scaling_factor = float(cfg.scaling_factor)
-        self.shift_factor = float(cfg.shift_factor or 0.0)
+        self.shift = shift
+        self.shift_factor = float(cfg.shift_factor or 0.0) if shift else 0.0
 
     @classmethod
-    def from_pretrained(cls, directory: str | Path, subfolder: str | None = None) -> DiffusersVAE:
+    def from_pretrained(cls, directory: str | Path, subfolder: str | None = None, shift: bool = True) -> DiffusersVAE:
         """Load a diffusers VAE directory (config.json + safetensors weights), offline, no pickle."""
         from diffusers import AutoencoderKL
 
-        vae = AutoencoderKL.from_pretrained(
-            str(directory), subfolder=subfolder, use_safetensors=True, local_files_only=True
-        )
-        return cls(vae)
+        try:
+            vae = AutoencoderKL.from_pretrained(
+                str(directory), subfolder=subfolder, use_safetensors=True, local_files_only=True
+            )
+        except (OSError, ValueError) as e:  # no config.json, no safetensors weights, a bad config
+            where = Path(directory) / (subfolder or "")
+            raise CodecError(
+                f"{where}: not a diffusers AutoencoderKL directory with safetensors weights ({e})"
+            ) from None
+        return cls(vae, shift=shift)
 
     @classmethod
     def from_directory(cls, directory: Path, config: dict) -> DiffusersVAE:
-        return cls.from_pretrained(directory / cls.VAE_SUBDIR)
+        return cls.from_pretrained(directory / cls.VAE_SUBDIR, shift=bool(config.get("shift", True)))
+
+    def config_dict(self) -> dict:
+        return {"shift": self.shift}
 
     def save_weights(self, directory: Path) -> None:
         self.vae.save_pretrained(str(directory / self.VAE_SUBDIR), safe_serialization=True)

@@ -24,12 +24,20 @@ class ScheduleConfig:
     """Sigmoid schedule of Jabri et al. 2022 (RIN, arXiv 2212.11972, its `sigmoid_schedule`).
 
     start=-3, end=3, tau=1 are RIN's defaults and what WorldGym's diffusion.py uses.
+    ``precision`` "float64" computes it in float64 throughout; "float32" rounds as WorldGym
+    builds it (the sigmoid end points and the betas in float32, their product taken in float32),
+    which imported WorldGym models were trained with.
     """
 
     num_timesteps: int = 1000
     start: float = -3.0
     end: float = 3.0
     tau: float = 1.0
+    precision: str = "float64"
+
+    def __post_init__(self) -> None:
+        if self.precision not in ("float64", "float32"):
+            raise ValueError(f"schedule precision must be 'float64' or 'float32', got {self.precision!r}")
 
 
 def sigmoid_alphas_cumprod(config: ScheduleConfig = ScheduleConfig()) -> Tensor:
@@ -40,11 +48,17 @@ def sigmoid_alphas_cumprod(config: ScheduleConfig = ScheduleConfig()) -> Tensor:
     clipped at 0.999 (DDPM's convention) so the last level keeps a sliver of signal.
     """
     c = config
+    exact = c.precision == "float64"
+    # (WorldGym also takes the points as k/N rather than linspace's and divides by gamma(0), which
+    # its rounded end points leave 1 only nearly: both change nothing at float32's resolution.)
     s = torch.linspace(0, 1, c.num_timesteps + 1, dtype=torch.float64)
-    v_start = torch.sigmoid(torch.tensor(c.start / c.tau, dtype=torch.float64))
-    v_end = torch.sigmoid(torch.tensor(c.end / c.tau, dtype=torch.float64))
+    ends = torch.float64 if exact else torch.float32
+    v_start = torch.sigmoid(torch.tensor(c.start / c.tau, dtype=ends)).double()
+    v_end = torch.sigmoid(torch.tensor(c.end / c.tau, dtype=ends)).double()
     gamma = (v_end - torch.sigmoid((s * (c.end - c.start) + c.start) / c.tau)) / (v_end - v_start)
     betas = (1 - gamma[1:] / gamma[:-1]).clip(0, 0.999)
+    if not exact:
+        return torch.cumprod(1 - betas.float(), dim=0).double()
     return torch.cumprod(1 - betas, dim=0)
 
 

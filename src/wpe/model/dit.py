@@ -254,11 +254,15 @@ class DiT(nn.Module):
     def condition(self, t: Tensor, actions: Tensor, action_mask: Tensor | None = None) -> Tensor:
         """Per-frame conditioning (B, T, D): timestep MLP plus the embedding of the action.
 
-        ``action_mask`` (B, T) bool, False where a frame's action is withheld: its embedding is
-        zero, the "no action" input that action dropout trains and action guidance contrasts with.
+        ``action_mask`` (B, T) bool, False where a frame's action is withheld: the "no action"
+        input that action dropout trains and action guidance contrasts with, a zero embedding or
+        the embedding of the config's ``null_action``.
         """
+        null = self.config.null_action
+        if action_mask is not None and null is not None:
+            actions = torch.where(action_mask[..., None], actions, actions.new_tensor(null))
         a = self.action_embed(actions)
-        if action_mask is not None:
+        if action_mask is not None and null is None:
             a = a * action_mask[..., None].to(a.dtype)
         return self.timestep_mlp(timestep_embedding(t, self.frequency_dim)) + a
 
@@ -286,7 +290,7 @@ class DiT(nn.Module):
         c = self.condition(t, actions, action_mask)
 
         head_dim = self.config.head_dim
-        spatial_angles = rope_2d(gh, gw, head_dim, x.device)
+        spatial_angles = rope_2d(gh, gw, head_dim, x.device, self.config.spatial_rope)
         past = 0 if past_kv is None else past_kv.frames
         temporal_angles = rope_angles(torch.arange(past, past + frames, device=x.device), head_dim)
 

@@ -4,7 +4,10 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from wpe.model.rope import SPATIAL_ROPES
+
 ACTION_ENCODINGS = ("linear", "bins", "digits")
+ACTION_DROPOUT_SCOPES = ("frame", "clip")
 
 
 @dataclass(frozen=True)
@@ -19,6 +22,14 @@ class DiTConfig:
     "bins" (each dim clipped to +-``action_range`` and quantised to ``action_bins`` bins) or
     "digits" (each dim clipped and written as a signed decimal string with ``action_decimals``
     decimals, one token per character).
+
+    How the network learned "no action" (for action guidance): ``null_action`` None means a
+    withheld action's embedding is zero (wpe's training); a vector (in the network's normalised
+    action space) means the network was shown that action instead (WorldGym: zeros with the last
+    component 1). ``action_dropout_scope`` "frame" means actions were withheld frame by frame
+    (wpe), "clip" that a clip's actions were withheld together (WorldGym), so guidance withholds
+    every frame's action, the context's too. ``spatial_rope`` is the spatial rotary kind
+    (`wpe.model.rope`). wpe's training sets none of these; imported models do.
     """
 
     in_channels: int = 16  # latent channels of the frame codec
@@ -34,8 +45,23 @@ class DiTConfig:
     action_bins: int = 21  # "bins": bins per action dim
     action_range: float = 3.0  # "bins", "digits": normalised actions are clipped to [-range, range]
     action_decimals: int = 2  # "digits": decimals of each value's string
+    spatial_rope: str = "standard"  # one of SPATIAL_ROPES
+    null_action: tuple[float, ...] | None = None
+    action_dropout_scope: str = "frame"  # one of ACTION_DROPOUT_SCOPES
 
     def __post_init__(self) -> None:
+        if self.null_action is not None:
+            object.__setattr__(self, "null_action", tuple(float(v) for v in self.null_action))  # JSON gives a list
+            if len(self.null_action) != self.action_dim:
+                raise ValueError(
+                    f"null_action has {len(self.null_action)} values, expected action_dim {self.action_dim}"
+                )
+        if self.spatial_rope not in SPATIAL_ROPES:
+            raise ValueError(f"spatial_rope {self.spatial_rope!r} is not one of {list(SPATIAL_ROPES)}")
+        if self.action_dropout_scope not in ACTION_DROPOUT_SCOPES:
+            raise ValueError(
+                f"action_dropout_scope {self.action_dropout_scope!r} is not one of {list(ACTION_DROPOUT_SCOPES)}"
+            )
         if self.action_encoding not in ACTION_ENCODINGS:
             raise ValueError(f"action_encoding {self.action_encoding!r} is not one of {list(ACTION_ENCODINGS)}")
         if self.action_bins < 2:

@@ -476,7 +476,8 @@ class BCPolicy(Policy):
 def build(spec: str, path: str, opts: dict[str, Any], ctx: dict[str, Any]) -> BCPolicy:
     if not path:
         raise PolicyError(spec, BAD_SPEC, "bc needs a checkpoint: bc:PATH[?device=cpu]")
-    cfg = configure(BCPolicyConfig, opts, spec)
+    # The evaluation's device (``ctx["device"]``) unless the spec names one.
+    cfg = configure(BCPolicyConfig, {"device": ctx.get("device", BCPolicyConfig.device), **opts}, spec)
     policy = BCPolicy(path, cfg.device, scrub_spec(spec))
     if ctx.get("action_dim") not in (None, policy.action_dim):
         raise PolicyError(

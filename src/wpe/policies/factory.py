@@ -8,6 +8,7 @@ Spec grammar (``make_policy``)::
     spec     := wrapper ":" spec | base
     wrapper  := "noise(" SIGMA ["," opt]* ")"        Gaussian action noise, clipped
               | "chunk(" K ["," opt]* ")"            re-plan every K steps
+              | "bridge(" [opt ("," opt)*] ")"       7-dim Bridge actions -> WorldGym's 10-dim ones
     base     := "openpi:" WS_URL ["?" query]         openpi websocket policy server
               | "http:" HTTP_URL ["?" query]         OpenVLA-style JSON /act server
               | "replay:" [opt ("," opt)*]           recorded actions from ctx["actions"]
@@ -19,18 +20,22 @@ Spec grammar (``make_policy``)::
     opt      := KEY "=" VALUE
     query    := KEY "=" VALUE ("&" KEY "=" VALUE)*
 
-The options of each are the fields of its config dataclass: ``NoiseConfig`` and
-``ChunkConfig`` (``wpe.policies.wrappers``), ``OpenPIConfig`` and ``HttpConfig``
-(``wpe.policies.remote``; ``openpi:``'s ``preset=libero|droid|aloha`` sets the options that send
-the observation of openpi's example server of that name, and options beside it override them),
-``ReplayConfig``, ``SweepConfig`` and ``RandomConfig`` (``wpe.policies.openloop``) and
-``BCPolicyConfig`` (``wpe.policies.bc``); an unknown option
-is refused with the valid list. Values are parsed as int, float, ``true``/``false``/``none``,
-else kept as strings. The scheme names above are reserved; ``py:`` forces an import path
-whose module has one of those names. Options in a URL's ``?query`` configure the client and
-are not sent to the server. Examples::
+The options of each are the fields of its config dataclass: ``NoiseConfig``, ``ChunkConfig``
+and ``BridgeConfig`` (``wpe.policies.wrappers``; ``bridge()`` maps as WorldGym's
+``rescale_bridge_action`` does, its inner policy is built for ``action_dim=7``, and a
+``noise(...)`` goes inside it, where it cannot touch the gripper or the padding),
+``OpenPIConfig`` and ``HttpConfig`` (``wpe.policies.remote``; ``openpi:``'s
+``preset=libero|droid|aloha`` sets the options that send the observation of openpi's example
+server of that name, and options beside it override them), ``ReplayConfig``, ``SweepConfig``
+and ``RandomConfig`` (``wpe.policies.openloop``) and ``BCPolicyConfig`` (``wpe.policies.bc``);
+an unknown option is refused with the valid list. Values are parsed as int, float,
+``true``/``false``/``none``, else kept as strings. The scheme names above are reserved; ``py:``
+forces an import path whose module has one of those names. Options in a URL's ``?query``
+configure the client and are not sent to the server. Examples::
 
     noise(0.3,seed=1):chunk(4):openpi:ws://localhost:8000?resize=224x224&timeout=5
+    bridge():http:http://gpu-box:8000/act?unnorm_key=bridge_orig    (OpenVLA in WorldGym's world model)
+    bridge():noise(0.005):http:http://gpu-box:8000/act?unnorm_key=bridge_orig    (noise in Bridge units)
     openpi:ws://gpu-box:8000?preset=droid&fill=copy         (presets: libero, droid, aloha)
     http:http://gpu-box:8000/act?unnorm_key=bridge_orig
     sweep:dim=2,amp=0.5,period=20
@@ -53,7 +58,8 @@ from wpe.policies.base import (
     split_url,
 )
 
-_WRAPPER = re.compile(r"^(noise|chunk)\(([^()]*)\):(.+)$", re.S)
+_WRAPPERS = ("noise", "chunk", "bridge")
+_WRAPPER = re.compile(rf"^({'|'.join(_WRAPPERS)})\(([^()]*)\):(.+)$", re.S)
 _IMPORT = re.compile(r"^([A-Za-z_][\w.]*):([A-Za-z_]\w*)(?:\?(.*))?$", re.S)
 _SCHEMES = ("openpi", "http", "replay", "sweep", "random", "bc", "suite", "py")
 
@@ -85,14 +91,17 @@ def make_policy(spec: str, **ctx: Any) -> Policy:
 
     ``ctx`` carries what a spec string cannot: ``action_dim`` (sweep, random, and shape
     checks of remote replies), ``actions`` (replay: an array (T, A), or a mapping of
-    arrays picked with ``key=``), ``seed`` (default seed of wrappers and open-loop policies).
+    arrays picked with ``key=``), ``seed`` (default seed of wrappers and open-loop policies),
+    ``device`` (where policies with weights load unless their spec names one; default auto).
     """
     spec = spec.strip()
     if m := _WRAPPER.match(spec):
         from wpe.policies import wrappers
 
         kind, args, inner = m.groups()
-        return wrappers.build(kind, spec, *parse_options(args, ",", spec), make_policy(inner, **ctx), ctx)
+        positional, options = parse_options(args, ",", spec)
+        inner_policy = make_policy(inner, **wrappers.inner_context(kind, ctx))
+        return wrappers.build(kind, spec, positional, options, inner_policy, ctx)
     scheme, colon, rest = spec.partition(":")
     if not colon:
         raise PolicyError(spec, BAD_SPEC, "expected SCHEME:... or MODULE.PATH:FACTORY")
@@ -125,6 +134,9 @@ def make_policy(spec: str, **ctx: Any) -> Policy:
         module, factory, query = m.groups()
         _, opts = split_url("?" + (query or ""), spec)
         return adapters.from_import_path(module, factory, opts, spec)
+    hint = f" ({scheme} is a wrapper: {scheme}(...):SPEC)" if scheme in _WRAPPERS else ""
     raise PolicyError(
-        spec, BAD_SPEC, f"unknown scheme {scheme!r}; expected one of {list(_SCHEMES)} or MODULE.PATH:FACTORY[?k=v]"
+        spec,
+        BAD_SPEC,
+        f"unknown scheme {scheme!r}{hint}; expected one of {list(_SCHEMES)} or MODULE.PATH:FACTORY[?k=v]",
     )

@@ -36,8 +36,9 @@ from wpe.reward.protocols import WPE, parse_protocol
 _VLM = re.compile(r"vlm(?:\[([^\]]*)\])?")
 
 
-def make_reward(spec: str, **options: Any) -> RewardModel:
-    """Build a reward model from a spec (see the module doc); ``options`` go to the VLM config."""
+def make_reward(spec: str, device: str = "auto", **options: Any) -> RewardModel:
+    """Build a reward model from a spec (see the module doc); a classifier loads on ``device``
+    (`wpe.torch_utils.resolve_device`), ``options`` go to the VLM config."""
     kind, _, arg = spec.strip().partition(":")
     if kind == "oracle" and not arg:
         _no_options(spec, options)
@@ -48,7 +49,7 @@ def make_reward(spec: str, **options: Any) -> RewardModel:
         _no_options(spec, options)
         from wpe.reward.classifier import ClassifierReward
 
-        return ClassifierReward.load(arg)
+        return ClassifierReward.load(arg, device)
     if protocol := vlm_protocol(spec):
         from wpe.reward.vlm import VLMConfig, VLMReward
 

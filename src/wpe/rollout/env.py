@@ -30,6 +30,7 @@ To start world-model rollouts exactly where the simulator starts::
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -220,6 +221,21 @@ class WorldModelEnv(RolloutVectorEnv):
     def _extra_info(self) -> dict[str, np.ndarray]:
         return {"episode_id": np.array(self._episode_ids, dtype=object)}
 
+    # --- the end of a rollout ---------------------------------------------------------------
+    # A rollout that has ended (run to its end, or stopped) is not advanced again before its next
+    # reset, so its rolling-cache k/v (~67 MB at the paper preset) is freed at once; its latents stay
+    # for the video.
+
+    def step(self, actions: Any):
+        ended = self.done
+        out = super().step(actions)
+        self.rollouts.release(np.flatnonzero(self.done & ~ended).tolist())
+        return out
+
+    def stop(self, indices: Sequence[int]) -> None:
+        super().stop(indices)
+        self.rollouts.release([int(i) for i in indices])
+
     # --- video -----------------------------------------------------------------------------
 
     def video(self, index: int, batch: int = 32) -> np.ndarray:
@@ -244,6 +260,7 @@ class WorldModelEnv(RolloutVectorEnv):
 
     def close_extras(self, **kwargs: Any) -> None:
         self._video = [[] for _ in range(self.num_envs)]
+        self.rollouts.release(range(self.num_envs))
 
 
 def make_env(world_model: WorldModel | str | Path, num_envs: int = 1, **kwargs: Any) -> WorldModelEnv:

@@ -28,7 +28,10 @@ against the exact cache is measured in benchmarks/rollout.py.
 ``action_guidance`` w (classifier-free guidance on actions, for a model trained with action
 dropout) runs each pass twice, once with the block's new actions and once with them withheld,
 and steps along v_free + w (v_actions - v_free): w > 1 makes the frames follow their actions more
-than the plain model does. The context keeps its actions in both passes, so both share its k/v.
+than the plain model does. The context keeps its actions in both passes, so both share its k/v;
+for a network whose action dropout withheld whole clips (``action_dropout_scope`` "clip", as
+WorldGym's) the free pass withholds the context's actions too, as it was trained, and each pass
+keeps its own context k/v (the rolling cache, which keeps one, is refused then).
 
 The settings are `wpe.rollout.config.SamplerConfig`, the DDIM step and the stabilisation
 `wpe.model.diffusion`'s, the cache a `wpe.model.kv_cache.KVCache`.
@@ -65,6 +68,11 @@ class WindowSampler:
 
     def __init__(self, model: DiT, diffusion: Diffusion, config: SamplerConfig):
         config = config.for_window(model.config.max_frames)
+        if config.rolling_cache and config.action_guidance != 1.0 and model.config.action_dropout_scope == "clip":
+            raise ValueError(
+                "the rolling cache keeps one copy of the context's k/v, but action guidance on this network "
+                "withholds the context's actions too (action dropout per clip): use rolling_cache off"
+            )
         self.model, self.diffusion, self.config = model, diffusion, config
         self.frame_passes = 0  # frames run through the network (x batch), for benchmarks and tests
         self._net: Callable = model.forward_with_cache
@@ -148,9 +156,10 @@ class WindowSampler:
         """v for x (B, T) whose first ``context`` frames are context, with action guidance.
 
         Guided, the batch runs twice in one pass: as given, and with the new frames' actions
-        withheld (the context keeps its actions, so both halves share the context's k/v). The
-        returned k/v then hold both halves (2B batch elements, the conditional half first), as
-        ``past_kv`` must. (The first pass thus computes the context twice; the two copies agree.)
+        withheld (the context keeps its actions, so both halves share the context's k/v), or every
+        frame's for a network trained with clip-wise action dropout. The returned k/v then hold
+        both halves (2B batch elements, the conditional half first), as ``past_kv`` must. (The
+        first pass thus computes the context twice; with frame-wise dropout the two copies agree.)
         The action-free half withholds all of the block's new actions at once, a pattern per-frame
         action dropout trains with probability p^h: guidance suits h = 1 best.
         """
@@ -158,7 +167,7 @@ class WindowSampler:
             return self.network(x, t, actions, past_kv)
         b, n = x.shape[:2]
         mask = torch.ones(2 * b, n, dtype=torch.bool, device=x.device)
-        mask[b:, context:] = False
+        mask[b:, 0 if self.model.config.action_dropout_scope == "clip" else context :] = False
         out, kv = self.network(torch.cat([x, x]), torch.cat([t, t]), torch.cat([actions, actions]), past_kv, mask)
         cond, free = out[:b].float(), out[b:].float()  # combined in fp32: under bf16 the difference is small
         return free + self.config.action_guidance * (cond - free), kv
