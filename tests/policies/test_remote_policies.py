@@ -595,3 +595,23 @@ def test_world_model_env_has_no_state():
 
     assert WorldModelEnv.state is RolloutVectorEnv.state  # the world model keeps no proprioception
     assert RolloutVectorEnv.state(None, 0) is None
+
+
+def test_action_dims_pass_on_the_dimensions_the_environment_takes(openpi_server, http_server):
+    # A stock LIBERO checkpoint answers 7 values; Meta-World takes xyz and the gripper: 0,1,2,6.
+    openpi_server.action_dim = 7
+    with make_policy(f"openpi:{openpi_server.url}?action_dims=0,1,2,6", action_dim=4) as policy:
+        actions = policy.act(FRAMES, "x", STATE)
+    np.testing.assert_allclose(actions, openpi_actions(openpi_server.received[0], 7)[:, [0, 1, 2, 6]], rtol=1e-6)
+    with make_policy(f"http:{http_server.url}?action_dims=6,0", action_dim=2) as policy:
+        actions = policy.act(FRAMES, "x", STATE)
+    np.testing.assert_allclose(actions, openvla_action(http_server.received[0])[None, [6, 0]], rtol=1e-6)
+    with make_policy(f"openpi:{openpi_server.url}?action_dims=0,7", action_dim=2) as policy:
+        with pytest.raises(PolicyError, match="action_dims picks dim 7, but the server's actions have 7") as err:
+            policy.act(FRAMES, "x", STATE)
+    assert err.value.reason == WRONG_SHAPE
+    with make_policy(f"openpi:{openpi_server.url}?action_dims=0,1", action_dim=4) as policy:
+        with pytest.raises(PolicyError, match=r"expected actions of shape \(k, 4\)"):
+            policy.act(FRAMES, "x", STATE)
+    with pytest.raises(PolicyError, match="action_dims: expected dimension indices such as 0,1,2,6, got 'x,1'"):
+        make_policy(f"openpi:{openpi_server.url}?action_dims=x,1")

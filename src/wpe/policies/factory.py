@@ -37,6 +37,7 @@ configure the client and are not sent to the server. Examples::
     bridge():http:http://gpu-box:8000/act?unnorm_key=bridge_orig    (OpenVLA in WorldGym's world model)
     bridge():noise(0.005):http:http://gpu-box:8000/act?unnorm_key=bridge_orig    (noise in Bridge units)
     openpi:ws://gpu-box:8000?preset=droid&fill=copy         (presets: libero, droid, aloha)
+    openpi:ws://gpu-box:8000?preset=libero&action_dims=0,1,2,6    (7 LIBERO values -> Meta-World's 4)
     http:http://gpu-box:8000/act?unnorm_key=bridge_orig
     sweep:dim=2,amp=0.5,period=20
     bc:runs/bc/step-000300.safetensors?device=cpu

@@ -43,6 +43,7 @@ from wpe.policies.base import (
     DISCONNECT,
     SERVER_ERROR,
     TIMEOUT,
+    WRONG_SHAPE,
     Policy,
     PolicyError,
     configure,
@@ -268,6 +269,35 @@ def _items(option: str, text: Any) -> list[tuple[str, str | None]]:
     return out
 
 
+@dataclass(frozen=True)
+class ActionDims:
+    """Which dimensions of a server's actions the environment gets, in order: a stock checkpoint
+    answers its robot's actions (openpi LIBERO 7, DROID 8, ALOHA 14 values), and ``0,1,2,6``
+    passes on LIBERO's xyz deltas and gripper as Meta-World's 4. None passes them all."""
+
+    dims: tuple[int, ...] | None = None
+
+    @classmethod
+    def parse(cls, value: int | str | None) -> ActionDims:
+        if value is None:
+            return cls(None)
+        parts = [p.strip() for p in str(value).split(",")]
+        if not all(p.isdigit() for p in parts):
+            raise ValueError(f"action_dims: expected dimension indices such as 0,1,2,6, got {value!r}")
+        return cls(tuple(int(p) for p in parts))
+
+    def pick(self, actions: Any, action_dim: int | None, name: str) -> np.ndarray:
+        """The server's ``actions`` checked (`validate_actions`), then cut to these dimensions."""
+        if self.dims is None:
+            return validate_actions(actions, action_dim, name)
+        a = validate_actions(actions, None, name)
+        if max(self.dims) >= a.shape[1]:
+            raise PolicyError(
+                name, WRONG_SHAPE, f"action_dims picks dim {max(self.dims)}, but the server's actions have {a.shape[1]}"
+            )
+        return validate_actions(a[:, list(self.dims)], action_dim, name)
+
+
 @dataclass
 class OpenPIConfig:
     """How our observation maps onto the server's keys.
@@ -287,6 +317,7 @@ class OpenPIConfig:
     * ``extra``: constant fields, ``KEY:VALUE,...`` (values parsed like option values).
     * ``nest``: a separator that makes keys nested maps (``nest=/``: ``images/cam_high`` is
       ``{"images": {"cam_high": ...}}``); none sends flat keys.
+    * ``action_dims``: the dimensions of the server's actions to pass on, in order (`ActionDims`).
 
     ``timeout`` is seconds per reply; the API key, if any, is read from the environment variable
     ``api_key_env`` so it never appears in a spec.
@@ -302,6 +333,7 @@ class OpenPIConfig:
     nest: str | None = None
     prompt_key: str = "prompt"
     actions_key: str = "actions"
+    action_dims: int | str | None = None
     resize: int | str | None = None
     pad: bool = True
     # Client-only (CLIENT_ONLY): how we talk to the server, not which policy it is; left out of
@@ -315,6 +347,7 @@ class OpenPIConfig:
         if self.preset is not None and self.preset not in OPENPI_PRESETS:
             raise ValueError(f"preset: unknown preset {self.preset!r}; expected one of {sorted(OPENPI_PRESETS)}")
         self.size = _size(self.resize)
+        self.dims = ActionDims.parse(self.action_dims)
         if self.timeout <= 0 or self.connect_timeout <= 0:
             raise ValueError(f"timeouts must be positive, got {self.timeout}, {self.connect_timeout}")
         if self.fill not in _FILLS:
@@ -511,7 +544,7 @@ class OpenPIPolicy(Policy):
         reply = self._decode(self._roundtrip(msgpack_dumps(obs)), "actions")
         if c.actions_key not in reply:
             raise PolicyError(self.name, BAD_REPLY, f"reply has no {c.actions_key!r}; keys: {sorted(map(str, reply))}")
-        return validate_actions(reply[c.actions_key], c.action_dim, self.name)
+        return c.dims.pick(reply[c.actions_key], c.action_dim, self.name)
 
     def close(self) -> None:
         self._drop()
@@ -523,13 +556,15 @@ class OpenPIPolicy(Policy):
 @dataclass
 class HttpConfig:
     """OpenVLA ``deploy.py`` payload by default; ``state_key`` adds the state under that
-    name; ``action_key`` names the reply field when the server wraps the action in a map."""
+    name; ``action_key`` names the reply field when the server wraps the action in a map;
+    ``action_dims`` as in `OpenPIConfig`."""
 
     image_key: str = "image"
     instruction_key: str = "instruction"
     state_key: str | None = None
     unnorm_key: str | None = None
     action_key: str | None = None
+    action_dims: int | str | None = None
     resize: int | str | None = None
     pad: bool = True
     timeout: float = field(default=30.0, metadata=CLIENT_ONLY)  # client-only, as in OpenPIConfig
@@ -537,6 +572,7 @@ class HttpConfig:
 
     def __post_init__(self) -> None:
         self.size = _size(self.resize)
+        self.dims = ActionDims.parse(self.action_dims)
         if self.timeout <= 0:
             raise ValueError(f"timeout must be positive, got {self.timeout}")
 
@@ -593,7 +629,7 @@ class HttpPolicy(Policy):
             if not found:
                 raise PolicyError(self.name, BAD_REPLY, f"reply has none of {keys}; keys: {sorted(reply)}")
             reply = reply[found[0]]
-        return validate_actions(reply, c.action_dim, self.name)
+        return c.dims.pick(reply, c.action_dim, self.name)
 
 
 def build(scheme: str, spec: str, url: str, opts: dict[str, Any], ctx: dict[str, Any]) -> Policy:
