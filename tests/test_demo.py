@@ -24,7 +24,8 @@ def test_shipped_suite_is_complete_and_small():
 
 
 @pytest.mark.slow
-def test_demo_on_a_subset_writes_the_report(tmp_path, capsys):
+def test_demo_on_a_subset_writes_the_report(tmp_path, capsys, four_gpus):
+    # On a machine with GPUs (this one only says so) --device cpu keeps everything on the CPU.
     out = tmp_path / "demo"
     args = [
         "demo",
@@ -38,6 +39,8 @@ def test_demo_on_a_subset_writes_the_report(tmp_path, capsys):
         "1",
         "--batch-size",
         "2",
+        "--device",
+        "cpu",
     ]
     assert main(args) == 0
     printed = capsys.readouterr().out

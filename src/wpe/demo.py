@@ -58,6 +58,7 @@ def run_demo(
     batch_size: int = 14,
     suite_dir: str | Path = SUITE_DIR,
     progress: bool = True,
+    device: str = "auto",
 ) -> dict:
     """Evaluate the suite's policies in its world model and write ``out/report.html``."""
     from wpe.evaluation.agreement import agreement, format_table, write_table
@@ -78,6 +79,7 @@ def run_demo(
         max_steps=suite.max_steps,
         run_id=RUN_ID,
         batch_size=batch_size,
+        device=device,
     )
     with ResultStore(store_path) as store:
         # Shipped and measured truth share keys: mixing them in one store would pass one off as the other.

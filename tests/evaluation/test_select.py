@@ -15,7 +15,7 @@ from scipy.special import betaln
 from wpe.cli import select as select_cli
 from wpe.evaluation.evaluate import EvalConfig, evaluate
 from wpe.evaluation.select import SelectConfig, SelectError, Selector, SimulatedArms, StoreArms, arm_bounds, select_best
-from wpe.evaluation.store import EpisodeKey, EpisodeResult, ResultStore
+from wpe.evaluation.store import EpisodeKey, EpisodeResult, ResultStore, StoreError
 from wpe.policies.base import PolicyError
 
 GAPS = (0.9, 0.6, 0.5, 0.3)  # arm 0 is best by 0.3
@@ -223,3 +223,13 @@ def test_bad_input_is_refused_naming_the_value(tmp_path):
         _select(args)
     with pytest.raises(SelectError, match="needs both --prior-env and --prior-reward"):
         _select([*FLAGS, "--store", str(store), "--budget", "4", "--prior-env", "worldmodel:wm"])
+
+
+def test_select_resumes_a_store_on_the_device_it_was_evaluated_on(four_gpus, tmp_path):
+    store = tmp_path / "s.db"
+    evaluate(EvalConfig(policies=(PRESS, RANDOM), episodes=1, device="cpu", **TRUE), store, progress=False)
+    args = [*FLAGS, "--store", str(store), "--budget", "4", "--batch", "1"]
+    with pytest.raises(StoreError, match=r"other settings \(stored, now\): \{'device': \('cpu', 'cuda'\)\}"):
+        _select(args)  # auto on a machine with GPUs is a GPU: the CPU run's settings do not match
+    assert _select([*args, "--device", "cpu"]) == 0
+    assert len(_rows(store)) == 4

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from wpe.cli.args import comma_list
+from wpe.cli.args import add_device_arg, comma_list
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -20,6 +20,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="measure the true values in Meta-World instead of reading the shipped ones (use a fresh --out)",
     )
     p.add_argument("--suite", help="suite directory (default: the repository's artifacts/metaworld-5)")
+    add_device_arg(p)  # the world model, BC policies and the reward classifier
     p.set_defaults(func=run)
 
     r = sub.add_parser("reproduce", help="rebuild every artifact of the metaworld-5 suite from nothing (resumable)")
@@ -41,6 +42,7 @@ def run(args: argparse.Namespace) -> int:
         args.verify_truth,
         args.batch_size,
         args.suite or SUITE_DIR,
+        device=args.device,
     )
     return 0
 

@@ -63,6 +63,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     v.add_argument("--split", default="test", help=f"split to judge ('{ALL_SPLITS}' for all episodes)")
     v.add_argument("--group-size", type=int, default=8, help="episodes per group for standard errors")
     v.add_argument("--out", help="write the results JSON here (several rewards: {'rewards': [one per reward]})")
+    add_device_arg(v)  # a classifier's
     g = v.add_argument_group("VLM judge")
     g.add_argument("--n", type=int, help="sampled answers per video (majority vote)")
     g.add_argument("--frames", type=int, dest="num_frames", help="wpe protocol: frames sent per video, evenly spaced")
@@ -128,7 +129,8 @@ def run_validate(args: argparse.Namespace) -> int:
     results = []
     with contextlib.ExitStack() as stack:  # every spec is checked before the first is judged
         rewards = [
-            stack.enter_context(make_reward(s, **o)) for s, o in zip(args.rewards, _reward_options(args), strict=True)
+            stack.enter_context(make_reward(s, args.device, **o))
+            for s, o in zip(args.rewards, _reward_options(args), strict=True)
         ]
         for reward in rewards:
             result = validate_reward(reward, args.data, args.split, args.group_size, progress=True)

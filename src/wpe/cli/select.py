@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import argparse
 
-from wpe.cli.args import comma_list
+from wpe.cli.args import add_device_arg, comma_list
 from wpe.evaluation.evaluate import SIM_REWARD, EvalConfig
 from wpe.evaluation.select import RULES, SelectConfig, Selection
 from wpe.secrets import scrub_spec
@@ -45,6 +45,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     t.add_argument("--camera", default=e.camera)
     t.add_argument("--fovy", type=float, default=e.fovy)
     t.add_argument("--frame-skip", type=int, default=e.frame_skip)
+    add_device_arg(t, e.device)
     p = s.add_argument_group("prior: values the allocation starts from (never in the bounds)")
     p.add_argument("--prior-env", help="env of stored prior values, e.g. worldmodel:RUN")
     p.add_argument("--prior-reward", help="reward source of the prior values, e.g. classifier:PATH")
@@ -73,6 +74,7 @@ def run_select(args: argparse.Namespace) -> int:
         camera=args.camera,
         fovy=args.fovy,
         frame_skip=args.frame_skip,
+        device=args.device,
     )
     arms = StoreArms(args.store, true, progress=True)
     prior = None

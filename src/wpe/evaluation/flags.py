@@ -228,7 +228,7 @@ def judge_threshold(reward: str) -> tuple[float | None, str]:
         from wpe.reward.classifier import ClassifierReward
 
         try:
-            threshold = float(ClassifierReward.load(arg).meta["threshold"])
+            threshold = float(ClassifierReward.load(arg, "cpu").meta["threshold"])  # only its metadata
         except RewardError as exc:
             return None, f"the classifier's threshold is unknown: {exc}"
         return threshold, f"classifier: |p - {threshold:.3f}|, its checkpoint's threshold"
