@@ -41,6 +41,7 @@ from tqdm import tqdm
 
 from wpe.data.video import read_video, write_video
 from wpe.errors import WpeError
+from wpe.evaluation.starts import StartImages
 from wpe.evaluation.stats import SuccessEstimate, success_rate
 from wpe.evaluation.store import REWARD_ERROR, EpisodeKey, EpisodeResult, ResultStore, plan_grid, select_shard
 from wpe.io import atomic_path
@@ -219,8 +220,6 @@ class Evaluator:
             self._wm = load_world_model(run, self.device, weights=cfg.weights)
         self._starts = None
         if cfg.starts:
-            from wpe.evaluation.starts import StartImages
-
             self._starts = StartImages(cfg.starts)
             if unknown := sorted(set(cfg.tasks) - set(self._starts.tasks)):
                 raise EvaluationError(f"{cfg.starts}: no tasks {unknown}; its tasks are {sorted(self._starts.tasks)}")
@@ -296,7 +295,7 @@ class Evaluator:
             data = self._wm.config.data
             episodes = [s - self.cfg.seed for s in seeds]
             obs = np.stack([self._starts.frame(task, i, data.height, data.width) for i in episodes])
-            instructions = [self._starts.trial(task, i).instruction for i in episodes]
+            instructions = [_instruction(task, i, self._starts) for i in episodes]
         else:  # the simulator's first frames: one sim renders them all
             sim = self._sim(task, 1)
             starts = [sim.reset(seed=[s]) for s in seeds]
@@ -511,8 +510,7 @@ class Evaluator:
         except Exception as exc:  # an unreadable video stays a reward error
             error = f"{REWARD_ERROR}: reading the stored video failed: {type(exc).__name__}: {exc}"
             return EpisodeResult(key, index, "error", video=row.video, timings=timings, error=error, sample=sample)
-        instruction = self._starts.trial(key.task, index).instruction if self._starts else _instruction(key.task)
-        return self._judge(video, instruction, key, index, row.video, timings, sample)
+        return self._judge(video, _instruction(key.task, index, self._starts), key, index, row.video, timings, sample)
 
     def settings(self) -> dict[str, Any]:
         """What shapes an episode's outcome besides its key; a resumed run must match them."""
@@ -701,17 +699,14 @@ def rescore(
         raise EvaluationError(f"{path}: no such results store")
     where = {k: v for k, v in (("env", env), ("run_id", run_id)) if v}
     with ResultStore(path) as store, make_reward(reward, device, **(options or {})) as model:
-        starts: dict[tuple[str, str, str], Any] = {}  # per source run: its start images, if it had them
+        starts: dict[tuple[str, str, str], StartImages | None] = {}  # per source run: its start images, if any
 
         def instruction(src: EpisodeResult) -> str:
             k = src.key
             if (run := (k.run_id, k.env, k.reward)) not in starts:
-                from wpe.evaluation.starts import StartImages
-
                 root = (store.run_settings(*run) or {}).get("starts")
                 starts[run] = StartImages(root) if root else None
-            images = starts[run]
-            return images.trial(k.task, src.episode_index).instruction if images else _instruction(k.task)
+            return _instruction(k.task, src.episode_index, starts[run])
 
         def score(src: EpisodeResult) -> tuple[bool | None, float | None]:
             verdict = model.judge(read_video(path.parent / src.video), instruction(src), src.key.task)
@@ -726,7 +721,11 @@ class RewardNoVerdict(WpeError, RuntimeError):
     """The reward model gave no judgement of a video (e.g. a VLM judge past its retries)."""
 
 
-def _instruction(task: str) -> str:
+def _instruction(task: str, episode: int, starts: StartImages | None) -> str:
+    """The instruction episode ``episode`` of ``task`` ran with: its start image's where the run had
+    start images, else the Meta-World task's."""
+    if starts is not None:
+        return starts.trial(task, episode).instruction
     from wpe.sim.metaworld import INSTRUCTIONS
 
     return INSTRUCTIONS.get(task, task)
