@@ -53,7 +53,8 @@ def openpi_actions(obs: dict, action_dim: int = ACTION_DIM) -> np.ndarray:
     state = obs.get("observation/state", np.zeros(2, np.float32))
     prompt = obs.get("prompt", obs.get("task", ""))
     base = image.astype(np.float64).mean() / 255 + float(np.sum(state)) + 0.001 * len(prompt)
-    return (base + 0.01 * np.arange(HORIZON)[:, None] + np.zeros((1, action_dim))).astype(np.float32)
+    # every step and every dimension its own value, so a reordered or cut chunk shows
+    return (base + 0.01 * np.arange(HORIZON)[:, None] + 0.1 * np.arange(action_dim)[None, :]).astype(np.float32)
 
 
 def object_dtype_actions(shape: tuple[int, ...] = (HORIZON, ACTION_DIM)) -> dict:
@@ -215,7 +216,8 @@ def json_numpy_hook(d):
 
 def openvla_action(payload: dict) -> np.ndarray:
     image = payload["image"]
-    return np.full(7, image.astype(np.float64).mean() / 255 + 0.001 * len(payload["instruction"]), dtype=np.float32)
+    base = image.astype(np.float64).mean() / 255 + 0.001 * len(payload["instruction"])
+    return (base + 0.1 * np.arange(7)).astype(np.float32)  # every dimension its own value
 
 
 @dataclass
