@@ -75,6 +75,33 @@ def test_rerun_with_other_settings_is_refused(tmp_path, capsys):
     assert "'seed': 0" in capsys.readouterr().err
 
 
+def test_perturbed_experts_are_collected_beside_the_plain_one(tmp_path, capsys):
+    out = tmp_path / "mw"
+    base = ["collect", "--tasks", "reach-v3", "--noise", "0.1", "--episodes", "1", "--max-steps", "8"]
+    assert main([*base, "--workers", "1", "--perturb", "none,stall,explore", "--out", str(out)]) == 0
+    ds = open_dataset(out)
+    ids = sorted(ds.episode_ids())
+    # The plain expert keeps the id it had before perturbations existed.
+    assert ids == [f"train/reach-v3__expert{m}-0.1__0000" for m in ("", "-explore", "-stall")]
+    plain, explore = ds.load(ids[0]), ds.load(ids[1])
+    assert plain.source == "metaworld:expert(noise=0.1)"
+    assert explore.source == "metaworld:expert(noise=0.1, perturb=explore)"
+    np.testing.assert_array_equal(plain.states[0], explore.states[0])  # one scene, other actions
+    assert not np.array_equal(plain.actions, explore.actions)
+    # Reproducible per seed: collecting the stall episode alone gives the same episode.
+    assert main([*base, "--workers", "1", "--perturb", "stall", "--out", str(tmp_path / "again")]) == 0
+    np.testing.assert_array_equal(open_dataset(tmp_path / "again").load(ids[2]).actions, ds.load(ids[2]).actions)
+    capsys.readouterr()
+    for extra, expected in [
+        (["--perturb", "wobble"], "unknown perturbation 'wobble': expected one of none, offset"),
+        (["--env", "gridworld", "--perturb", "stall"], "perturbations act on the Meta-World expert"),
+        (["--policy", "random", "--perturb", "drop"], "not on env 'metaworld' policy 'random'"),
+    ]:
+        assert main([*base, *extra, "--out", str(tmp_path / "bad")]) == 2
+        assert expected in capsys.readouterr().err
+    assert not (tmp_path / "bad" / "meta.json").exists()
+
+
 def test_gridworld_collection(tmp_path):
     cfg = CollectConfig(
         env="gridworld", tasks=("grid",), noise=(0.0,), episodes=3, max_steps=40, n_squares=3, workers=1

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -130,3 +132,50 @@ def test_close_frees_the_renderer():
     with pytest.raises(RuntimeError, match="closed"):
         sim.reset(0)
     sim.close()  # twice is fine
+
+
+@pytest.mark.parametrize("perturb", ["offset", "stall", "drop", "explore"])
+def test_perturbations_act_as_documented(push: MetaWorldSim, perturb: str):
+    """On the real simulator: each perturbation changes the expert's actions only as its
+    description says, keeps the expert's Gaussian noise stream, and replays from its seed."""
+    horizon = 60
+    policy = ExpertPolicy("push-v3", noise=0.3, seed=5, perturb=perturb, horizon=horizon)
+    noisy = ExpertPolicy("push-v3", noise=0.3, seed=5, horizon=horizon)  # the same noise, unperturbed
+    aimed = ExpertPolicy("push-v3", noise=0.3, seed=5, horizon=horizon)  # shown the shifted scene
+    draws = 0.3 * np.random.default_rng(5).standard_normal((horizon, 4))  # the noise stream of seed 5
+    obs, actions, same_noise, shifted = push.reset(11), [], [], []
+    for _ in range(horizon):
+        action = policy.act(obs)
+        same_noise.append(noisy.act(obs))
+        state = obs.state.copy()
+        state[4:7] += policy.offset  # the puck
+        state[-3:] += policy.offset  # the goal
+        shifted.append(aimed.act(dataclasses.replace(obs, state=state)))
+        actions.append(action)
+        obs, _ = push.step(action)
+    actions, same_noise = np.stack(actions), np.stack(same_noise)
+    hit = policy.perturbed[:horizon]
+    if perturb == "offset":
+        assert not hit.any() and 0.04 <= np.linalg.norm(policy.offset) <= 0.10 and policy.offset[2] == 0
+        assert np.abs(actions - same_noise).max() > 0.05  # it aims elsewhere: at the shifted scene
+        np.testing.assert_allclose(actions, np.stack(shifted), atol=1e-6)
+    else:
+        assert hit.any() and not hit.all()
+        np.testing.assert_array_equal(actions[~hit], same_noise[~hit])  # untouched steps: the noisy expert
+        runs = np.flatnonzero(np.diff(np.r_[0, hit.astype(int), 0]))  # starts and ends of perturbed runs
+        starts, ends = runs[::2], runs[1::2]
+    if perturb == "stall":
+        assert len(starts) == 1 and (ends[0] - starts[0] >= 20 or ends[0] == horizon)
+        # Zero motion plus the noise the noisy expert draws on the same steps.
+        np.testing.assert_allclose(actions[hit, :3], np.clip(draws[hit, :3], -1, 1), atol=1e-6)
+    if perturb == "drop":
+        assert len(starts) == 1 and starts[0] < horizon // 2 and ends[0] == horizon
+        np.testing.assert_allclose(actions[hit, 3], np.clip(draws[hit, 3] - 1, -1, 1), atol=1e-6)
+    if perturb == "explore":
+        assert all(10 <= e - s <= 40 for s, e in zip(starts[:-1], ends[:-1], strict=True))
+        assert not np.allclose(actions[hit], same_noise[hit])
+    policy.reset()
+    obs = push.reset(11)
+    np.testing.assert_array_equal(policy.act(obs), actions[0])
+    with pytest.raises(ValueError, match="unknown perturbation 'wobble'"):
+        ExpertPolicy("push-v3", perturb="wobble")

@@ -32,6 +32,7 @@ class CollectConfig:
     episodes: int = 10  # per (task, noise)
     max_steps: int = 150
     policy: str = "expert"  # "expert" or "random"
+    perturb: tuple[str, ...] = ("none",)  # Meta-World expert only: wpe.policies.scripted.PERTURBATIONS
     resolution: int = 64
     camera: str = "corner2"
     n_squares: int = 1  # gridworld only
@@ -45,6 +46,7 @@ class CollectConfig:
 class Job:
     task: str
     noise: float
+    perturb: str
     index: int
     seed: int
     episode_id: str
@@ -73,15 +75,18 @@ def provenance(cfg: CollectConfig) -> dict:
 
 
 def plan_jobs(cfg: CollectConfig) -> list[Job]:
-    """Deterministic jobs: episode i of every (task, noise) starts from the same seed, so noise
-    levels share initial scenes, and the test split holds whole scenes."""
+    """Deterministic jobs: episode i of every (task, noise, perturbation) starts from the same
+    seed, so noise levels and perturbations share initial scenes, and the test split holds whole
+    scenes."""
     jobs = []
     for task in cfg.tasks:
-        for noise in cfg.noise:
-            for i in range(cfg.episodes):
-                split = "test" if is_test_index(i, cfg.test_fraction) else "train"
-                eid = f"{split}/{task}__{cfg.policy}-{noise:g}__{i:04d}"
-                jobs.append(Job(task, float(noise), i, cfg.seed + i, eid))
+        for perturb in cfg.perturb:
+            behaviour = cfg.policy if perturb == "none" else f"{cfg.policy}-{perturb}"
+            for noise in cfg.noise:
+                for i in range(cfg.episodes):
+                    split = "test" if is_test_index(i, cfg.test_fraction) else "train"
+                    eid = f"{split}/{task}__{behaviour}-{noise:g}__{i:04d}"
+                    jobs.append(Job(task, float(noise), perturb, i, cfg.seed + i, eid))
     return jobs
 
 
@@ -102,16 +107,25 @@ def make_sim(cfg: CollectConfig, task: str):
     raise WpeError(f"unknown env '{cfg.env}': expected 'metaworld' or 'gridworld'")
 
 
-def make_policy(cfg: CollectConfig, sim, task: str, noise: float, seed: int):
+def check_behaviour(cfg: CollectConfig) -> None:
+    from wpe.policies.scripted import PERTURBATIONS
+
+    if cfg.policy not in ("expert", "random"):
+        raise WpeError(f"unknown behaviour policy '{cfg.policy}': expected 'expert' or 'random'")
+    if unknown := [m for m in cfg.perturb if m not in PERTURBATIONS]:
+        raise WpeError(f"unknown perturbation {unknown[0]!r}: expected one of {', '.join(PERTURBATIONS)}")
+    if set(cfg.perturb) != {"none"} and (cfg.env, cfg.policy) != ("metaworld", "expert"):
+        raise WpeError(f"perturbations act on the Meta-World expert, not on env {cfg.env!r} policy {cfg.policy!r}")
+
+
+def make_policy(cfg: CollectConfig, sim, job: Job, seed: int):
     from wpe.policies.scripted import ExpertPolicy, GridExpertPolicy, RandomPolicy
 
     if cfg.policy == "random":
         return RandomPolicy(sim.action_dim, seed=seed)
-    if cfg.policy != "expert":
-        raise WpeError(f"unknown behaviour policy '{cfg.policy}': expected 'expert' or 'random'")
     if cfg.env == "gridworld":
-        return GridExpertPolicy(sim.config, noise=noise, seed=seed)
-    return ExpertPolicy(task, noise=noise, seed=seed)
+        return GridExpertPolicy(sim.config, noise=job.noise, seed=seed)
+    return ExpertPolicy(job.task, noise=job.noise, seed=seed, perturb=job.perturb, horizon=cfg.max_steps)
 
 
 def run_episode(sim, policy, seed: int, max_steps: int) -> tuple[list, list, list, list, bool]:
@@ -147,9 +161,13 @@ class _Worker:
         if job.task not in cls.sims:
             cls.sims[job.task] = make_sim(cfg, job.task)
         sim = cls.sims[job.task]
-        # A policy seed per (scene, noise): noise levels sharing a scene draw different noise.
-        seed = int(np.random.SeedSequence([job.seed, int(round(job.noise * 1e6))]).generate_state(1)[0])
-        policy = make_policy(cfg, sim, job.task, job.noise, seed)
+        # A policy seed per (scene, noise, perturbation): jobs sharing a scene draw different noise.
+        # Unperturbed jobs keep the seed they had before perturbations existed.
+        entropy = [job.seed, int(round(job.noise * 1e6))]
+        if job.perturb != "none":
+            entropy.append(int.from_bytes(job.perturb.encode(), "little"))
+        seed = int(np.random.SeedSequence(entropy).generate_state(1)[0])
+        policy = make_policy(cfg, sim, job, seed)
         frames, masks, states, actions, success = run_episode(sim, policy, job.seed, cfg.max_steps)
         episode = Episode(
             frames=np.stack(frames),
@@ -159,7 +177,9 @@ class _Worker:
             states=np.stack(states),
             masks=np.stack(masks) if masks[0] is not None else None,
             task=job.task,
-            source=f"{cfg.env}:{cfg.policy}(noise={job.noise:g})",
+            source=f"{cfg.env}:{cfg.policy}(noise={job.noise:g}"
+            + ("" if job.perturb == "none" else f", perturb={job.perturb}")
+            + ")",
             seed=job.seed,
         )
         record = write_episode_files(root, job.episode_id, episode, sim.fps)
@@ -198,6 +218,7 @@ def _dataset_info(cfg: CollectConfig) -> DatasetInfo:
 
 
 def collect(cfg: CollectConfig, out: str | Path, progress: bool = True) -> CollectResult:
+    check_behaviour(cfg)
     for task in cfg.tasks[1:]:
         make_sim(cfg, task).close()  # fail on a bad task name before any work starts
     start = time.perf_counter()

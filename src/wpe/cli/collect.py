@@ -10,6 +10,7 @@ import threading
 from wpe.cli.args import comma_list
 from wpe.cli.data import format_summary
 from wpe.collect import CollectConfig, collect
+from wpe.policies.scripted import PERTURBATIONS
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -22,6 +23,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--episodes", type=int, default=10, help="episodes per (task, noise)")
     p.add_argument("--max-steps", type=int, default=150)
     p.add_argument("--policy", choices=["expert", "random"], default="expert")
+    p.add_argument(
+        "--perturb",
+        type=comma_list(),
+        default=("none",),
+        help="comma-separated ways to make the Meta-World expert fail, each collected at every noise: "
+        + "; ".join(f"{k}: {v}" for k, v in PERTURBATIONS.items()),
+    )
     p.add_argument("--resolution", type=int, default=64, choices=[64, 128, 256])
     p.add_argument("--camera", default="corner2")
     p.add_argument("--n-squares", type=int, default=1, help="gridworld: number of squares")
@@ -41,6 +49,7 @@ def run(args: argparse.Namespace) -> int:
         episodes=args.episodes,
         max_steps=args.max_steps,
         policy=args.policy,
+        perturb=args.perturb,
         resolution=args.resolution,
         camera=args.camera,
         n_squares=args.n_squares,
