@@ -11,7 +11,7 @@ import pytest
 
 from wpe.cli.main import main
 from wpe.data import Episode, open_dataset
-from wpe.data.dataset import DatasetInfo
+from wpe.data.dataset import DatasetInfo, action_stats
 from wpe.data.native import NativeDataset, NativeWriter, convert, write_episode_files
 from wpe.errors import DatasetError
 
@@ -244,6 +244,34 @@ def test_concat_dataset_prefixes_ids_and_checks_shapes(tmp_path):
         assert np.allclose(ds.info.action_stats[name], action_stats(every)[name], atol=1e-6), name
     with pytest.raises(DatasetError, match="height=64 differs"):
         open_datasets([a, tmp_path / "big"])
+    # Parts of other streams (a replay's frame rate and action size) join where nothing must match,
+    # with no pooled action statistics.
+    w = NativeWriter(tmp_path / "replay", _info(a=8))
+    w.add("train/ep0", _episode(rng, a=8))
+    w.finalize()
+    with pytest.raises(DatasetError, match="action_dim=8 differs"):
+        open_datasets([a, tmp_path / "replay"])
+    mixed = open_datasets([a, tmp_path / "replay", tmp_path / "big"], match=())
+    assert len(mixed.records()) == 4 and mixed.info.action_stats == {}
+
+
+def test_writers_of_one_dataset_keep_each_others_episodes(tmp_path):
+    """Two writers of one directory (two processes recording one evaluation) interleave commits:
+    each meta.json write keeps the other's episodes, and the last finalize covers them all."""
+    rng = np.random.default_rng(4)
+    a, b = NativeWriter(tmp_path, _info()), NativeWriter(tmp_path, _info())
+    for i in range(3):
+        a.add(f"train/a{i}", _episode(rng))
+        b.add(f"train/b{i}", _episode(rng))
+    a.finalize()
+    b.add("train/b3", _episode(rng))
+    assert NativeDataset(tmp_path).complete is False  # b is still writing
+    ds = b.finalize()
+    assert ds.complete and sorted(ds.episode_ids()) == sorted([*(f"train/a{i}" for i in range(3)), "train/b0",
+                                                               "train/b1", "train/b2", "train/b3"])  # fmt: skip
+    every = [ds.load(e).actions for e in ds.episode_ids()]
+    assert np.allclose(ds.info.action_stats["mean"], action_stats(every)["mean"], atol=1e-6)
+    assert not [p for p in tmp_path.rglob(".*") if p.is_file()]  # the lock leaves no file
 
 
 def test_native_to_native_convert_copies_video_bit_for_bit(tmp_path):

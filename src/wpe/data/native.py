@@ -13,8 +13,12 @@ episode cut short by a crash are ignored and rewritten by the next run.
 
 from __future__ import annotations
 
+import fcntl
 import json
+import os
 import shutil
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import asdict, replace
 from pathlib import Path
 
@@ -277,16 +281,34 @@ class NativeWriter:
 
     def commit(self, record: EpisodeRecord) -> None:
         self._records[record.episode_id] = record
-        self._write_meta(complete=False)
+        with self._locked():
+            self._write_meta(complete=False)
 
     def finalize(self) -> NativeDataset:
         """Compute action statistics over all committed episodes and mark the dataset complete."""
-        if not self._records:
-            raise DatasetError(self.root, "no episodes were written")
-        actions = [_load_npz(episode_paths(self.root, eid)[1])[ACTIONS_KEY] for eid in self._sorted_ids()]
-        self.info.action_stats = action_stats(actions)
-        self._write_meta(complete=True)
+        with self._locked():
+            if not self._records:
+                raise DatasetError(self.root, "no episodes were written")
+            actions = [_load_npz(episode_paths(self.root, eid)[1])[ACTIONS_KEY] for eid in self._sorted_ids()]
+            self.info.action_stats = action_stats(actions)
+            self._write_meta(complete=True)
         return NativeDataset(self.root)
+
+    @contextmanager
+    def _locked(self) -> Iterator[None]:
+        """Hold the directory's lock and take in what other writers committed meanwhile: writers of
+        one dataset in several processes (evaluations of one store share its episodes) keep each
+        other's episodes. The lock is on the directory itself, so it leaves no file behind."""
+        self.root.mkdir(parents=True, exist_ok=True)
+        fd = os.open(self.root, os.O_RDONLY)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX)
+            if (self.root / META).is_file():
+                for r in NativeDataset(self.root).records():
+                    self._records.setdefault(r.episode_id, r)
+            yield
+        finally:
+            os.close(fd)  # closing the descriptor releases the lock
 
     def _sorted_ids(self) -> list[str]:
         return sorted(self._records)
