@@ -18,10 +18,11 @@ from PIL import Image
 from wpe.cli.main import main
 from wpe.data.video import read_video, video_info
 from wpe.errors import WpeError
-from wpe.evaluation.agreement import agreement
+from wpe.evaluation.agreement import agreement, display_spec
 from wpe.evaluation.calibrate import calibrate, paired_cells
 from wpe.evaluation.evaluate import EvalConfig, evaluate
 from wpe.evaluation.store import EpisodeKey, EpisodeResult, ResultStore, StoreError
+from wpe.report import html as report_html
 from wpe.report import media, write_report
 
 POLICIES = ("random:", "noise(0.5):random:")
@@ -95,7 +96,8 @@ def test_report_shows_values_metrics_and_videos(store, tmp_path):
     assert result.wpe["random:", "reach-v3"] == 0.5
     for e in (result.pooled["mae"], result.pooled["bias"], result.bias_per_policy["random:"]):
         assert f"{e.value:.3f}" in text and f"[{e.low:.3f}, {e.high:.3f}]" in text
-    assert str(store) in text and "1000–1002 (3)" in text  # the store, and the WPE seeds with the errored one
+    assert f"<code>{store.name}</code>" in text and "1000–1002 (3)" in text  # the store, and the WPE seeds
+    assert str(store.parent) not in text  # its name only: no directory of the machine
     # The truth's noise ceiling under every scope, and the calibrated values of the paired rollouts.
     assert [r.get("class") for r in tags("tr")].count("ceiling") == 2  # pooled and reach-v3
     e = result.ceiling["mae"]
@@ -116,6 +118,54 @@ def test_report_shows_values_metrics_and_videos(store, tmp_path):
     starts = [f["data-start"] for f in tags("figure")]
     assert sorted(s.split("|")[0] for s in starts) == sorted(POLICIES) and all(s.endswith("|1000") for s in starts)
     assert text.count("classifier:fake</code>: <span") == 3  # 2 WPE verdicts, 1 on a re-scored true video
+
+
+def test_no_machine_paths_in_the_report(store, tmp_path, monkeypatch):
+    """Specs naming absolute paths (world-model run, classifier, BC checkpoints, videos) and a URL with
+    credentials: every file of the report shows their display forms, and the plot has a panel per task."""
+    env, reward = f"worldmodel:{tmp_path}/runs/world_model", f"classifier:{tmp_path}/rewards/reward.safetensors"
+    bc = f"bc:{tmp_path}/ckpt/bc-3000.safetensors"
+    policies = (bc, f"noise(0.3):{bc}", "http:http://user:secret@gpu-box:8000/act")
+    tasks = ("drawer-open-v3", "push-v3", "reach-v3")
+    video = tmp_path / "videos" / "0.mp4"  # stored as an absolute path, shown in the clips' captions
+    video.parent.mkdir()
+    shutil.copy(store.parent / "videos/fake/0.mp4", video)
+    path = tmp_path / "stores" / "results.db"
+    with ResultStore(path) as s:
+        for i, policy in enumerate(policies):
+            for j, task in enumerate(tasks):
+                for seed in (1000, 1001):
+                    for e, r in ((env, reward), ("metaworld", "sim")):
+                        success = (i + j + seed + (e == env)) % 3 == 0
+                        s.record(EpisodeResult(EpisodeKey("eval", policy, task, seed, e, r), seed - 1000, "ok",
+                                               success, float(success), str(video)))  # fmt: skip
+    figures, plot = [], report_html.scatter_plot  # the figure the report's plot was drawn from
+    monkeypatch.setattr(report_html, "scatter_plot", lambda *a, **k: figures.append(plot(*a, **k)))
+    out = tmp_path / "out"
+    write_report(out, [path], env, reward, videos_per_task=1, n_boot=20)
+
+    machine = [str(tmp_path), str(Path(__file__).resolve().parents[1])]
+    files = [p for p in out.rglob("*") if p.is_file()]
+    assert {p.suffix for p in files} >= {".html", ".png"}
+    for p in files:
+        data = p.read_bytes()
+        assert not [m for m in machine if m.encode() in data], p
+    text = (out / "report.html").read_text()
+    assert "secret" not in text and "http://***@gpu-box:8000/act" in text
+    shown = [
+        "worldmodel:world_model",
+        "classifier:reward.safetensors",
+        "noise(0.3):bc:bc-3000.safetensors",
+        "<code>results.db</code>",
+        ": 0.mp4</span>",
+        "reward.safetensors: classifier checkpoint not found",
+    ]
+    assert [x for x in shown if x not in text] == []
+    (fig,) = figures
+    assert [ax.get_title() for ax in fig.axes] == list(tasks)  # one panel per task
+    (legend,) = fig.legends  # one legend, of the policies' display forms
+    assert sorted(t.get_text() for t in legend.get_texts()) == sorted(display_spec(p) for p in policies)
+    assert fig.get_suptitle().startswith("worldmodel:world_model vs metaworld")
 
 
 def test_gif_when_no_vp9_encoder(store, tmp_path, monkeypatch):

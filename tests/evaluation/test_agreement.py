@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import scipy.stats
 
-from wpe.evaluation.agreement import AgreementError, agreement, format_table, scatter_plot, write_table
+from wpe.evaluation.agreement import AgreementError, agreement, display_spec, format_table, scatter_plot, write_table
 from wpe.evaluation.metrics import mmrv, regret_at_1
 
 
@@ -105,9 +105,45 @@ def test_table_and_scatter_written(tmp_path):
     write_table(r, tmp_path / "agreement.md")
     text = (tmp_path / "agreement.md").read_text()
     assert "| reach |" in text and "| pooled |" in text and "mmrv" in text and "| a | reach |" in text
-    scatter_plot(r, tmp_path / "scatter.png")
+    fig = scatter_plot(r, tmp_path / "scatter.png")
     data = (tmp_path / "scatter.png").read_bytes()
     assert data.startswith(b"\x89PNG") and len(data) > 5000
+    assert [ax.get_title() for ax in fig.axes] == ["reach"] and len(fig.legends) == 1
+
+
+def test_scatter_has_a_panel_per_task_and_a_style_per_policy(tmp_path):
+    policies = [f"noise({i / 10}):bc:/srv/ckpt/bc-{i}.safetensors" for i in range(12)]
+    tasks = [f"task-{t:02d}" for t in range(10)]
+    rng = np.random.default_rng(0)
+    wpe, true = ({(p, t): _episodes(rng.random()) for p in policies for t in tasks} for _ in range(2))
+    r = agreement(wpe, true, n_boot=10)
+    fig = scatter_plot(r, tmp_path / "scatter.png", title="worldmodel:/srv/runs/wm vs metaworld")
+    assert [ax.get_title() for ax in fig.axes] == tasks
+    corners = [ax.get_position() for ax in fig.axes]
+    assert len({round(b.x0, 3) for b in corners}) == 4 and len({round(b.y0, 3) for b in corners}) == 3  # 4, 4, 2
+    # Every panel draws each policy in its own (colour, marker), and one legend names them, without directories.
+    for ax in fig.axes:
+        assert len({(c.lines[0].get_color(), c.lines[0].get_marker()) for c in ax.containers}) == len(policies)
+    (legend,) = fig.legends
+    labels = [t.get_text() for t in legend.get_texts()]
+    assert labels == [display_spec(p) for p in r.policies] and labels[-1] == "noise(1.1):bc:bc-11.safetensors"
+    assert fig.get_suptitle().startswith("worldmodel:wm vs metaworld")
+
+
+def test_display_spec_drops_machine_directories_and_credentials():
+    shown = {
+        "worldmodel:/srv/runs/world_model": "worldmodel:world_model",
+        "classifier:/srv/rewards/reward.safetensors": "classifier:reward.safetensors",
+        "noise(0.3):bc:/srv/ckpt/bc-3000.safetensors?device=cpu": "noise(0.3):bc:bc-3000.safetensors?device=cpu",
+        "suite:pi0?root=/srv/suites/": "suite:pi0?root=suites",
+        "worldmodel:~/runs/wm": "worldmodel:wm",
+        "vlm:Qwen/Qwen2-VL@https://user:pw@gpu-box:8000/v1": "vlm:Qwen/Qwen2-VL@https://***@gpu-box:8000/v1",
+        "/srv/a/results.db, /srv/b/r.db: no episodes of env 'worldmodel:/srv/wm'": (
+            "results.db, r.db: no episodes of env 'worldmodel:wm'"
+        ),
+    }
+    kept = ["http:http://gpu-box:8000/act?unnorm_key=bridge_orig", "bc:runs/bc/step-300.safetensors", "WPE / true, n/a"]
+    assert {s: display_spec(s) for s in [*shown, *kept]} == shown | {s: s for s in kept}
 
 
 def test_rank_correlations_match_scipy_with_ties():

@@ -11,9 +11,12 @@ truth's own noise ceiling (`wpe.evaluation.ceiling`): what a perfect world model
 
 from __future__ import annotations
 
+import math
+import re
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from pathlib import Path
+from pathlib import Path, PurePosixPath
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -22,6 +25,10 @@ from wpe.evaluation.ceiling import UNCORRECTED, noise_ceiling
 from wpe.evaluation.metrics import METRICS, Estimate, all_metrics, interval
 from wpe.evaluation.stats import GROUP_SIZE, success_rate
 from wpe.io import atomic_path, write_bytes
+from wpe.secrets import scrub_spec
+
+if TYPE_CHECKING:
+    from matplotlib.figure import Figure
 
 Outcomes = Mapping[tuple[str, str], Sequence[float | bool | None]]  # (policy, task) -> per-episode
 
@@ -184,30 +191,56 @@ def write_table(result: Agreement, path: str | Path) -> None:
     write_bytes(path, format_table(result).encode())
 
 
-def scatter_plot(result: Agreement, path: str | Path, title: str = "WPE vs true success") -> None:
-    """PNG of WPE (y) against true (x) values, one colour per task, grouped-SE error bars,
-    and the y = x line that perfect agreement would sit on."""
+# An absolute or home path in a spec or message: a ``/`` (or ``~/``) after none of a word character,
+# ``.``, ``-`` or ``/`` and not a URL's ``//`` (so the ``/v1`` of ``http://host:8000/v1`` is none), up
+# to the next separator of the spec grammar.
+_MACHINE_PATH = re.compile(r"(?<![\w.~/-])~?/(?!/)[^\s:?&,;()'\"<>|\[\]]+")
+# 7 markers against 10 colours: each policy differs from its neighbours in both, and 70 policies
+# come before a (colour, marker) pair repeats.
+_MARKERS = "osD^vPX"
+
+
+def display_spec(text: str) -> str:
+    """A spec (or a message naming some) as a report shows it: scrubbed of credentials, and every
+    absolute path cut to its last name (``bc:/runs/x/bc.safetensors`` -> ``bc:bc.safetensors``), so no
+    report shows the machine's directories. URLs and relative names (``vlm:Qwen/Qwen2-VL``) stay."""
+    return _MACHINE_PATH.sub(lambda m: PurePosixPath(m.group()).name or m.group(), scrub_spec(text))
+
+
+def scatter_plot(result: Agreement, path: str | Path, title: str = "WPE vs true success") -> Figure:
+    """PNG of WPE (y) against true (x) values, one panel per task: a marker and colour per policy
+    (named once, in the figure's legend), grouped-SE error bars, and the y = x line that perfect
+    agreement would sit on. Returns the figure, for callers that inspect it."""
     from matplotlib.figure import Figure  # no pyplot: no global state, no display needed
 
-    fig = Figure(figsize=(5, 5), dpi=120)
-    ax = fig.add_subplot()
-    for task in result.tasks:
-        keys = [(p, task) for p in result.policies]
-        ax.errorbar(
-            [result.true[k] for k in keys],
-            [result.wpe[k] for k in keys],
-            xerr=np.nan_to_num([result.true_se[k] for k in keys]),
-            yerr=np.nan_to_num([result.wpe_se[k] for k in keys]),
-            fmt="o",
-            capsize=3,
-            label=task,
-        )
-        for p, k in zip(result.policies, keys, strict=True):
-            ax.annotate(p, (result.true[k], result.wpe[k]), xytext=(3, 3), textcoords="offset points", fontsize=6)
-    ax.plot([0, 1], [0, 1], "k--", lw=1, label="y = x")
-    ax.set(xlim=(-0.05, 1.05), ylim=(-0.05, 1.05), xlabel="true success rate", ylabel="WPE success rate", title=title)
-    ax.set_aspect("equal")
-    ax.legend(fontsize="small")
-    fig.tight_layout()
+    n, size, top = len(result.tasks), 2.4, 0.4  # panel side and title strip, inches
+    cols = n if n <= 3 else math.ceil(math.sqrt(n))  # a row up to 3 tasks, then near square
+    rows = math.ceil(n / cols)
+    # Room for each panel's title and ticks beside its square, and for the axis labels.
+    fig = Figure(figsize=(size * cols + 0.6, (size + 0.4) * rows + top + 0.4), dpi=120, layout="constrained")
+    grid = fig.subplots(rows, cols, sharex=True, sharey=True, squeeze=False).ravel()
+    for ax in grid[n:]:
+        ax.remove()  # the last row's empty places
+    for i, (ax, task) in enumerate(zip(grid, result.tasks)):
+        ax.plot([0, 1], [0, 1], "k--", lw=0.8)
+        for j, p in enumerate(result.policies):
+            k = (p, task)
+            ax.errorbar(result.true[k], result.wpe[k], xerr=np.nan_to_num(result.true_se[k]),
+                        yerr=np.nan_to_num(result.wpe_se[k]), fmt=_MARKERS[j % len(_MARKERS)], color=f"C{j % 10}",
+                        ms=5, capsize=2, elinewidth=0.8, label=display_spec(p))  # fmt: skip
+        ax.set(xlim=(-0.05, 1.05), ylim=(-0.05, 1.05), aspect="equal")
+        ax.set_title(display_spec(task), fontsize="medium")
+        # Tick labels on the left column, and under panels with none below them.
+        ax.tick_params(labelleft=i % cols == 0, labelbottom=i + cols >= n, labelsize="small")
+    fig.supxlabel("true success rate", fontsize="medium")
+    fig.supylabel("WPE success rate", fontsize="medium")
+    fig.suptitle(f"{display_spec(title)} (dashed: y = x)", fontsize="medium")
+    # Right of the panels and under the title (which may be wider than one panel), outside the layout:
+    # the saved image grows to hold it and the panels keep their size.
+    anchor = (1, 1 - top / fig.get_figheight())
+    fig.legend(
+        *grid[0].get_legend_handles_labels(), loc="upper left", bbox_to_anchor=anchor, fontsize="small", title="policy"
+    )
     with atomic_path(path, suffix=".png") as tmp:
-        fig.savefig(tmp, format="png")
+        fig.savefig(tmp, format="png", bbox_inches="tight")
+    return fig

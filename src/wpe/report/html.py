@@ -1,5 +1,6 @@
 """The evaluation report: one self-contained folder (``report.html`` + ``assets/``) with
-relative links only, so it can be zipped and opened anywhere, offline.
+relative links only, so it can be zipped and opened anywhere, offline. Specs, stores and messages
+show in their display form (``display_spec``): no credentials, no directories of the machine.
 
 Every number comes from ``wpe.evaluation.agreement`` over the stores' outcomes (and the trust
 flags from ``wpe.evaluation.flags``); this module only lays them out, plus per-policy values
@@ -17,7 +18,7 @@ import numpy as np
 import scipy.stats
 
 from wpe import __version__
-from wpe.evaluation.agreement import METRICS, Agreement, Estimate, agreement, scatter_plot
+from wpe.evaluation.agreement import METRICS, Agreement, Estimate, agreement, display_spec, scatter_plot
 from wpe.evaluation.calibrate import Calibrated, Calibration, CalibrationError, calibrate, paired_cells
 from wpe.evaluation.evaluate import SIM_REWARD
 from wpe.evaluation.flags import FLAGS, FlagConfig, Flags, FlagsError, compute_flags
@@ -50,6 +51,7 @@ code { font-size: .92em; background: #f5f5f5; padding: 0 .2em; overflow-wrap: br
 figure { margin: 0; border: 1px solid #ddd; padding: .6em; } figcaption { margin-bottom: .4em; }
 tr.flagged td { background: #fff1f1; } tr.ceiling td { color: #666; font-size: .9em; }
 .pair { display: flex; gap: .6em; } .pair > div { width: 16em; font-size: .9em; overflow-wrap: anywhere; }
+#scatter { max-width: 100%; height: auto; }
 video, .pair img { width: 16em; height: auto; image-rendering: pixelated; background: #000; }
 """
 # Marks every image and video "ok" or "error" once it settled, and the body once all have,
@@ -78,6 +80,12 @@ _SCRIPT = """
 
 def _e(x: object) -> str:
     return html.escape(str(x))
+
+
+def _d(x: object) -> str:
+    """Text from outside (a spec, policy, task, store, message) escaped in its display form: no
+    credentials, no directories of the machine."""
+    return _e(display_spec(str(x)))
 
 
 def _num(x: float | None) -> str:
@@ -119,9 +127,9 @@ def _sources(result: Agreement, sources: Sequence[Source]) -> str:
         valid = sorted({v for v, _ in n})
         per_cell = str(valid[0]) if len(valid) == 1 else f"{valid[0]}–{valid[-1]}"
         errors = sum(e for _, e in n)
-        rows.append([_e(s.label), f"<code>{_e(s.env)}</code>", f"<code>{_e(s.reward)}</code>",
-                     "<br>".join(f"<code>{_e(p)}</code>" for p in s.stores),
-                     ", ".join(f"<code>{_e(r)}</code>" for r in s.runs), per_cell, str(errors),
+        rows.append([_e(s.label), f"<code>{_d(s.env)}</code>", f"<code>{_d(s.reward)}</code>",
+                     "<br>".join(f"<code>{_d(p)}</code>" for p in s.stores),
+                     ", ".join(f"<code>{_d(r)}</code>" for r in s.runs), per_cell, str(errors),
                      f"{_e(_ranges(s.seeds))} ({len(s.seeds)})"])  # fmt: skip
     head = ["values", "env", "reward source", "store(s)", "run(s)", "episodes per cell", "no verdict", "seeds"]
     note = (
@@ -150,11 +158,11 @@ def _summary(result: Agreement) -> str:
     wpe = {p: pooled(result.wpe, result.wpe_se, p) for p in result.policies}
     rank_t, rank_w = _ranks({p: v for p, (v, _) in true.items()}), _ranks({p: v for p, (v, _) in wpe.items()})
     order = sorted(result.policies, key=lambda p: (rank_t[p], p))
-    rows = [[f"<code>{_e(p)}</code>", f"{true[p][0]:.3f} ± {_num(true[p][1])}",
+    rows = [[f"<code>{_d(p)}</code>", f"{true[p][0]:.3f} ± {_num(true[p][1])}",
              f"{wpe[p][0]:.3f} ± {_num(wpe[p][1])}", str(rank_t[p]),
              f'<span class="{"good" if rank_t[p] == rank_w[p] else "bad"}">{rank_w[p]}</span>',
              _est(result.bias_per_policy[p])] for p in order]  # fmt: skip
-    attrs = [f' data-policy="{_e(p)}"' for p in order]
+    attrs = [f' data-policy="{_d(p)}"' for p in order]
     head = ["policy", "true ± SE", "WPE ± SE", "true rank", "WPE rank", "bias (WPE − true)"]
     note = (
         f"Per policy, the mean over the {T} task(s) of its success rates; SE combines the cells' "
@@ -168,7 +176,7 @@ def _metrics(result: Agreement) -> str:
               *((t, m, result.ceiling_per_task[t]) for t, m in result.per_task.items())]  # fmt: skip
     rows, attrs = [], []
     for s, m, ceiling in scopes:
-        rows.append([f"<b>{_e(s)}</b>" if s == "pooled" else f"<code>{_e(s)}</code>", *(_est(m[k]) for k in METRICS)])
+        rows.append([f"<b>{_e(s)}</b>" if s == "pooled" else f"<code>{_d(s)}</code>", *(_est(m[k]) for k in METRICS)])
         rows.append(["↳ truth ceiling", *(_est(ceiling[k]) for k in METRICS)])
         attrs += ["", ' class="ceiling"']
     pct = round(100 * result.confidence)
@@ -188,11 +196,11 @@ def _calibration(cal: Calibration | str) -> str:
     """World-model values corrected by the paired true rollouts, per policy (PPI++)."""
     head = "<h2>Calibrated values</h2>"
     if isinstance(cal, str):
-        return head + f'<p class="note">No calibration: {_e(cal)}</p>'
+        return head + f'<p class="note">No calibration: {_d(cal)}</p>'
     rows = []
     for p, d in [*cal.per_policy.items(), *([("pooled", cal.pooled)] if cal.pooled else [])]:
         best = d["ppi++"]
-        name = f"<b>{_e(p)}</b>" if p == "pooled" else f"<code>{_e(p)}</code>"
+        name = f"<b>{_e(p)}</b>" if p == "pooled" else f"<code>{_d(p)}</code>"
         rows.append(
             [name, str(d["true"].n_true), _ci(d["true"]), _ci(d["ppi"]), _ci(best), _num(best.rho), _num(best.gain)]
         )
@@ -214,7 +222,7 @@ def _calibration(cal: Calibration | str) -> str:
     table = _table(["policy", "true rollouts", "true only", "PPI", "PPI++", "ρ", "gain"], rows, note)
     if cp := cal.cross_policy:
         hw = "unbounded" if np.isinf(cp.half_width) else f"± {cp.half_width:.3f}"
-        cross = [[f"<code>{_e(p)}</code>", f"<code>{_e(t)}</code>", _num(cal.wpe[p, t]), _num(v)]
+        cross = [[f"<code>{_d(p)}</code>", f"<code>{_d(t)}</code>", _num(cal.wpe[p, t]), _num(v)]
                  for (p, t), v in sorted(cp.values.items())]  # fmt: skip
         why = (
             f"Policies without true rollouts, calibrated per task over those with some ({pct}% interval {hw}, "
@@ -240,19 +248,19 @@ def _breakdown(result: Agreement, wpe: Source, true: Source) -> str:
             f'{_num(result.true_se[k])}<span class="ci">n = {nw} / {nt}{missing}</span>'
         )
 
-    rows = [[f"<code>{_e(p)}</code>", *(cell(p, t) for t in result.tasks)] for p in result.policies]
+    rows = [[f"<code>{_d(p)}</code>", *(cell(p, t) for t in result.tasks)] for p in result.policies]
     note = (
         f"Success rate ± grouped SE (groups of {GROUP_SIZE} episodes in episode order; with fewer "
         "than two groups, the episode-level SE) per cell; n = WPE / true episodes with a verdict."
     )
-    return "<h2>Per task</h2>" + _table(["policy", *(f"<code>{_e(t)}</code>" for t in result.tasks)], rows, note)
+    return "<h2>Per task</h2>" + _table(["policy", *(f"<code>{_d(t)}</code>" for t in result.tasks)], rows, note)
 
 
 def _trust(flags: Flags | str) -> str:
     """The trust flags: how well each predicts a wrong verdict, and every cell's flags."""
     head = "<h2>Trust flags</h2>"
     if isinstance(flags, str):
-        return head + f'<p class="note">No trust flags: {_e(flags)}</p>'
+        return head + f'<p class="note">No trust flags: {_d(flags)}</p>'
     pct = round(100 * flags.config.confidence)
     rows = []
     for flag in FLAGS:
@@ -271,12 +279,12 @@ def _trust(flags: Flags | str) -> str:
         "correlation of a cell's mean flag with its share of wrong verdicts."
     )
     scores = _table(["flag", "rollouts", "wrong", "AUROC", "p", "cells ρ"], rows, note)
-    notes = "".join(f"<li>{_e(FLAG_LABELS[f])}: {_e(n)}</li>" for f, n in flags.notes.items())
+    notes = "".join(f"<li>{_e(FLAG_LABELS[f])}: {_d(n)}</li>" for f, n in flags.notes.items())
     t = flags.thresholds
     cell_rows, attrs = [], []
     for c in flags.cells:
         marks = ", ".join(FLAG_LABELS[f] for f in c.flagged)
-        cell_rows.append([f"<code>{_e(c.policy)}</code>", f"<code>{_e(c.task)}</code>", f"{c.wrong} / {c.paired}",
+        cell_rows.append([f"<code>{_d(c.policy)}</code>", f"<code>{_d(c.task)}</code>", f"{c.wrong} / {c.paired}",
                           *(_num(c.means[f]) for f in FLAGS),
                           f'<span class="bad">{_e(marks)}</span>' if marks else ""])  # fmt: skip
         attrs.append(f' class="flagged" data-flags="{_e(",".join(c.flagged))}"' if c.flagged else "")
@@ -299,11 +307,11 @@ def _verdict(row: Row | None, who: str) -> str:
         return ""
     r = row.result
     if r.success is None:
-        text = f'<span class="bad">no verdict ({_e((r.error or "none").split(":", 1)[0])})</span>'
+        text = f'<span class="bad">no verdict ({_d((r.error or "none").split(":", 1)[0])})</span>'
     else:
         text = '<span class="good">success</span>' if r.success else '<span class="bad">failure</span>'
     score = "" if r.score is None or r.score == float(bool(r.success)) else f", score {r.score:.2f}"
-    return f"{_e(who)} <code>{_e(r.key.reward)}</code>: {text}{score}<br>"
+    return f"{_e(who)} <code>{_d(r.key.reward)}</code>: {text}{score}<br>"
 
 
 def _pick(wpe: dict[Start, Row], true: dict[Start, Row], tasks: Sequence[str], per_task: int) -> list[Start]:
@@ -324,8 +332,8 @@ def _pick(wpe: dict[Start, Row], true: dict[Start, Row], tasks: Sequence[str], p
 def _media(path: Path, out: Path, alt: str) -> str:
     rel = _e(path.relative_to(out).as_posix())
     if path.suffix == ".gif":
-        return f'<img src="{rel}" alt="{_e(alt)}">'
-    return f'<video src="{rel}" autoplay muted loop playsinline controls preload="auto" title="{_e(alt)}"></video>'
+        return f'<img src="{rel}" alt="{_d(alt)}">'
+    return f'<video src="{rel}" autoplay muted loop playsinline controls preload="auto" title="{_d(alt)}"></video>'
 
 
 def _clips(out: Path, wpe: Source, true: Source, judged: Source | None, tasks: Sequence[str], per_task: int) -> str:
@@ -343,11 +351,11 @@ def _clips(out: Path, wpe: Source, true: Source, judged: Source | None, tasks: S
             clip = transcode(row.video, out / "assets" / "videos" / f"{i:03d}-{name}")
             extra = _verdict(on_true.get(start), "reward model") if name == "true" else ""
             env = row.result.key.env
-            where = f'<span class="ci">{_e(row.store.name)}: {_e(row.result.video)}</span>'
-            panels.append(f"<div>{_media(clip, out, f'{env}: {p} on {task}, seed {seed}')}<br><b>{_e(env)}</b><br>"
+            where = f'<span class="ci">{_d(row.store.name)}: {_d(row.result.video)}</span>'
+            panels.append(f"<div>{_media(clip, out, f'{env}: {p} on {task}, seed {seed}')}<br><b>{_d(env)}</b><br>"
                           f"{_verdict(row, who)}{extra}{where}</div>")  # fmt: skip
-        caption = f"<code>{_e(p)}</code> on <code>{_e(task)}</code>, seed {seed}"
-        figures.append(f'<figure data-start="{_e(f"{p}|{task}|{seed}")}"><figcaption>{caption}</figcaption>'
+        caption = f"<code>{_d(p)}</code> on <code>{_d(task)}</code>, seed {seed}"
+        figures.append(f'<figure data-start="{_d(f"{p}|{task}|{seed}")}"><figcaption>{caption}</figcaption>'
                        f'<div class="pair">{"".join(panels)}</div></figure>')  # fmt: skip
     note = (
         "The world-model rollout (left) starts from the simulator's first frame of the same scene seed as "
@@ -398,15 +406,15 @@ def write_report(
     scatter_plot(result, scatter, title=f"{wpe_env} vs {true_env}")
     body = "".join([
         f"<h1>{_e(title)}</h1>",
-        f"<p>WPE: <code>{_e(wpe_env)}</code> judged by <code>{_e(wpe_reward)}</code>; true: <code>{_e(true_env)}"
-        f"</code> judged by <code>{_e(true_reward)}</code>. {len(result.policies)} policies, "
+        f"<p>WPE: <code>{_d(wpe_env)}</code> judged by <code>{_d(wpe_reward)}</code>; true: <code>{_d(true_env)}"
+        f"</code> judged by <code>{_d(true_reward)}</code>. {len(result.policies)} policies, "
         f"{len(result.tasks)} task(s). Written {datetime.now(UTC):%Y-%m-%d %H:%M} UTC by wpe {_e(__version__)}.</p>",
         _sources(result, [wpe, true]),
         _summary(result),
         _metrics(result),
         "<h2>WPE against true values</h2>",
-        f'<img id="scatter" src="{_e(scatter.relative_to(out).as_posix())}" alt="WPE against true success rate '
-        'per (policy, task), grouped-SE error bars, y = x dashed" width="600">',
+        f'<img id="scatter" src="{_e(scatter.relative_to(out).as_posix())}" alt="WPE against true success rate, '
+        'one panel per task, a marker per policy, grouped-SE error bars, y = x dashed">',
         _breakdown(result, wpe, true),
         _calibration(cal),
         _trust(flags),
