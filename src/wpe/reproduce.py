@@ -12,10 +12,15 @@ inside a stage):
                     simulator: the failures a success classifier must learn to recognise, and
                     what the policies do, which expert data never shows the world model
 6. ``world_model_tuned``  the world model fine-tuned on ``data`` + ``reward_data``
-7. ``reward``       the success classifier, on ``reward_data`` + ``data``
-8. ``truth``        the family's true values in Meta-World on scenes 1000+ (the evaluation scenes)
-9. ``pack``         the shipped directory: exported tuned world model (bf16 EMA weights),
-                    classifier, policies, true outcomes and the first seed's true videos
+7. ``failure_data`` the expert made to fail (offsets, stalls, drops, random segments; scenes 3000+)
+8. ``world_model_failures``  fine-tuned again, on ``data`` + ``reward_data`` + ``failure_data``
+9. ``replays``      that world model's replays of ``reward_data`` and ``failure_data`` (train split)
+                    under their recorded actions, labelled with the true outcomes
+10. ``reward``      the success classifier, on the true videos and the replays: generated frames
+                    in which a failure looks like a success are labelled failures
+11. ``truth``       the family's true values in Meta-World on scenes 1000+ (the evaluation scenes)
+12. ``pack``        the shipped directory: exported world model (bf16 EMA weights), classifier,
+                    policies, true outcomes and the first seed's true videos
 
 The suite directory it packs is what `wpe demo` reads.
 """
@@ -44,8 +49,11 @@ POLICIES = {
     "random": "random:",
 }
 MAX_STEPS = 150
-TRUE_SEED, TRUE_EPISODES = 1000, 8
+TRUE_SEED, TRUE_EPISODES = 1000, 24
 REWARD_SEED, REWARD_EPISODES = 2000, 4
+FAILURE_SEED, FAILURE_EPISODES = 3000, 4  # per (task, perturbation, noise)
+FAILURE_MODES, FAILURE_NOISE = ("offset", "stall", "drop", "explore"), (0.1, 0.5)
+REPLAYED = ("reward_data", "failure_data")
 
 
 def family(root: Path) -> dict[str, str]:
@@ -53,19 +61,11 @@ def family(root: Path) -> dict[str, str]:
     return {n: s.replace("{root}", str(root.resolve())) for n, s in POLICIES.items()}
 
 
-def _data(work: Path) -> None:
+def _collect(work: Path, name: str, **settings) -> None:
     from wpe.collect import CollectConfig, collect
 
     collect(
-        CollectConfig(
-            env="metaworld",
-            tasks=TASKS,
-            noise=(0.0, 0.1, 0.3, 0.5, 1.0),
-            episodes=16,
-            max_steps=MAX_STEPS,
-            test_fraction=0.25,
-        ),
-        work / "data",
+        CollectConfig(env="metaworld", tasks=TASKS, max_steps=MAX_STEPS, test_fraction=0.25, **settings), work / name
     )
 
 
@@ -104,13 +104,13 @@ def _world_model(work: Path) -> None:
     )
 
 
-def _world_model_tuned(work: Path) -> None:
+def _fine_tune(work: Path, name: str, init: str, data: tuple[str, ...]) -> None:
     from wpe.studies.validation import FidelityValidation
     from wpe.training.config import TrainConfig
     from wpe.training.latents import DEFAULT_CACHE
     from wpe.training.world_model import train
 
-    run = work / "world_model_tuned"
+    run = work / name
     cfg = TrainConfig(
         frame_skip=4,
         clip_length=8,
@@ -120,9 +120,9 @@ def _world_model_tuned(work: Path) -> None:
         steps=1500,
         ckpt_every=250,
         val_every=500,
-        init_from=str(work / "world_model"),
+        init_from=str(work / init),
     )
-    data = [work / "data", work / "reward_data"]
+    data = [work / d for d in data]
     train(
         data,
         "",
@@ -159,11 +159,18 @@ def _rollouts(work: Path, name: str, seed: int, episodes: int, record: str | Non
     evaluate(cfg, work / f"{name}.db")
 
 
+def _replays(work: Path) -> None:
+    from wpe.rollout.replay import replay_dataset
+
+    for name in REPLAYED:
+        replay_dataset(work / "world_model_failures", work / name, work / "replays" / name, split="train")
+
+
 def _reward(work: Path) -> None:
     from wpe.reward.classifier import ClassifierConfig, train_classifier
 
     train_classifier(
-        [work / "reward_data", work / "data"],
+        [work / "reward_data", work / "data", work / "failure_data", *(work / "replays" / n for n in REPLAYED)],
         work / "reward.safetensors",
         ClassifierConfig(steps=1500, bf16=True),
         progress=True,
@@ -182,7 +189,7 @@ def pack(
     from wpe.training.checkpoint import export_run
 
     out.mkdir(parents=True, exist_ok=True)
-    export_run(work / "world_model_tuned", out / "world_model", "bf16")
+    export_run(work / "world_model_failures", out / "world_model", "bf16")
     shutil.copyfile(work / "reward.safetensors", out / "reward.safetensors")
     (out / "policies").mkdir(exist_ok=True)
     for step in BC_STEPS:
@@ -239,7 +246,7 @@ def pack(
 
 
 STAGES: dict[str, tuple[str, Callable[[Path], None]]] = {
-    "data": ("data.done", _data),
+    "data": ("data.done", lambda w: _collect(w, "data", noise=(0.0, 0.1, 0.3, 0.5, 1.0), episodes=16)),
     "codec": ("codec/codec.json", _codec),
     "world_model": ("world_model/latest.json", _world_model),
     "policies": ("policies.done", _policies),
@@ -247,7 +254,21 @@ STAGES: dict[str, tuple[str, Callable[[Path], None]]] = {
         "reward_data.done",
         lambda w: _rollouts(w, "reward_data", REWARD_SEED, REWARD_EPISODES, str(w / "reward_data")),
     ),
-    "world_model_tuned": ("world_model_tuned/latest.json", _world_model_tuned),
+    "world_model_tuned": (
+        "world_model_tuned/latest.json",
+        lambda w: _fine_tune(w, "world_model_tuned", "world_model", ("data", "reward_data")),
+    ),
+    "failure_data": (
+        "failure_data.done",
+        lambda w: _collect(
+            w, "failure_data", noise=FAILURE_NOISE, perturb=FAILURE_MODES, episodes=FAILURE_EPISODES, seed=FAILURE_SEED
+        ),
+    ),
+    "world_model_failures": (
+        "world_model_failures/latest.json",
+        lambda w: _fine_tune(w, "world_model_failures", "world_model_tuned", ("data", "reward_data", "failure_data")),
+    ),
+    "replays": ("replays.done", _replays),
     "reward": ("reward.safetensors", _reward),
     "truth": ("truth.done", lambda w: _rollouts(w, "truth", TRUE_SEED, TRUE_EPISODES, None)),
 }

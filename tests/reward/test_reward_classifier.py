@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import pickle
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -98,6 +99,35 @@ def test_training_needs_both_outcomes(tmp_path):
     (data / "meta.json").write_text(json.dumps(meta))
     with pytest.raises(DatasetError, match="both successes and failures"):
         run_cli(["train-reward", "--data", str(data), "--out", str(tmp_path / "c.safetensors"), *TEST_CONFIG])
+
+
+def test_trains_on_true_videos_and_world_model_replays_together(tmp_path):
+    """Replays come at the world model's frame rate with k actions per frame: a part the
+    classifier reads beside true videos (only frames and labels matter), here the only failures."""
+    from wpe.data.dataset import DatasetInfo
+    from wpe.data.native import NativeWriter
+
+    true = reach_dataset(tmp_path / "true", n_train=12, n_test=2)
+    ds = open_dataset(true)
+    replay = NativeWriter(tmp_path / "replay", DatasetInfo(fps=2.5, height=64, width=64, action_dim=8))
+    for r in ds.records():
+        ep = ds.load(r.episode_id)
+        frames = ep.frames[::4]
+        replay.add(r.episode_id, replace(ep, frames=frames, actions=np.zeros((len(frames), 8), np.float32)))
+    replay.finalize()
+    meta = json.loads((true / "meta.json").read_text())  # the true videos: successes only
+    for e in meta["episodes"]:
+        e["success"] = True
+    (true / "meta.json").write_text(json.dumps(meta))
+    rmeta = json.loads((tmp_path / "replay" / "meta.json").read_text())
+    for e in rmeta["episodes"]:
+        e["success"] = False
+    (tmp_path / "replay" / "meta.json").write_text(json.dumps(rmeta))
+    ckpt = tmp_path / "c.safetensors"
+    data = ["--data", str(true), "--data", str(tmp_path / "replay")]
+    assert run_cli(["train-reward", *data, "--out", str(ckpt), *TEST_CONFIG, "--steps", "20"]) == 0
+    validation = ClassifierReward.load(ckpt).meta["validation"]
+    assert validation["episodes"] > 0 and 0 < validation["positives"] < validation["episodes"]
 
 
 def test_temperature_recovers_a_known_scale():

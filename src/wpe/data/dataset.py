@@ -139,20 +139,24 @@ class Dataset(abc.ABC):
         }
 
 
+SAME_STREAM = ("height", "width", "action_dim", "fps", "camera")
+
+
 class ConcatDataset(Dataset):
     """Several datasets read as one. Episode ids get the part's index as a prefix (``"1:train/x"``)
-    so they stay unique. Every part must share frame size, action dimension, frame rate and
-    camera; ``info`` is the first part's with action statistics pooled over all parts (mean and
-    std exact, weighted by frames; min/max exact; q01/q99 the outermost of the parts')."""
+    so they stay unique. Every part must share the ``match`` fields of their info (by default
+    frame size, action dimension, frame rate and camera); ``info`` is the first part's with action
+    statistics pooled over all parts (mean and std exact, weighted by frames; min/max exact;
+    q01/q99 the outermost of the parts'), or none where action dimensions differ."""
 
     format_name = "concat"
 
-    def __init__(self, parts: Sequence[Dataset]):
+    def __init__(self, parts: Sequence[Dataset], match: Sequence[str] = SAME_STREAM):
         if not parts:
             raise DatasetError(Path("."), "no datasets given")
         first = parts[0].info
         for part in parts[1:]:
-            for name in ("height", "width", "action_dim", "fps", "camera"):
+            for name in match:
                 if getattr(part.info, name) != getattr(first, name):
                     raise DatasetError(
                         part.path,
@@ -192,7 +196,7 @@ class ConcatDataset(Dataset):
 
 def _pool_stats(parts: Sequence[Dataset]) -> dict[str, list[float]]:
     stats = [p.info.action_stats for p in parts]
-    if not all(stats):
+    if not all(stats) or len({p.info.action_dim for p in parts}) > 1:
         return {}
     n = np.array([sum(r.length for r in p.records()) for p in parts], np.float64)[:, None]
     mean = np.array([s["mean"] for s in stats])

@@ -9,7 +9,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from pathlib import Path
 
-from wpe.data.dataset import ConcatDataset, Dataset
+from wpe.data.dataset import SAME_STREAM, ConcatDataset, Dataset
 from wpe.errors import DatasetError
 
 
@@ -36,9 +36,11 @@ def open_dataset(path: str | Path, camera: str | None = None) -> Dataset:
     )
 
 
-def open_datasets(paths: str | Path | Sequence[str | Path], camera: str | None = None) -> Dataset:
-    """One dataset, or several read as a `ConcatDataset`."""
+def open_datasets(
+    paths: str | Path | Sequence[str | Path], camera: str | None = None, match: Sequence[str] = SAME_STREAM
+) -> Dataset:
+    """One dataset, or several read as a `ConcatDataset` whose parts share the ``match`` fields."""
     if isinstance(paths, (str, Path)):
         return open_dataset(paths, camera)
     parts = [open_dataset(p, camera) for p in paths]
-    return parts[0] if len(parts) == 1 else ConcatDataset(parts)
+    return parts[0] if len(parts) == 1 else ConcatDataset(parts, match)

@@ -221,7 +221,9 @@ def _train(
     data: str | Path | Sequence[str | Path], out: str | Path, cfg: ClassifierConfig, progress: bool
 ) -> dict[str, Any]:
     torch.manual_seed(cfg.seed)
-    ds = open_datasets(data)
+    # Only frames (resized) and labels are read, so world-model replays (at the model's frame rate,
+    # with concatenated actions) train beside true videos.
+    ds = open_datasets(data, match=())
     train, val = _split_train_val(ds, cfg)
     if len({r.success for r in train}) < 2:
         raise DatasetError(ds.path, "training episodes must include both successes and failures", "success")
