@@ -179,3 +179,27 @@ def test_perturbations_act_as_documented(push: MetaWorldSim, perturb: str):
     np.testing.assert_array_equal(policy.act(obs), actions[0])
     with pytest.raises(ValueError, match="unknown perturbation 'wobble'"):
         ExpertPolicy("push-v3", perturb="wobble")
+
+
+def test_perturbation_schedules_over_many_seeds():
+    """What each perturbation draws, over 200 seeds: the ranges its description promises."""
+    horizon = 150
+
+    def runs(hit: np.ndarray) -> list[tuple[int, int]]:
+        edges = np.flatnonzero(np.diff(np.r_[0, hit.astype(int), 0]))
+        return list(zip(edges[::2], edges[1::2], strict=True))
+
+    drawn = {m: [ExpertPolicy("push-v3", seed=s, perturb=m, horizon=horizon) for s in range(200)] for m in
+             ("offset", "stall", "drop", "explore")}  # fmt: skip
+    radii = [np.linalg.norm(p.offset) for p in drawn["offset"]]
+    assert 0.04 <= min(radii) < 0.05 and 0.09 < max(radii) <= 0.10
+    stalls = [runs(p.perturbed)[0] for p in drawn["stall"]]
+    assert all(len(runs(p.perturbed)) == 1 for p in drawn["stall"])
+    to_end = [e == horizon + 1 for _, e in stalls]
+    assert 0.35 < np.mean(to_end) < 0.65 and all(e - s == 20 for (s, e), end in zip(stalls, to_end) if not end)
+    drops = [runs(p.perturbed)[0][0] for p in drawn["drop"]]
+    assert max(drops) < horizon // 2 and min(drops) < horizon // 8 and max(drops) > horizon // 2 - horizon // 8
+    share = np.mean([p.perturbed.mean() for p in drawn["explore"]])
+    assert 0.4 < share < 0.6  # about half the steps
+    segments = [e - s for p in drawn["explore"] for s, e in runs(p.perturbed)[:-1]]  # the last may be cut short
+    assert min(segments) == 10 and max(segments) == 40
