@@ -1,6 +1,7 @@
 """The typed run config reads every run written before it existed, and writes the same layout."""
 
 import json
+import shutil
 from pathlib import Path
 
 import pytest
@@ -9,6 +10,7 @@ from wpe.data.actions import ActionNormalizer
 from wpe.model.run import CheckpointError, RunConfig, load_world_model, read_config
 
 SHIPPED = Path(__file__).resolve().parents[2] / "artifacts" / "metaworld-5" / "world_model"
+PREVIOUS_FORMAT = Path(__file__).resolve().parents[1] / "data" / "previous_format" / "world_model_config.json"
 
 # config.json as the first wpe releases wrote it: no camera, action names, paths or action encoding.
 OLD = {
@@ -42,10 +44,14 @@ OLD = {
 }
 
 
-def test_a_run_written_by_the_previous_format_loads():
-    """The shipped world model was exported before RunConfig existed (config.json by hand-built dict)."""
-    raw = json.loads((SHIPPED / "config.json").read_text())
-    cfg = read_config(SHIPPED)
+def test_a_run_written_by_the_previous_format_loads(tmp_path):
+    """The suite's world model until 2026-12-21 was exported before RunConfig existed (config.json
+    by hand-built dict, kept in tests/data): with it, the shipped weights load as before."""
+    run = tmp_path / "world_model"
+    shutil.copytree(SHIPPED, run)
+    shutil.copyfile(PREVIOUS_FORMAT, run / "config.json")
+    raw = json.loads((run / "config.json").read_text())
+    cfg = read_config(run)
     assert cfg.model.dim == raw["model"]["dim"] and cfg.model.action_encoding == "linear"
     assert (
         cfg.data.frame_skip == 4
@@ -56,7 +62,7 @@ def test_a_run_written_by_the_previous_format_loads():
         tuple(raw["data"]["action_norm"]["mean"]), tuple(raw["data"]["action_norm"]["std"])
     )
     assert cfg.action_dropout == 0.0 and cfg.train["init_from"] == "runs/wm_mw5"
-    wm = load_world_model(SHIPPED)
+    wm = load_world_model(run)
     assert wm.frame_skip == 4 and wm.action_dim == 4 and wm.step == 1500
     # Written back, it is the same JSON but for the keys the old writer left out.
     again = cfg.to_json()
