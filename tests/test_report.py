@@ -98,10 +98,11 @@ def test_report_shows_values_metrics_and_videos(store, tmp_path):
         assert f"{e.value:.3f}" in text and f"[{e.low:.3f}, {e.high:.3f}]" in text
     assert f"<code>{store.name}</code>" in text and "1000–1002 (3)" in text  # the store, and the WPE seeds
     assert str(store.parent) not in text  # its name only: no directory of the machine
-    # The truth's noise ceiling under every scope, and the calibrated values of the paired rollouts.
-    assert [r.get("class") for r in tags("tr")].count("ceiling") == 2  # pooled and reach-v3
+    # Both ceilings under every scope, and the calibrated values of the paired rollouts.
+    assert [r.get("class") for r in tags("tr")].count("ceiling") == 4  # pooled and reach-v3, two each
     e = result.ceiling["mae"]
     assert f"{e.value:.3f}<span" in text
+    assert f"perfect model, {result.rollouts()} rollouts" in text
     cal = calibrate(paired_cells([store], (WPE_ENV, WPE_REWARD), ("metaworld", "sim")))
     ppi = cal.per_policy["random:"]["ppi++"]
     assert "<h2>Calibrated values</h2>" in text and f'{ppi.value:.3f}<span class="ci">[{ppi.low:.3f}' in text

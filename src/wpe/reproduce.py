@@ -16,10 +16,14 @@ inside a stage):
 8. ``world_model_failures``  fine-tuned again, on ``data`` + ``reward_data`` + ``failure_data``
 9. ``replays``      that world model's replays of ``reward_data`` and ``failure_data`` (train split)
                     under their recorded actions, labelled with the true outcomes
-10. ``reward``      the success classifier, on the true videos and the replays: generated frames
-                    in which a failure looks like a success are labelled failures
-11. ``truth``       the family's true values in Meta-World on scenes 1000+ (the evaluation scenes)
-12. ``pack``        the shipped directory: exported world model (bf16 EMA weights), classifier,
+10. ``reward_val``  the family rolled out on scenes 4000+, which no stage trains on, and that
+                    world model's replays of them: the classifier's validation set, videos like
+                    those it will judge (rollouts of scenes the world model has not seen)
+11. ``reward``      the success classifier, on the true videos and the replays: generated frames
+                    in which a failure looks like a success are labelled failures; its
+                    early-stopping step, temperature and threshold are chosen on ``reward_val``
+12. ``truth``       the family's true values in Meta-World on scenes 1000+ (the evaluation scenes)
+13. ``pack``        the shipped directory: exported world model (bf16 EMA weights), classifier,
                     policies, true outcomes and the first seed's true videos
 
 The suite directory it packs is what `wpe demo` reads.
@@ -54,6 +58,7 @@ REWARD_SEED, REWARD_EPISODES = 2000, 4
 FAILURE_SEED, FAILURE_EPISODES = 3000, 4  # per (task, perturbation, noise)
 FAILURE_MODES, FAILURE_NOISE = ("offset", "stall", "drop", "explore"), (0.1, 0.5)
 REPLAYED = ("reward_data", "failure_data")
+VAL_SEED, VAL_EPISODES = 4000, 8
 
 
 def family(root: Path) -> dict[str, str]:
@@ -159,11 +164,16 @@ def _rollouts(work: Path, name: str, seed: int, episodes: int, record: str | Non
     evaluate(cfg, work / f"{name}.db")
 
 
-def _replays(work: Path) -> None:
+def _replays(work: Path, names: tuple[str, ...]) -> None:
     from wpe.rollout.replay import replay_dataset
 
-    for name in REPLAYED:
+    for name in names:
         replay_dataset(work / "world_model_failures", work / name, work / "replays" / name, split="train")
+
+
+def _reward_val(work: Path) -> None:
+    _rollouts(work, "reward_val", VAL_SEED, VAL_EPISODES, str(work / "reward_val"))
+    _replays(work, ("reward_val",))
 
 
 def _reward(work: Path) -> None:
@@ -172,8 +182,9 @@ def _reward(work: Path) -> None:
     train_classifier(
         [work / "reward_data", work / "data", work / "failure_data", *(work / "replays" / n for n in REPLAYED)],
         work / "reward.safetensors",
-        ClassifierConfig(steps=1500, bf16=True),
+        ClassifierConfig(steps=1500, shift=4, bf16=True),
         progress=True,
+        val_data=[work / "reward_val", work / "replays" / "reward_val"],
     )
 
 
@@ -268,7 +279,8 @@ STAGES: dict[str, tuple[str, Callable[[Path], None]]] = {
         "world_model_failures/latest.json",
         lambda w: _fine_tune(w, "world_model_failures", "world_model_tuned", ("data", "reward_data", "failure_data")),
     ),
-    "replays": ("replays.done", _replays),
+    "replays": ("replays.done", lambda w: _replays(w, REPLAYED)),
+    "reward_val": ("reward_val.done", _reward_val),
     "reward": ("reward.safetensors", _reward),
     "truth": ("truth.done", lambda w: _rollouts(w, "truth", TRUE_SEED, TRUE_EPISODES, None)),
 }

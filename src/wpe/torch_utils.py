@@ -1,5 +1,6 @@
 """Torch helpers that several packages share, kept in one place so none imports another's private
-names: the pixel-CNN stage, thread limits, bf16 autocast, device choice and host-to-device copies."""
+names: the pixel-CNN stage and its augmentation, thread limits, bf16 autocast, device choice and
+host-to-device copies."""
 
 from __future__ import annotations
 
@@ -9,6 +10,7 @@ import re
 from collections.abc import Iterator
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from wpe.errors import WpeError
@@ -27,6 +29,18 @@ def conv_stage(cin: int, cout: int, patch: bool = False) -> nn.Module:
     than BatchNorm, so batches of one task or of one frame behave as in training."""
     conv = nn.Conv2d(cin, cout, 4, stride=4) if patch else nn.Conv2d(cin, cout, 3, stride=2, padding=1)
     return nn.Sequential(conv, nn.GroupNorm(8, cout), nn.SiLU())
+
+
+def random_shift(frames: torch.Tensor, pad: int, gen: torch.Generator) -> torch.Tensor:
+    """Random-shift augmentation of the small CNNs' inputs (B, K, C, H, W): each sample moves by up
+    to ``pad`` pixels (replicate padding, then a random crop), all K frames of a sample together so
+    their differences stay meaningful. Float output."""
+    if pad == 0:
+        return frames.float()
+    b, k, c, h, w = frames.shape
+    x = F.pad(frames.float().flatten(1, 2), (pad,) * 4, mode="replicate")
+    dy, dx = torch.randint(0, 2 * pad + 1, (2, b), generator=gen).tolist()
+    return torch.stack([x[i, :, y : y + h, z : z + w] for i, (y, z) in enumerate(zip(dy, dx))]).view(b, k, c, h, w)
 
 
 @contextlib.contextmanager

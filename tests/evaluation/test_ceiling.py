@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from wpe.evaluation.agreement import agreement, format_table
-from wpe.evaluation.ceiling import noise_ceiling
+from wpe.evaluation.ceiling import noise_ceiling, rollout_ceiling
 from wpe.evaluation.metrics import all_metrics
 
 
@@ -93,3 +93,47 @@ def test_agreement_shows_the_ceiling_beside_every_metric():
     table = format_table(r)
     assert table.count("↳ truth ceiling") == 3  # two tasks and pooled
     assert r.to_dict()["ceiling"]["spearman"]["value"] == pytest.approx(pooled["spearman"].value)
+    # and what a perfect model with the WPE's 4 rollouts per cell would score
+    _, at_four = rollout_ceiling(cells, [[4] * len(r.policies) for _ in r.tasks])
+    assert r.rollout_ceiling == at_four and r.rollouts() == "4"
+    assert table.count("↳ perfect model, 4 rollouts") == 3
+    assert r.to_dict()["rollout_ceiling"]["mae"]["value"] == pytest.approx(at_four["mae"].value)
+
+
+def test_rollout_ceiling_of_a_truth_without_noise_is_perfect():
+    values = np.array([[0.1, 0.4, 0.5, 0.9], [0.3, 0.2, 0.8, 0.6]])
+    cells = [[np.full(8, v) for v in row] for row in values]
+    per_task, pooled = rollout_ceiling(cells, [[2, 3, 4, 1], [4, 4, 4, 4]], n_draws=20)
+    for metrics in (*per_task, pooled):
+        assert metrics["spearman"].value == pytest.approx(1) and metrics["mae"].value == pytest.approx(0)
+
+
+def test_rollout_ceiling_matches_a_perfect_model_with_that_many_rollouts():
+    # A perfect world model is a second measurement of each cell with k episodes; against the
+    # other n - k true episodes it scores what rollout_ceiling estimates from the truth alone.
+    rng = np.random.default_rng(3)
+    tasks, policies, n, k, reps = 5, 7, 24, 4, 30
+    got, want = {"spearman": [], "mae": [], "mmrv": []}, {"spearman": [], "mae": [], "mmrv": []}
+    for rep in range(reps):
+        p = rng.beta(0.7, 0.7, size=(tasks, policies))
+        cells = [[(rng.random(n) < p[i, j]).astype(float) for j in range(policies)] for i in range(tasks)]
+        _, pooled = rollout_ceiling(cells, [[k] * policies] * tasks, n_draws=50, seed=rep)
+        model = (rng.random((1, tasks, policies, k)) < p[None, ..., None]).mean(-1)
+        truth = (rng.random((1, tasks, policies, n - k)) < p[None, ..., None]).mean(-1)
+        _, reference, _ = all_metrics(model, truth)
+        for m in got:
+            got[m].append(pooled[m].value)
+            want[m].append(reference[m][0])
+    assert np.mean(got["spearman"]) == pytest.approx(np.mean(want["spearman"]), abs=0.04)
+    assert np.mean(got["mae"]) == pytest.approx(np.mean(want["mae"]), rel=0.1)
+    assert np.mean(got["mmrv"]) == pytest.approx(np.mean(want["mmrv"]), abs=0.02)
+    # Four rollouts per cell are noisier than the 24 of the truth ceiling: a clearly lower bar.
+    _, full = noise_ceiling(cells, n_boot=2)
+    assert pooled["spearman"].value < full["spearman"].value - 0.03 and pooled["mae"].value > full["mae"].value
+
+
+def test_rollout_ceiling_needs_twice_the_rollouts_in_true_episodes():
+    cells = [[np.ones(8), np.zeros(8)]]
+    assert not np.isnan(rollout_ceiling(cells, [[4, 4]])[1]["mae"].value)
+    for ks in ([[5, 4]], [[0, 4]]):
+        assert np.isnan(rollout_ceiling(cells, ks)[1]["mae"].value)

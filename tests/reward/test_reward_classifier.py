@@ -5,16 +5,27 @@ from __future__ import annotations
 import json
 import pickle
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
+import torch.nn.functional as F
 from reward_helpers import TASKS, reach_dataset, reach_video, run_cli
 
 from wpe.data import open_dataset
+from wpe.data.formats import open_datasets
 from wpe.errors import DatasetError
 from wpe.reward import RewardError
-from wpe.reward.classifier import ClassifierConfig, ClassifierReward, choose_threshold, fit_temperature, rates
+from wpe.reward.classifier import (
+    ClassifierConfig,
+    ClassifierReward,
+    choose_threshold,
+    fit_temperature,
+    rates,
+    source_episode,
+    split_train_val,
+)
 from wpe.reward.factory import make_reward
 from wpe.reward.validate import validate_reward
 
@@ -101,33 +112,92 @@ def test_training_needs_both_outcomes(tmp_path):
         run_cli(["train-reward", "--data", str(data), "--out", str(tmp_path / "c.safetensors"), *TEST_CONFIG])
 
 
-def test_trains_on_true_videos_and_world_model_replays_together(tmp_path):
-    """Replays come at the world model's frame rate with k actions per frame: a part the
-    classifier reads beside true videos (only frames and labels matter), here the only failures."""
+def _replays_of(true: Path, out: Path, success: bool | None = None) -> Path:
+    """A world-model replay dataset of ``true``'s episodes as `wpe replay` writes it: the same ids,
+    frames at a quarter of the rate with k actions per frame; labels as the source's unless given."""
     from wpe.data.dataset import DatasetInfo
     from wpe.data.native import NativeWriter
 
-    true = reach_dataset(tmp_path / "true", n_train=12, n_test=2)
     ds = open_dataset(true)
-    replay = NativeWriter(tmp_path / "replay", DatasetInfo(fps=2.5, height=64, width=64, action_dim=8))
+    replay = NativeWriter(out, DatasetInfo(fps=2.5, height=64, width=64, action_dim=8))
     for r in ds.records():
         ep = ds.load(r.episode_id)
         frames = ep.frames[::4]
         replay.add(r.episode_id, replace(ep, frames=frames, actions=np.zeros((len(frames), 8), np.float32)))
     replay.finalize()
-    meta = json.loads((true / "meta.json").read_text())  # the true videos: successes only
+    if success is not None:
+        _relabel(out, success)
+    return out
+
+
+def _relabel(data: Path, success: bool) -> None:
+    meta = json.loads((data / "meta.json").read_text())
     for e in meta["episodes"]:
-        e["success"] = True
-    (true / "meta.json").write_text(json.dumps(meta))
-    rmeta = json.loads((tmp_path / "replay" / "meta.json").read_text())
-    for e in rmeta["episodes"]:
-        e["success"] = False
-    (tmp_path / "replay" / "meta.json").write_text(json.dumps(rmeta))
+        e["success"] = success
+    (data / "meta.json").write_text(json.dumps(meta))
+
+
+def test_trains_on_true_videos_and_world_model_replays_together(tmp_path):
+    """Replays come at the world model's frame rate with k actions per frame: a part the
+    classifier reads beside true videos (only frames and labels matter), here the only failures."""
+    true = reach_dataset(tmp_path / "true", n_train=12, n_test=2)
+    _relabel(true, True)  # the true videos: successes only
+    replay = _replays_of(true, tmp_path / "replay", success=False)
     ckpt = tmp_path / "c.safetensors"
-    data = ["--data", str(true), "--data", str(tmp_path / "replay")]
+    data = ["--data", str(true), "--data", str(replay)]
     assert run_cli(["train-reward", *data, "--out", str(ckpt), *TEST_CONFIG, "--steps", "20"]) == 0
     validation = ClassifierReward.load(ckpt).meta["validation"]
     assert validation["episodes"] > 0 and 0 < validation["positives"] < validation["episodes"]
+
+
+def test_hold_out_keeps_an_episode_and_its_replays_on_one_side(tmp_path):
+    """A replay shows its source episode: were one in training and the other in validation, the
+    early-stopping step and the threshold would be chosen on videos the network has learnt."""
+    true = reach_dataset(tmp_path / "true", n_train=40, n_test=2)
+    replays = [_replays_of(true, tmp_path / f"replay{i}") for i in range(2)]
+    ds = open_datasets([true, *replays], match=())
+    train, val = split_train_val(ds, ClassifierConfig(val_fraction=0.25))
+    sources = [{source_episode(r.episode_id) for r in part} for part in (train, val)]
+    assert not sources[0] & sources[1]
+    assert len(val) == 3 * len(sources[1]) and 8 <= len(sources[1]) <= 12  # each held out with both replays
+    assert source_episode("2:train/0001") == source_episode("train/0001") == "train/0001"
+
+
+def test_validation_data_replaces_the_hold_out(tmp_path):
+    """--val-data: every labelled episode there validates (rollouts of unseen scenes and their
+    replays, say), and all of --data trains."""
+    data = reach_dataset(tmp_path / "d", n_train=24, n_test=4)
+    val = reach_dataset(tmp_path / "v", n_train=6, n_test=5, seed=1)
+    ckpt = tmp_path / "c.safetensors"
+    base = ["train-reward", "--data", str(data), "--val-data", str(val), *TEST_CONFIG, "--steps", "20"]
+    args = [*base, "--out", str(ckpt)]
+    assert run_cli(args) == 0
+    meta = ClassifierReward.load(ckpt).meta
+    assert meta["validation"]["episodes"] == 11 and meta["train"]["episodes"] == 24
+    assert meta["train"]["val_data"] == [str(val)]
+    # the default random shift is applied in training: without it the same seed learns other weights
+    unshifted = tmp_path / "u.safetensors"
+    assert run_cli([*base, "--out", str(unshifted), "--shift", "0"]) == 0
+    a, b = ClassifierReward.load(ckpt).net.state_dict(), ClassifierReward.load(unshifted).net.state_dict()
+    assert meta["train"]["shift"] == 4 and any(not torch.equal(a[k], b[k]) for k in a)
+    _relabel(val, None)
+    with pytest.raises(DatasetError, match="no validation episodes: need labelled episodes"):
+        run_cli(args)
+
+
+def test_random_shift_moves_all_frames_of_a_sample_together():
+    from wpe.torch_utils import random_shift
+
+    x = torch.arange(2 * 3 * 1 * 8 * 8, dtype=torch.float32).view(2, 3, 1, 8, 8)
+    assert torch.equal(random_shift(x, 0, torch.Generator()), x)
+    moved = random_shift(x, 2, torch.Generator().manual_seed(0))
+    assert moved.shape == x.shape and not torch.equal(moved, x)
+    for i in range(2):  # one offset for all frames of a sample, so their differences keep their meaning
+        padded = F.pad(x[i].flatten(0, 1), (2,) * 4, mode="replicate")
+        crops = [padded[:, y : y + 8, z : z + 8] for y in range(5) for z in range(5)]
+        assert sum(torch.equal(c, moved[i].flatten(0, 1)) for c in crops) == 1
+    with pytest.raises(RewardError, match="shift >= 0"):
+        ClassifierConfig(shift=-1)
 
 
 def test_temperature_recovers_a_known_scale():

@@ -35,6 +35,11 @@ def register(sub: argparse._SubParsersAction) -> None:
         action="append",
         help="labelled dataset (repeat to train on several); trains on 'train', validates on 'val' or a hold-out",
     )
+    t.add_argument(
+        "--val-data",
+        action="append",
+        help="labelled dataset to validate on, every split (repeat for several); default: a hold-out of --data",
+    )
     t.add_argument("--out", required=True, help="checkpoint file to write (.safetensors)")
     t.add_argument("--steps", type=int, default=d.steps)
     t.add_argument("--frames", type=int, default=d.frames, help="frames per video, evenly spaced")
@@ -42,6 +47,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     t.add_argument("--width", type=int, default=d.width, help="channels of the first conv stage")
     t.add_argument("--batch-size", type=int, default=d.batch_size)
     t.add_argument("--lr", type=float, default=d.lr)
+    t.add_argument("--shift", type=int, default=d.shift, help="random-shift augmentation: up to this many pixels")
     t.add_argument("--max-fpr", type=float, default=d.max_fpr, help="threshold keeps validation FPR at or below this")
     t.add_argument("--val-fraction", type=float, default=d.val_fraction)
     t.add_argument("--bf16", action="store_true", help="bf16 autocast (faster only on CPUs with bf16 units)")
@@ -84,9 +90,9 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run_train(args: argparse.Namespace) -> int:
-    names = "frames resolution width steps batch_size lr val_fraction max_fpr bf16 threads seed device".split()
+    names = "frames resolution width steps batch_size lr shift val_fraction max_fpr bf16 threads seed device".split()
     cfg = ClassifierConfig(**{k: getattr(args, k) for k in names})
-    meta = train_classifier(args.data, args.out, cfg, progress=True)
+    meta = train_classifier(args.data, args.out, cfg, progress=True, val_data=args.val_data)
     v = meta["validation"]
     print(f"wrote {args.out}: {len(meta['tasks'])} task(s), {meta['train']['episodes']} training episodes")
     tpr = "-" if v["tpr"] is None else f"{v['tpr']:.3f}"

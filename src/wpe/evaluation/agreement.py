@@ -5,8 +5,9 @@ those of `wpe.evaluation.metrics`, with WPE as the estimate and the true values 
 
 Every metric carries a percentile bootstrap interval: each replicate resamples, with
 replacement, the episodes of every (policy, task) cell of both sources independently, and
-recomputes everything. Seeded, so reports are reproducible. Beside each metric stands the
-truth's own noise ceiling (`wpe.evaluation.ceiling`): what a perfect world model could score.
+recomputes everything. Seeded, so reports are reproducible. Beside each metric stand two
+ceilings (`wpe.evaluation.ceiling`): what a perfect world model would score with as many
+rollouts per cell as the truth, and with as many as the world model ran.
 """
 
 from __future__ import annotations
@@ -21,7 +22,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from wpe.errors import WpeError
-from wpe.evaluation.ceiling import UNCORRECTED, noise_ceiling
+from wpe.evaluation.ceiling import UNCORRECTED, noise_ceiling, rollout_ceiling
 from wpe.evaluation.metrics import METRICS, Estimate, all_metrics, interval
 from wpe.evaluation.stats import GROUP_SIZE, success_rate
 from wpe.io import atomic_path, write_bytes
@@ -44,6 +45,7 @@ class Agreement:
     wpe: dict[tuple[str, str], float]  # (policy, task) -> mean success
     true: dict[tuple[str, str], float]
     wpe_se: dict[tuple[str, str], float]  # Appendix C.2 grouped SE, for error bars
+    wpe_n: dict[tuple[str, str], int]  # valid WPE episodes per cell
     true_se: dict[tuple[str, str], float]
     per_task: dict[str, dict[str, Estimate]]
     pooled: dict[str, Estimate]
@@ -52,6 +54,10 @@ class Agreement:
     # perfect world model with as many rollouts as the truth would score on average.
     ceiling_per_task: dict[str, dict[str, Estimate]]
     ceiling: dict[str, Estimate]
+    # What a perfect world model with the WPE's own rollouts per cell would score (mean over draws,
+    # with the range of the draws); NaN where a cell has fewer than twice as many true episodes.
+    rollout_ceiling_per_task: dict[str, dict[str, Estimate]]
+    rollout_ceiling: dict[str, Estimate]
     n_boot: int
     confidence: float
     seed: int
@@ -75,8 +81,17 @@ class Agreement:
             "bias_per_policy": {p: est(e) for p, e in self.bias_per_policy.items()},
             "ceiling_per_task": {t: {m: est(e) for m, e in ms.items()} for t, ms in self.ceiling_per_task.items()},
             "ceiling": {m: est(e) for m, e in self.ceiling.items()}, "ceiling_half_count": list(UNCORRECTED),
+            "rollout_ceiling_per_task": {t: {m: est(e) for m, e in ms.items()}
+                                         for t, ms in self.rollout_ceiling_per_task.items()},
+            "rollout_ceiling": {m: est(e) for m, e in self.rollout_ceiling.items()},
+            "rollouts": self.rollouts(),
             "n_boot": self.n_boot, "confidence": self.confidence, "seed": self.seed,
         }  # fmt: skip
+
+    def rollouts(self) -> str:
+        """The WPE's rollouts per cell, as the rollout ceiling's label says it: "4" or "2-4"."""
+        lo, hi = min(self.wpe_n.values()), max(self.wpe_n.values())
+        return str(lo) if lo == hi else f"{lo}-{hi}"
 
 
 # --- the report -------------------------------------------------------------------------
@@ -134,18 +149,23 @@ def agreement(
         }
 
     ceiling_per_task, ceiling = noise_ceiling(ct, n_boot=n_boot, confidence=confidence, seed=seed)
+    counts = [[len(c) for c in row] for row in cw]
+    rollout_per_task, rollout = rollout_ceiling(ct, counts, confidence=confidence, seed=seed)
     return Agreement(
         policies=policies,
         tasks=tasks,
         wpe={(p, t): float(point[0][0, i, j]) for i, t in enumerate(tasks) for j, p in enumerate(policies)},
         true={(p, t): float(point[1][0, i, j]) for i, t in enumerate(tasks) for j, p in enumerate(policies)},
         wpe_se=se(cw),
+        wpe_n={(p, t): counts[i][j] for i, t in enumerate(tasks) for j, p in enumerate(policies)},
         true_se=se(ct),
         per_task={t: {m: estimate(value[0][i][m], boot[0][i][m]) for m in METRICS} for i, t in enumerate(tasks)},
         pooled={m: estimate(value[1][m], boot[1][m]) for m in METRICS},
         bias_per_policy={p: estimate(value[2][:, j], boot[2][:, j]) for j, p in enumerate(policies)},
         ceiling_per_task=dict(zip(tasks, ceiling_per_task)),
         ceiling=ceiling,
+        rollout_ceiling_per_task=dict(zip(tasks, rollout_per_task)),
+        rollout_ceiling=rollout,
         n_boot=n_boot,
         confidence=confidence,
         seed=seed,
@@ -156,9 +176,15 @@ def _fmt(e: Estimate) -> str:
     return "n/a" if np.isnan(e.value) else f"{e.value:.3f} [{e.low:.3f}, {e.high:.3f}]"
 
 
+def metric_scopes(result: Agreement) -> list[tuple[str, dict[str, Estimate], dict[str, Estimate], dict[str, Estimate]]]:
+    """(scope, metrics, truth ceiling, rollout ceiling): per task, then pooled."""
+    rows = [(t, m, result.ceiling_per_task[t], result.rollout_ceiling_per_task[t]) for t, m in result.per_task.items()]
+    return [*rows, ("pooled", result.pooled, result.ceiling, result.rollout_ceiling)]
+
+
 def format_table(result: Agreement) -> str:
-    """Markdown tables: metrics per task and pooled, each under the truth's noise ceiling, then
-    every policy's values and bias."""
+    """Markdown tables: metrics per task and pooled, each above its two ceilings, then every
+    policy's values and bias."""
     pct = round(100 * result.confidence)
     lines = [
         f"Agreement of WPE with true values; [{pct}% bootstrap interval, "
@@ -167,14 +193,19 @@ def format_table(result: Agreement) -> str:
         "| scope | " + " | ".join(METRICS) + " |",
         "|" + "---|" * (len(METRICS) + 1),
     ]
-    ceilings = [*result.ceiling_per_task.values(), result.ceiling]
-    for (task, metrics), ceiling in zip([*result.per_task.items(), ("pooled", result.pooled)], ceilings):
+    k = result.rollouts()
+    for task, metrics, ceiling, rollout in metric_scopes(result):
         lines.append(f"| {task} | " + " | ".join(_fmt(metrics[m]) for m in METRICS) + " |")
         lines.append("| ↳ truth ceiling | " + " | ".join(_fmt(ceiling[m]) for m in METRICS) + " |")
+        lines.append(f"| ↳ perfect model, {k} rollouts | " + " | ".join(_fmt(rollout[m]) for m in METRICS) + " |")
     lines += [
         "",
         "Truth ceiling: the true episodes' agreement with themselves (split halves, corrected to the full "
-        f"count; {' and '.join(UNCORRECTED)} at half count), what a perfect world model would score on average.",
+        f"count; {' and '.join(UNCORRECTED)} at half count), what a perfect world model with as many rollouts "
+        "as true episodes would score on average.",
+        f"Perfect model, {k} rollouts: what a perfect world model with the WPE's rollouts per cell would score "
+        f"(the mean over draws of {k} true episodes per cell against the rest, and the central "
+        f"{pct}% of the draws; n/a where a cell has fewer than twice as many true episodes).",
     ]
     lines += ["", "| policy | task | WPE ± SE | true ± SE |", "|---|---|---|---|"]
     for p in result.policies:

@@ -1,5 +1,10 @@
 """The truth's agreement with itself: the best agreement any world model could reach with it.
 
+Two ceilings, for two questions. `noise_ceiling`: what a perfect world model with as many
+rollouts per cell as the truth would score. `rollout_ceiling`: what a perfect world model with
+the rollouts the world model actually ran would score, which at a few rollouts per cell is far
+lower, because its own values then carry binomial noise of their own.
+
 A perfect world model with as many rollouts per cell as the truth is, statistically, a second
 measurement of the truth; its expected agreement with the truth is this noise ceiling. It is
 estimated by splitting each (policy, task) cell's true episodes at random into two halves of
@@ -23,10 +28,19 @@ replacement from its episodes. Resampled halves vary around the cell means, whic
 carry noise, so the replicates lean towards agreement; the percentile interval is shifted by
 that lean (replicate mean minus the split-half value), a first-order bias correction, and kept
 within the metric's range.
+
+`rollout_ceiling` needs no correction: each draw takes k of a cell's n true episodes (k the
+world model's rollouts in that cell) as the perfect model's and the other n - k as the truth,
+and computes every metric at those counts; the value is the mean over draws and the range the
+central `confidence` share of the draws: how far one perfect model's score spreads, not an
+interval of the mean. The truth of a draw is n - k episodes, not n, which makes it a little
+pessimistic; it needs k <= n / 2 in every cell (NaN otherwise: then the truth, not the model's
+rollouts, is what limits agreement, and `noise_ceiling` says how far).
 """
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Sequence
 
 import numpy as np
@@ -52,14 +66,20 @@ def _to_full_count(metric: str, value: np.ndarray) -> np.ndarray:
     return value
 
 
-def _halves(cells: Sequence[Sequence[np.ndarray]], draw) -> tuple[np.ndarray, np.ndarray]:
-    """Both halves' means, (B, T, P) each; ``draw(x, m)`` gives (B, 2m) episode picks of cell x."""
+def _parts(cells: Sequence[Sequence], pick) -> tuple[np.ndarray, np.ndarray]:
+    """Both parts' means, (B, T, P) each: ``pick(cell)`` gives a cell's (B, L) episode picks and
+    the count s of them that make the first part (the rest make the second)."""
     a, b = [], []
     for row in cells:
-        picks = [draw(x, len(x) // 2) for x in row]
-        a.append(np.stack([p[:, : p.shape[1] // 2].mean(1) for p in picks], -1))
-        b.append(np.stack([p[:, p.shape[1] // 2 :].mean(1) for p in picks], -1))
+        picks = [pick(x) for x in row]
+        a.append(np.stack([p[:, :s].mean(1) for p, s in picks], -1))
+        b.append(np.stack([p[:, s:].mean(1) for p, s in picks], -1))
     return np.stack(a, 1), np.stack(b, 1)
+
+
+def _permutations(rng: np.random.Generator, x: np.ndarray, draws: int) -> np.ndarray:
+    """(draws, len(x)): the episodes of x in a fresh random order per draw."""
+    return x[np.argsort(rng.random((draws, len(x))), axis=1)]
 
 
 def _half_count_metrics(a: np.ndarray, b: np.ndarray) -> tuple[list[dict], dict]:
@@ -82,14 +102,16 @@ def noise_ceiling(
         return [dict.fromkeys(METRICS, nan) for _ in cells], dict.fromkeys(METRICS, nan)
     rng = np.random.default_rng(seed)
 
-    def split(x: np.ndarray, m: int) -> np.ndarray:  # without replacement: a split of the episodes
-        return x[np.argsort(rng.random((n_splits, len(x))), axis=1)[:, : 2 * m]]
+    def split(x: np.ndarray) -> tuple[np.ndarray, int]:  # without replacement: a split of the episodes
+        m = len(x) // 2
+        return _permutations(rng, x, n_splits)[:, : 2 * m], m
 
-    def resample(x: np.ndarray, m: int) -> np.ndarray:  # with replacement: the bootstrap
-        return x[rng.integers(0, len(x), size=(n_boot, 2 * m))]
+    def resample(x: np.ndarray) -> tuple[np.ndarray, int]:  # with replacement: the bootstrap
+        m = len(x) // 2
+        return x[rng.integers(0, len(x), size=(n_boot, 2 * m))], m
 
-    point = _half_count_metrics(*_halves(cells, split))
-    boot = _half_count_metrics(*_halves(cells, resample))
+    point = _half_count_metrics(*_parts(cells, split))
+    boot = _half_count_metrics(*_parts(cells, resample))
 
     def estimate(metric: str, v: np.ndarray, b: np.ndarray) -> Estimate:
         # Averaged over splits first, then corrected: the correction is not linear.
@@ -102,3 +124,28 @@ def noise_ceiling(
 
     per_task = [{m: estimate(m, point[0][i][m], boot[0][i][m]) for m in METRICS} for i in range(len(cells))]
     return per_task, {m: estimate(m, point[1][m], boot[1][m]) for m in METRICS}
+
+
+def rollout_ceiling(
+    cells: Sequence[Sequence[np.ndarray]],
+    rollouts: Sequence[Sequence[int]],
+    n_draws: int = 400,
+    confidence: float = 0.95,
+    seed: int = 0,
+) -> tuple[list[dict[str, Estimate]], dict[str, Estimate]]:
+    """Per task and pooled agreement of a perfect world model that ran ``rollouts[task][policy]``
+    episodes per cell with the truth ``cells[task][policy]`` (valid outcomes); see the module
+    docstring. NaN unless every cell has at least twice as many true episodes as rollouts."""
+    if any(not 1 <= k <= len(x) // 2 for row, ks in zip(cells, rollouts, strict=True) for x, k in zip(row, ks)):
+        nan = Estimate(float("nan"), float("nan"), float("nan"))
+        return [dict.fromkeys(METRICS, nan) for _ in cells], dict.fromkeys(METRICS, nan)
+    rng = np.random.default_rng(seed)
+    paired = [list(zip(row, ks)) for row, ks in zip(cells, rollouts)]
+    per_task, pooled, _ = all_metrics(*_parts(paired, lambda cell: (_permutations(rng, cell[0], n_draws), cell[1])))
+
+    def estimate(draws: np.ndarray) -> Estimate:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)  # metrics undefined in every draw stay NaN
+            return interval(float(np.nanmean(draws)), draws, confidence)
+
+    return [{m: estimate(t[m]) for m in METRICS} for t in per_task], {m: estimate(pooled[m]) for m in METRICS}

@@ -50,7 +50,7 @@ from wpe.io import atomic_path, write_json
 from wpe.policies.base import BAD_SPEC, WRONG_SHAPE, Policy, PolicyError, configure
 from wpe.reward.classifier import task_key
 from wpe.secrets import scrub_spec
-from wpe.torch_utils import bf16_autocast, conv_stage, resolve_device, to_device, torch_threads
+from wpe.torch_utils import bf16_autocast, conv_stage, random_shift, resolve_device, to_device, torch_threads
 from wpe.train_loop import TrainLoop
 
 FORMAT = "wpe-bc-policy"
@@ -127,17 +127,6 @@ class BCNet(nn.Module):
         x = frames.float().flatten(1, 2) / 127.5 - 1
         h = torch.cat([self.encoder(x), self.task(task)], dim=-1)
         return self.head(h).view(-1, self.chunk, self.action_dim)
-
-
-def random_shift(frames: torch.Tensor, pad: int, gen: torch.Generator) -> torch.Tensor:
-    """Shift each sample by up to ``pad`` pixels (replicate padding, then a random crop); all
-    frames of one sample move together so the history stays consistent. Float output."""
-    if pad == 0:
-        return frames.float()
-    b, k, c, h, w = frames.shape
-    x = F.pad(frames.float().flatten(1, 2), (pad,) * 4, mode="replicate")
-    dy, dx = torch.randint(0, 2 * pad + 1, (2, b), generator=gen).tolist()
-    return torch.stack([x[i, :, y : y + h, z : z + w] for i, (y, z) in enumerate(zip(dy, dx))]).view(b, k, c, h, w)
 
 
 # --- data -------------------------------------------------------------------------------

@@ -18,7 +18,7 @@ import numpy as np
 import scipy.stats
 
 from wpe import __version__
-from wpe.evaluation.agreement import METRICS, Agreement, Estimate, agreement, display_spec, scatter_plot
+from wpe.evaluation.agreement import METRICS, Agreement, Estimate, agreement, display_spec, metric_scopes, scatter_plot
 from wpe.evaluation.calibrate import Calibrated, Calibration, CalibrationError, calibrate, paired_cells
 from wpe.evaluation.evaluate import SIM_REWARD
 from wpe.evaluation.flags import FLAGS, FlagConfig, Flags, FlagsError, compute_flags
@@ -172,13 +172,14 @@ def _summary(result: Agreement) -> str:
 
 
 def _metrics(result: Agreement) -> str:
-    scopes = [("pooled", result.pooled, result.ceiling),
-              *((t, m, result.ceiling_per_task[t]) for t, m in result.per_task.items())]  # fmt: skip
+    scopes = metric_scopes(result)
     rows, attrs = [], []
-    for s, m, ceiling in scopes:
+    n = result.rollouts()
+    for s, m, ceiling, rollout in [scopes[-1], *scopes[:-1]]:  # pooled first
         rows.append([f"<b>{_e(s)}</b>" if s == "pooled" else f"<code>{_d(s)}</code>", *(_est(m[k]) for k in METRICS)])
         rows.append(["↳ truth ceiling", *(_est(ceiling[k]) for k in METRICS)])
-        attrs += ["", ' class="ceiling"']
+        rows.append([f"↳ perfect model, {_e(n)} rollouts", *(_est(rollout[k]) for k in METRICS)])
+        attrs += ["", ' class="ceiling"', ' class="ceiling"']
     pct = round(100 * result.confidence)
     note = (
         f"Value [{pct}% percentile bootstrap interval: {result.n_boot} resamples of every cell's "
@@ -186,7 +187,10 @@ def _metrics(result: Agreement) -> str:
         "points, MMRV and regret@1 as the mean over tasks; normalised MAE divides by each task's "
         "range of true values (n/a when all policies tie). Under each scope, the truth ceiling: the true "
         "episodes' agreement with themselves (random split halves, corrected to the full count; MMRV and "
-        "regret@1 at half count), what a perfect world model with as many rollouts would score on average."
+        "regret@1 at half count), what a perfect world model with as many rollouts would score on average; "
+        f"and what a perfect world model with the WPE's {_e(n)} rollouts per cell would score: the mean over "
+        f"draws of {_e(n)} true episodes per cell against the others, with the central {pct}% of the draws "
+        "(n/a where a cell has fewer than twice as many true episodes)."
     )
     head = ["scope", *(_e(LABELS.get(m, m)) for m in METRICS)]
     return "<h2>Agreement</h2>" + _table(head, rows, note, attrs)

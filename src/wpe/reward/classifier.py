@@ -5,6 +5,8 @@ with its difference from the first frame (what the robot changed matters, the st
 scene does not), go through a shared 3-stage strided CNN whose flattened map keeps
 *where* things are. A learned position per frame is added; a query made from the task
 embedding attends over the K frame features, and an MLP on [pooled, task] gives a logit.
+Training shifts each video by a few random pixels (all frames together), so the network cannot
+learn a scene's exact layout instead of its outcome.
 
 Calibration: one temperature T fitted on validation logits (NLL with Platt's smoothed
 targets, grid over log T).
@@ -22,6 +24,7 @@ from __future__ import annotations
 import copy
 import json
 import math
+import re
 import time
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
@@ -42,11 +45,12 @@ from wpe.data.formats import open_datasets
 from wpe.errors import DatasetError
 from wpe.io import atomic_path
 from wpe.reward.base import RewardError, RewardModel, Verdict, check_text, check_video
-from wpe.torch_utils import bf16_autocast, conv_stage, resolve_device, torch_threads
+from wpe.torch_utils import bf16_autocast, conv_stage, random_shift, resolve_device, torch_threads
 from wpe.train_loop import TrainLoop
 
 FORMAT = "wpe-reward-classifier"
 META_KEY = "wpe_config"
+_PART_PREFIX = re.compile(r"^\d+:")  # `ConcatDataset` episode ids: "PART:ID"
 THRESHOLD_RULE = "max validation accuracy s.t. validation FPR <= max_fpr; ties -> higher threshold"
 
 
@@ -59,6 +63,7 @@ class ClassifierConfig:
     batch_size: int = 32
     lr: float = 2e-3
     weight_decay: float = 1e-4
+    shift: int = 4  # random-shift augmentation in training, up to this many pixels (`random_shift`); 0: off
     eval_every: int = 50  # validate this often; the best validation-loss weights are kept
     val_fraction: float = 0.2  # held out of `train` when the dataset has no `val` split
     max_fpr: float = 0.1
@@ -72,6 +77,8 @@ class ClassifierConfig:
     def __post_init__(self) -> None:
         if self.frames < 2 or self.resolution < 16 or self.resolution % 16 or self.width < 8 or self.width % 8:
             raise RewardError(f"classifier: need frames >= 2, resolution and width multiples of 16 and 8, got {self}")
+        if self.shift < 0:
+            raise RewardError(f"classifier: need shift >= 0, got {self.shift}")
         if not 0 < self.val_fraction < 1 or not 0 <= self.max_fpr <= 1 or self.steps < 1:
             raise RewardError(f"classifier: need 0 < val_fraction < 1, 0 <= max_fpr <= 1, steps >= 1, got {self}")
 
@@ -154,27 +161,46 @@ def _labelled(ds: Dataset, split: str) -> list[EpisodeRecord]:
     return [r for r in ds.records() if r.split == split and r.success is not None]
 
 
-def _split_train_val(ds: Dataset, cfg: ClassifierConfig) -> tuple[list[EpisodeRecord], list[EpisodeRecord]]:
+def _training(ds: Dataset) -> list[EpisodeRecord]:
+    if train := _labelled(ds, "train"):
+        return train
+    raise DatasetError(ds.path, f"no labelled episodes in split 'train' (splits: {sorted(ds.splits())})")
+
+
+def source_episode(episode_id: str) -> str:
+    """The episode a record shows, whichever part of a concatenation it comes from: a world-model
+    replay (`wpe replay`) keeps its source episode's id, and a concatenation prefixes the part's
+    index ("2:train/x"), so a true video and its replays share this key. (Ids that merely look
+    alike in unrelated parts are held out together too, which only coarsens the split.)"""
+    return _PART_PREFIX.sub("", episode_id)
+
+
+def split_train_val(ds: Dataset, cfg: ClassifierConfig) -> tuple[list[EpisodeRecord], list[EpisodeRecord]]:
     """Train on `train`; validate on `val` if present, else on a seeded hold-out of `train`.
 
     The hold-out is stratified by (task, label) and leaves singletons in training, so every
-    validation task has been seen in training.
+    validation task has been seen in training. It holds out whole source episodes: a true video
+    and its world-model replays go to the same side, or validation would score videos of an
+    episode the network trained on (and pick its early-stopping step on them).
     """
-    train = _labelled(ds, "train")
-    if not train:
-        raise DatasetError(ds.path, f"no labelled episodes in split 'train' (splits: {sorted(ds.splits())})")
+    train = _training(ds)
     val = _labelled(ds, "val")
     if val:
         return train, val
     rng = np.random.default_rng(cfg.seed)
     groups: dict[tuple[str, bool], list[str]] = {}
     for r in train:
-        groups.setdefault((task_key(r.task, r.instruction), bool(r.success)), []).append(r.episode_id)
+        ids = groups.setdefault((task_key(r.task, r.instruction), bool(r.success)), [])
+        if source_episode(r.episode_id) not in ids:
+            ids.append(source_episode(r.episode_id))
     held: set[str] = set()
     for ids in groups.values():
         if len(ids) > 1:
             held.update(rng.permutation(ids)[: max(1, round(len(ids) * cfg.val_fraction))].tolist())
-    return [r for r in train if r.episode_id not in held], [r for r in train if r.episode_id in held]
+    return (
+        [r for r in train if source_episode(r.episode_id) not in held],
+        [r for r in train if source_episode(r.episode_id) in held],
+    )
 
 
 def _load_set(ds: Dataset, recs: list[EpisodeRecord], vocab: dict[str, int], cfg: ClassifierConfig, progress: bool):
@@ -205,35 +231,50 @@ def _logits(
     return torch.cat(out) if out else torch.zeros(0)
 
 
+Paths = str | Path | Sequence[str | Path]
+
+
 def train_classifier(
-    data: str | Path | Sequence[str | Path],
+    data: Paths,
     out: str | Path,
     config: ClassifierConfig | None = None,
     progress: bool = False,
+    val_data: Paths | None = None,
 ) -> dict[str, Any]:
-    """Train on a labelled dataset, calibrate and pick the threshold on validation, save to ``out``."""
+    """Train on a labelled dataset, calibrate and pick the threshold on validation, save to ``out``.
+
+    Validation is every labelled episode of ``val_data`` when given (for instance rollouts on
+    scenes that no training episode shows, with their world-model replays: the videos the
+    classifier will judge), else a hold-out of ``data`` (`split_train_val`).
+    """
     cfg = config or ClassifierConfig()
     with torch_threads(cfg.threads):
-        return _train(data, out, cfg, progress)
+        return _train(data, out, cfg, progress, val_data)
 
 
 def _train(
-    data: str | Path | Sequence[str | Path], out: str | Path, cfg: ClassifierConfig, progress: bool
+    data: Paths, out: str | Path, cfg: ClassifierConfig, progress: bool, val_data: Paths | None
 ) -> dict[str, Any]:
     torch.manual_seed(cfg.seed)
     # Only frames (resized) and labels are read, so world-model replays (at the model's frame rate,
     # with concatenated actions) train beside true videos.
     ds = open_datasets(data, match=())
-    train, val = _split_train_val(ds, cfg)
+    if val_data is None:
+        val_ds = ds
+        train, val = split_train_val(ds, cfg)
+    else:
+        val_ds = open_datasets(val_data, match=())
+        train, val = _training(ds), [r for r in val_ds.records() if r.success is not None]
     if len({r.success for r in train}) < 2:
         raise DatasetError(ds.path, "training episodes must include both successes and failures", "success")
     if not val:
-        raise DatasetError(ds.path, "no validation episodes: need a 'val' split or more 'train' episodes")
+        need = "labelled episodes" if val_data is not None else "a 'val' split or more 'train' episodes"
+        raise DatasetError(val_ds.path, f"no validation episodes: need {need}")
     t0 = time.time()
     vocab = {k: i for i, k in enumerate(sorted({task_key(r.task, r.instruction) for r in train} - {""}))}
     instructions = {r.instruction: task_key(r.task, r.instruction) for r in train if r.instruction and r.task}
     train_set = _load_set(ds, train, vocab, cfg, progress)
-    xv, tv, yv = _load_set(ds, val, vocab, cfg, progress)
+    xv, tv, yv = _load_set(val_ds, val, vocab, cfg, progress)
 
     device = resolve_device(cfg.device)
     net = VideoClassifier(len(vocab), cfg.frames, cfg.resolution, cfg.width).to(device)
@@ -261,6 +302,7 @@ def _train(
         "validation": validation,
         "train": {
             "data": [str(p.path) for p in ds.parts],
+            "val_data": None if val_data is None else [str(p.path) for p in val_ds.parts],
             "episodes": len(train),
             "seconds": round(time.time() - t0, 1),
             **asdict(cfg),
@@ -306,7 +348,7 @@ def _fit(
             b = order[pos : pos + cfg.batch_size].to(device)
             pos += cfg.batch_size
             with loop.forward():
-                logits = net(xt[b], tt[b]).float()
+                logits = net(random_shift(xt[b], cfg.shift, gen), tt[b]).float()
             loop.update(F.binary_cross_entropy_with_logits(logits, yt[b].float()))
             if loop.due(cfg.eval_every):
                 vloss = F.binary_cross_entropy_with_logits(_logits(net, xv, tv, cfg.bf16), yv.float()).item()
