@@ -204,8 +204,9 @@ def format_table(result: Agreement) -> str:
         f"count; {' and '.join(UNCORRECTED)} at half count), what a perfect world model with as many rollouts "
         "as true episodes would score on average.",
         f"Perfect model, {k} rollouts: what a perfect world model with the WPE's rollouts per cell would score "
-        f"(the mean over draws of {k} true episodes per cell against the rest, and the central "
-        f"{pct}% of the draws; n/a where a cell has fewer than twice as many true episodes).",
+        f"on scenes drawn at random (the mean over draws of {k} true episodes per cell against the rest, and the "
+        f"central {pct}% of the draws; n/a where a cell has fewer than twice as many true episodes). On the "
+        "truth's own scenes the bar can be higher or lower: which scenes a world model starts from matters.",
     ]
     lines += ["", "| policy | task | WPE ± SE | true ± SE |", "|---|---|---|---|"]
     for p in result.policies:

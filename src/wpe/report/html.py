@@ -190,7 +190,8 @@ def _metrics(result: Agreement) -> str:
         "regret@1 at half count), what a perfect world model with as many rollouts would score on average; "
         f"and what a perfect world model with the WPE's {_e(n)} rollouts per cell would score: the mean over "
         f"draws of {_e(n)} true episodes per cell against the others, with the central {pct}% of the draws "
-        "(n/a where a cell has fewer than twice as many true episodes)."
+        "(n/a where a cell has fewer than twice as many true episodes); on the truth's own scenes the bar "
+        "can be higher or lower."
     )
     head = ["scope", *(_e(LABELS.get(m, m)) for m in METRICS)]
     return "<h2>Agreement</h2>" + _table(head, rows, note, attrs)

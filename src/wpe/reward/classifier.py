@@ -5,8 +5,8 @@ with its difference from the first frame (what the robot changed matters, the st
 scene does not), go through a shared 3-stage strided CNN whose flattened map keeps
 *where* things are. A learned position per frame is added; a query made from the task
 embedding attends over the K frame features, and an MLP on [pooled, task] gives a logit.
-Training shifts each video by a few random pixels (all frames together), so the network cannot
-learn a scene's exact layout instead of its outcome.
+Training shifts each video by a few random pixels (all frames together): a regulariser, since
+without it the network overfits its few hundred training videos within ~100 steps.
 
 Calibration: one temperature T fitted on validation logits (NLL with Platt's smoothed
 targets, grid over log T).
