@@ -38,26 +38,40 @@ def test_full_count_correction_matches_a_second_measurement():
     # The ceiling from one truth of n episodes per cell, against the agreement of two independent
     # truths of n episodes each (what a perfect world model with n rollouts would get).
     rng = np.random.default_rng(0)
-    tasks, policies, n, reps = 5, 7, 8, 30
-    got, want = {"pearson": [], "spearman": [], "mae": []}, {"pearson": [], "spearman": [], "mae": []}
-    for rep in range(reps):
-        p = rng.beta(0.7, 0.7, size=(tasks, policies))
-        cells = [[(rng.random(n) < p[i, j]).astype(float) for j in range(policies)] for i in range(tasks)]
-        _, pooled = noise_ceiling(cells, n_splits=50, n_boot=2, seed=rep)
-        first, second = ((rng.random((1, tasks, policies, n)) < p[None, ..., None]).mean(-1) for _ in range(2))
-        _, reference, _ = all_metrics(first, second)
-        for m in got:
-            got[m].append(pooled[m].value)
-            want[m].append(reference[m][0])
+    n, reps = 8, 30
+    got, want, _, _ = _against_simulated(
+        rng, reps, n, (n, n), lambda cells, rep: noise_ceiling(cells, n_splits=50, n_boot=2, seed=rep)
+    )
     assert np.mean(got["pearson"]) == pytest.approx(np.mean(want["pearson"]), abs=0.03)
     assert np.mean(got["spearman"]) == pytest.approx(np.mean(want["spearman"]), abs=0.03)
     assert np.mean(got["mae"]) == pytest.approx(np.mean(want["mae"]), rel=0.12)
     # Uncorrected, the halves' correlation is the reliability of half the episodes: clearly lower.
     half = [
-        all_metrics(*_halves_once(rng, rng.beta(0.7, 0.7, size=(tasks, policies)), n))[1]["pearson"][0]
+        all_metrics(*_halves_once(rng, rng.beta(0.7, 0.7, size=(TASKS, POLICIES)), n))[1]["pearson"][0]
         for _ in range(reps)
     ]
     assert np.mean(half) < np.mean(want["pearson"]) - 0.05
+
+
+TASKS, POLICIES = 5, 7
+
+
+def _against_simulated(rng, reps: int, n: int, sizes: tuple[int, int], ceiling):
+    """Per metric, over ``reps`` sets of random true rates (TASKS x POLICIES cells): the pooled
+    value of ``ceiling(cells, rep)`` from a truth of n episodes per cell, and the agreement of two
+    independent measurements of ``sizes`` episodes per cell. Also the last set's cells and ceiling."""
+    got: dict[str, list[float]] = {}
+    want: dict[str, list[float]] = {}
+    for rep in range(reps):
+        p = rng.beta(0.7, 0.7, size=(TASKS, POLICIES))
+        cells = [[(rng.random(n) < p[i, j]).astype(float) for j in range(POLICIES)] for i in range(TASKS)]
+        _, pooled = ceiling(cells, rep)
+        first, second = ((rng.random((1, TASKS, POLICIES, s)) < p[None, ..., None]).mean(-1) for s in sizes)
+        _, reference, _ = all_metrics(first, second)
+        for m in pooled:
+            got.setdefault(m, []).append(pooled[m].value)
+            want.setdefault(m, []).append(reference[m][0])
+    return got, want, cells, pooled
 
 
 def _halves_once(rng, p: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
@@ -112,18 +126,10 @@ def test_rollout_ceiling_matches_a_perfect_model_with_that_many_rollouts():
     # A perfect world model is a second measurement of each cell with k episodes; against the
     # other n - k true episodes it scores what rollout_ceiling estimates from the truth alone.
     rng = np.random.default_rng(3)
-    tasks, policies, n, k, reps = 5, 7, 24, 4, 30
-    got, want = {"spearman": [], "mae": [], "mmrv": []}, {"spearman": [], "mae": [], "mmrv": []}
-    for rep in range(reps):
-        p = rng.beta(0.7, 0.7, size=(tasks, policies))
-        cells = [[(rng.random(n) < p[i, j]).astype(float) for j in range(policies)] for i in range(tasks)]
-        _, pooled = rollout_ceiling(cells, [[k] * policies] * tasks, n_draws=50, seed=rep)
-        model = (rng.random((1, tasks, policies, k)) < p[None, ..., None]).mean(-1)
-        truth = (rng.random((1, tasks, policies, n - k)) < p[None, ..., None]).mean(-1)
-        _, reference, _ = all_metrics(model, truth)
-        for m in got:
-            got[m].append(pooled[m].value)
-            want[m].append(reference[m][0])
+    n, k, reps = 24, 4, 30
+    got, want, cells, pooled = _against_simulated(
+        rng, reps, n, (k, n - k), lambda c, rep: rollout_ceiling(c, [[k] * POLICIES] * TASKS, n_draws=50, seed=rep)
+    )
     assert np.mean(got["spearman"]) == pytest.approx(np.mean(want["spearman"]), abs=0.04)
     assert np.mean(got["mae"]) == pytest.approx(np.mean(want["mae"]), rel=0.1)
     assert np.mean(got["mmrv"]) == pytest.approx(np.mean(want["mmrv"]), abs=0.02)
