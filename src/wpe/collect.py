@@ -7,11 +7,9 @@ skips committed episodes, so a killed collection resumes where it stopped.
 
 from __future__ import annotations
 
-import multiprocessing as mp
-import os
-import threading
+import contextlib
 import time
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures import as_completed
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -22,6 +20,7 @@ from wpe.data.dataset import DatasetInfo, EpisodeRecord
 from wpe.data.episode import Episode
 from wpe.data.native import NativeDataset, NativeWriter, write_episode_files
 from wpe.errors import WpeError
+from wpe.processes import worker_pool
 
 
 @dataclass(frozen=True)
@@ -186,21 +185,6 @@ class _Worker:
         return record, time.perf_counter() - start
 
 
-def _exit_with_parent(parent_pid: int, interval_s: float = 0.5) -> None:
-    """Worker initializer: a daemon thread ends this process once its parent is gone.
-
-    A parent killed by SIGKILL (or SIGTERM, which Python does not turn into an exception)
-    runs no cleanup, and the pool's workers would live on holding their simulators."""
-
-    def watch() -> None:
-        while True:
-            if os.getppid() != parent_pid:
-                os._exit(1)
-            time.sleep(interval_s)
-
-    threading.Thread(target=watch, name="exit-with-parent", daemon=True).start()
-
-
 def _dataset_info(cfg: CollectConfig) -> DatasetInfo:
     sim = make_sim(cfg, cfg.tasks[0])
     try:
@@ -228,34 +212,23 @@ def collect(cfg: CollectConfig, out: str | Path, progress: bool = True) -> Colle
     frames, seconds = 0, []
     args = [(cfg, j, str(out)) for j in todo]
     bar = tqdm(total=len(todo), desc="collect", unit="ep", disable=not progress)
-    pool = None
-    if cfg.workers <= 1:
-        results = map(_Worker.run, args)
-    else:
-        # spawn: forking a process that holds an EGL context is not safe. A worker that dies
-        # (a simulator crash) raises BrokenProcessPool here instead of hanging the parent.
-        pool = ProcessPoolExecutor(
-            cfg.workers, mp_context=mp.get_context("spawn"), initializer=_exit_with_parent, initargs=(os.getpid(),)
-        )
-        results = (f.result() for f in as_completed([pool.submit(_Worker.run, a) for a in args]))
-    failed = True
-    try:
-        for record, secs in results:
-            writer.commit(record)
-            frames += record.length
-            seconds.append(secs)
-            bar.update(1)
-            bar.set_postfix(fps=f"{frames / (time.perf_counter() - start):.0f}")
-        failed = False
-    finally:
-        bar.close()
-        if pool is not None:
-            if failed:  # an error or Ctrl-C: do not wait for episodes nobody will commit
-                for proc in list((getattr(pool, "_processes", None) or {}).values()):
-                    proc.terminate()
-            pool.shutdown(wait=True, cancel_futures=True)
-        for sim in _Worker.sims.values():
-            sim.close()
-        _Worker.sims.clear()
+    with contextlib.ExitStack() as stack:
+        if cfg.workers <= 1:
+            results = map(_Worker.run, args)
+        else:
+            pool = stack.enter_context(worker_pool(cfg.workers))
+            results = (f.result() for f in as_completed([pool.submit(_Worker.run, a) for a in args]))
+        try:
+            for record, secs in results:
+                writer.commit(record)
+                frames += record.length
+                seconds.append(secs)
+                bar.update(1)
+                bar.set_postfix(fps=f"{frames / (time.perf_counter() - start):.0f}")
+        finally:
+            bar.close()
+            for sim in _Worker.sims.values():
+                sim.close()
+            _Worker.sims.clear()
     dataset = writer.finalize()
     return CollectResult(dataset, len(todo), len(jobs) - len(todo), frames, time.perf_counter() - start, seconds)

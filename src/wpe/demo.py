@@ -17,6 +17,7 @@ from pathlib import Path
 from wpe.evaluation.evaluate import SIM_REWARD, EvalConfig, evaluate
 from wpe.evaluation.store import EpisodeKey, EpisodeResult, ResultStore
 from wpe.policies.suite import SUITE_DIR, SuiteError
+from wpe.processes import resolve_workers
 from wpe.suite import Suite
 
 RUN_ID = "demo"
@@ -49,6 +50,34 @@ def load_truth(suite: Suite, store: ResultStore, specs: dict[str, str], tasks: t
     return added
 
 
+def demo_configs(
+    suite: Suite,
+    specs: dict[str, str],
+    tasks: tuple[str, ...],
+    episodes: int = 4,
+    batch_size: int = 14,
+    device: str = "auto",
+    workers: int | None = None,
+) -> tuple[EvalConfig, EvalConfig]:
+    """The demo's two evaluations of the policies ``specs`` (`Suite.specs`): the true one in
+    Meta-World (the suite's number of true episodes) and the WPE one, ``episodes`` rollouts per cell
+    in the suite's world model, in ``workers`` processes (None: `resolve_workers`'s choice)."""
+    common = dict(
+        policies=tuple(specs.values()),
+        tasks=tasks,
+        seed=suite.seed,
+        max_steps=suite.max_steps,
+        run_id=RUN_ID,
+        batch_size=batch_size,
+        device=device,
+        workers=resolve_workers(workers, device),
+    )
+    return (
+        EvalConfig(**common, env="metaworld", episodes=suite.true_episodes),
+        EvalConfig(**common, env=suite.env, reward=suite.reward, episodes=episodes),
+    )
+
+
 def run_demo(
     out: str | Path,
     episodes: int = 4,
@@ -59,8 +88,10 @@ def run_demo(
     suite_dir: str | Path = SUITE_DIR,
     progress: bool = True,
     device: str = "auto",
+    workers: int | None = None,
 ) -> dict:
-    """Evaluate the suite's policies in its world model and write ``out/report.html``."""
+    """Evaluate the suite's policies in its world model and write ``out/report.html``, in
+    ``workers`` processes (None: `resolve_workers`'s choice for ``device``)."""
     from wpe.evaluation.agreement import agreement, format_table, write_table
     from wpe.io import write_json
     from wpe.report import write_report
@@ -72,15 +103,7 @@ def run_demo(
     specs = suite.specs(policies)
     out = Path(out)
     store_path = out / "results.db"
-    common = dict(
-        policies=tuple(specs.values()),
-        tasks=tuple(tasks),
-        seed=suite.seed,
-        max_steps=suite.max_steps,
-        run_id=RUN_ID,
-        batch_size=batch_size,
-        device=device,
-    )
+    true_cfg, wpe_cfg = demo_configs(suite, specs, tuple(tasks), episodes, batch_size, device, workers)
     with ResultStore(store_path) as store:
         # Shipped and measured truth share keys: mixing them in one store would pass one off as the other.
         truth = store.results(env="metaworld", reward=SIM_REWARD, run_id=RUN_ID)
@@ -94,9 +117,9 @@ def run_demo(
         if not verify_truth:
             load_truth(suite, store, specs, tuple(tasks))
     if verify_truth:
-        evaluate(EvalConfig(**common, env="metaworld", episodes=suite.true_episodes), store_path, progress)
+        evaluate(true_cfg, store_path, progress)
     wpe_env = suite.env
-    summary = evaluate(EvalConfig(**common, env=wpe_env, reward=suite.reward, episodes=episodes), store_path, progress)
+    summary = evaluate(wpe_cfg, store_path, progress)
     cells = {(p, t) for p in specs.values() for t in tasks}  # a store may hold cells of earlier calls
     with ResultStore(store_path) as store:
         wpe = {c: x for c, x in store.outcomes(wpe_env, suite.reward, RUN_ID).items() if c in cells}
@@ -108,5 +131,9 @@ def run_demo(
         out, [store_path], wpe_env, suite.reward, run_id=RUN_ID, title="wpe demo: metaworld-5 policy family"
     )
     print(format_table(result))
-    print(f"world-model episodes run now: {summary.ran} in {summary.seconds:.0f} s; report: {report}")
+    print(
+        f"world-model episodes run now: {summary.ran} in {summary.seconds:.0f} s"
+        + (f" by {summary.workers} processes" if summary.workers > 1 else "")
+        + f"; report: {report}"
+    )
     return {"report": str(report), "agreement": result.to_dict(), "seconds": summary.seconds}

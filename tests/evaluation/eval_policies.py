@@ -3,6 +3,10 @@ in each way a real policy can."""
 
 from __future__ import annotations
 
+import os
+import time
+from pathlib import Path
+
 import numpy as np
 
 
@@ -61,3 +65,28 @@ class Press:
 
 def press(even_only: bool = False) -> Press:
     return Press(even_only)
+
+
+def slow(seconds: float = 0.2):
+    """`brightness`, after waiting ``seconds`` per call: batches long enough that the worker
+    processes of one evaluation are all running before the first of them could take every batch."""
+    inner = brightness()
+
+    def act(frames: np.ndarray, instruction: str, state: np.ndarray | None = None) -> np.ndarray:
+        time.sleep(seconds)
+        return inner(frames, instruction, state)
+
+    return act
+
+
+def first_process_only(marker: str, seconds: float = 1.0):
+    """`slow` in the first process that builds it (the one that creates ``marker``, a file path);
+    in any other process building it fails."""
+    path = Path(marker)
+    try:
+        with path.open("x") as f:
+            f.write(str(os.getpid()))
+    except FileExistsError:
+        if path.read_text() != str(os.getpid()):
+            raise RuntimeError(f"{marker}: another process holds this policy") from None
+    return slow(float(seconds))

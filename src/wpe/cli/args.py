@@ -10,6 +10,7 @@ from pathlib import Path
 from typing import Any, TypeVar
 
 from wpe.errors import WpeError
+from wpe.processes import MAX_AUTO_WORKERS
 from wpe.rollout.config import SamplerConfig
 from wpe.torch_utils import DEVICE_HELP
 
@@ -34,6 +35,25 @@ def comma_list(cast: Callable[[str], Any] = str) -> Callable[[str], tuple]:
 def add_device_arg(parser: argparse.ArgumentParser | argparse._ArgumentGroup, default: str = "auto") -> None:
     """``--device``, the one device rule of every command (`wpe.torch_utils.resolve_device`)."""
     parser.add_argument("--device", default=default, help=f"{DEVICE_HELP} (default {default})")
+
+
+def add_workers_arg(parser: argparse.ArgumentParser | argparse._ArgumentGroup, default: str = "1") -> None:
+    """``--workers N|auto`` (`wpe.processes.resolve_workers` reads it back; auto is None)."""
+
+    def parse(text: str) -> int | None:
+        if text == "auto":
+            return None
+        if text.isdigit() and int(text) >= 1:
+            return int(text)
+        raise argparse.ArgumentTypeError(f"expected a count >= 1 or 'auto', got '{text}'")
+
+    parser.add_argument(
+        "--workers",
+        type=parse,
+        default=parse(default),
+        help="processes that split the episodes, each with an equal share of the CPU threads; auto: on a "
+        f"CPU one per thread of torch's pool, up to {MAX_AUTO_WORKERS}, on a GPU one (default {default})",
+    )
 
 
 SAMPLER = "sampler."  # argparse dest prefix of the SamplerConfig flags

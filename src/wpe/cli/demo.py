@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from wpe.cli.args import add_device_arg, comma_list
+from wpe.cli.args import add_device_arg, add_workers_arg, comma_list
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -21,6 +21,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--suite", help="suite directory (default: the repository's artifacts/metaworld-5)")
     add_device_arg(p)  # the world model, BC policies and the reward classifier
+    add_workers_arg(p, default="auto")
     p.set_defaults(func=run)
 
     r = sub.add_parser("reproduce", help="rebuild every artifact of the metaworld-5 suite from nothing (resumable)")
@@ -43,6 +44,7 @@ def run(args: argparse.Namespace) -> int:
         args.batch_size,
         args.suite or SUITE_DIR,
         device=args.device,
+        workers=args.workers,
     )
     return 0
 

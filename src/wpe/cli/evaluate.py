@@ -12,6 +12,7 @@ from typing import Any
 from wpe.cli.args import (
     add_device_arg,
     add_sampler_args,
+    add_workers_arg,
     comma_list,
     config_from_args,
     sampler_config,
@@ -55,6 +56,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     e.add_argument("--seed", type=int, default=d.seed, help="episode i starts from scene seed + i")
     e.add_argument("--max-steps", type=int, default=d.max_steps, help="raw simulator steps per episode")
     e.add_argument("--batch-size", type=int, default=d.batch_size, help="rollouts advanced together")
+    add_workers_arg(e)
     e.add_argument("--shard", help="i/n: run this share of the plan (default under torchrun: RANK/WORLD_SIZE)")
     e.add_argument(
         "--retry-errors",
@@ -173,6 +175,7 @@ def _torchrun_shard() -> str | None:
 
 def run_evaluate(args: argparse.Namespace) -> int:
     from wpe.evaluation.evaluate import evaluate
+    from wpe.processes import resolve_workers
 
     tasks = args.tasks
     if not tasks and args.starts:
@@ -190,11 +193,13 @@ def run_evaluate(args: argparse.Namespace) -> int:
         save_videos=not args.no_videos,
         sampler=sampler_config(args),
         reward_options=judge_options(args),
+        workers=resolve_workers(args.workers, args.device),
     )
     summary = evaluate(cfg, args.store)
     print(summary.table())
     print(
         f"ran {summary.ran} episodes in {summary.seconds:.1f} s"
+        + (f" by {summary.workers} processes" if summary.workers > 1 else "")
         + (f" ({summary.samples} of them extra world-model samples)" if summary.samples else "")
         + (f" ({summary.rejudged} re-judged from their stored videos)" if summary.rejudged else "")
         + f"; errors {summary.errors}"

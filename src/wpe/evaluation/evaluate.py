@@ -32,7 +32,8 @@ import hashlib
 import re
 import time
 from collections.abc import Iterable, Iterator
-from dataclasses import asdict, dataclass, field
+from concurrent.futures import FIRST_EXCEPTION, wait
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -103,15 +104,17 @@ class EvalConfig:
     # sampling noise, stored apart to measure the world model's disagreement. Not a setting of the
     # run: raising it later adds the missing samples and re-runs nothing.
     samples: int = 1
+    # Processes on this machine that split the episodes, batch by batch, each with its share of
+    # torch's CPU threads (`evaluate`). On a CPU, single-threaded processes outrun one process's
+    # thread pool, which the small kernels of a rollout leave idle much of the time.
+    workers: int = 1
 
     def __post_init__(self) -> None:
         if not self.policies or not self.tasks:
             raise EvaluationError("evaluation needs at least one policy and one task")
-        if self.episodes < 1 or self.batch_size < 1 or self.history < 1 or self.samples < 1:
-            raise EvaluationError(
-                "episodes, batch_size, history and samples must be >= 1, got "
-                f"{self.episodes}, {self.batch_size}, {self.history}, {self.samples}"
-            )
+        for name in ("episodes", "batch_size", "history", "samples", "workers"):
+            if getattr(self, name) < 1:
+                raise EvaluationError(f"{name} must be >= 1, got {getattr(self, name)}")
         if self.env != "metaworld" and not (self.env.startswith(WORLD_MODEL) and len(self.env) > len(WORLD_MODEL)):
             raise EvaluationError(f"env must be 'metaworld' or 'worldmodel:RUN', got {self.env!r}")
         if self.env != "metaworld" and self.reward == SIM_REWARD:
@@ -155,6 +158,9 @@ class Summary:
     error_reasons: dict[str, int] = field(default_factory=dict)
     rejudged: int = 0  # of ``ran``, reward errors judged again from their stored video, not re-rolled
     samples: int = 0  # of ``ran``, extra world-model samples (not in ``estimates``)
+    # Episodes left to another live evaluation of the store that claimed them, by holder.
+    elsewhere: dict[str, int] = field(default_factory=dict)
+    workers: int = 1  # processes that ran episodes
 
     def table(self) -> str:
         lines = [
@@ -201,6 +207,63 @@ def sample_seed(seed: int, sample: int) -> int:
     return seed if sample == 0 else int(np.random.SeedSequence([seed, sample]).generate_state(1)[0])
 
 
+def policy_keys(specs: Iterable[str]) -> dict[str, str]:
+    """Store key -> spec of each policy. Keys are policy identities (specs without client-only
+    options such as ?timeout=, so changing one resumes a run) scrubbed of credentials."""
+    from wpe.policies.factory import policy_identity
+
+    keys: dict[str, str] = {}
+    for spec in specs:
+        key = scrub_spec(policy_identity(spec))
+        if keys.setdefault(key, spec) != spec:
+            raise EvaluationError(
+                f"two policy specs differ only in credentials or client-only options and would share results: {key}"
+            )
+    return keys
+
+
+def planned_episodes(cfg: EvalConfig) -> list[tuple[EpisodeKey, int]]:
+    """The (key, episode index) pairs an evaluation runs: its grid, or its shard of the grid."""
+    entries = plan_grid(cfg.run_id, list(policy_keys(cfg.policies)), cfg.tasks, cfg.seeds, cfg.env, cfg.reward)
+    return list(select_shard(entries, cfg.shard)) if cfg.shard else entries
+
+
+def pending_episodes(
+    cfg: EvalConfig, store: ResultStore, plan: list[tuple[EpisodeKey, int]]
+) -> list[tuple[EpisodeKey, int, int]]:
+    """What is left to run of ``plan`` (`planned_episodes`, planned in the store), as (key, index,
+    sample): the episodes (sample 0) first, then each extra sample of every planned start."""
+    mine = {key for key, _ in plan}
+    return [
+        (k, i, s) for s in range(cfg.samples) for k, i in store.pending(cfg.run_id, cfg.retry_errors, s) if k in mine
+    ]
+
+
+def batches(
+    pending: list[tuple[EpisodeKey, int, int]], batch_size: int
+) -> Iterator[tuple[str, int, list[tuple[EpisodeKey, int]]]]:
+    """The batches ``pending`` (`pending_episodes`) runs in, as (task, sample, entries): one task and
+    sample each (a Meta-World env holds one scene per rollout; the episodes batch as they would
+    without extra samples), near-equal in size, at most ``batch_size``."""
+    groups: dict[tuple[int, str], list[tuple[EpisodeKey, int]]] = {}
+    for key, index, sample in pending:
+        groups.setdefault((sample, key.task), []).append((key, index))
+    for (sample, task), entries in groups.items():
+        count = -(-len(entries) // batch_size)
+        for part in np.array_split(np.arange(len(entries)), count):
+            yield task, sample, [entries[j] for j in part]
+
+
+def estimates(cfg: EvalConfig, store: ResultStore) -> dict[tuple[str, str], SuccessEstimate]:
+    """Per (policy, task), over exactly the planned episodes (a store may hold more seeds)."""
+    planned = {key for key, _ in planned_episodes(cfg)}
+    cells: dict[tuple[str, str], list[float | None]] = {}
+    for r in store.results(run_id=cfg.run_id, env=cfg.env, reward=cfg.reward):
+        if r.key in planned:
+            cells.setdefault((r.key.policy, r.key.task), []).append(r.outcome)
+    return {cell: success_rate(x) for cell, x in cells.items()}
+
+
 class Evaluator:
     """Runs the pending episodes of an `EvalConfig` into a results store."""
 
@@ -233,27 +296,14 @@ class Evaluator:
 
             self._reward = make_reward(cfg.reward, str(self.device), **cfg.reward_options)
             self._judges_mp4 = (vlm_protocol(cfg.reward) or ("",))[0] == PAPER
-        # Store keys hold policy identities (specs without client-only options such as ?timeout=,
-        # so changing one resumes a run) scrubbed of credentials; policies are built from the raw specs,
-        # their weights on the evaluation's device unless a spec names one.
-        from wpe.policies.factory import policy_identity
-
-        self._specs: dict[str, str] = {}
-        for spec in cfg.policies:
-            key = scrub_spec(policy_identity(spec))
-            if self._specs.setdefault(key, spec) != spec:
-                raise EvaluationError(
-                    f"two policy specs differ only in credentials or client-only options and would share results: {key}"
-                )
+        # Policies are built from the raw specs, their weights on the evaluation's device unless a
+        # spec names one.
+        self._specs = policy_keys(cfg.policies)
+        for spec in self._specs.values():
             self._make_policy(spec, cfg.seed).close()  # fail now, not hours later
 
     def _make_policy(self, spec: str, seed: int) -> Policy:
         return make_policy(spec, action_dim=self.action_dim, seed=seed, device=str(self.device))
-
-    def plan(self) -> list[tuple[EpisodeKey, int]]:
-        c = self.cfg
-        entries = plan_grid(c.run_id, list(self._specs), c.tasks, c.seeds, c.env, c.reward)  # keys: identities
-        return list(select_shard(entries, c.shard)) if c.shard else entries
 
     # --- environments ----------------------------------------------------------------------
 
@@ -539,14 +589,10 @@ class Evaluator:
             self.settings(),
             defaults={**({**asdict(SamplerConfig()), "starts": None} if self._wm else {}), "device": "cpu"},
         )
-        plan = self.plan()
+        plan = planned_episodes(self.cfg)
         self.store.plan(plan)
-        mine = {key for key, _ in plan}
-        run_id, retry = self.cfg.run_id, self.cfg.retry_errors
-        # The episodes (sample 0) first, then each extra sample of every planned start.
-        pending = [
-            (k, i, s) for s in range(self.cfg.samples) for k, i in self.store.pending(run_id, retry, s) if k in mine
-        ]
+        pending = pending_episodes(self.cfg, self.store, plan)
+        run_id = self.cfg.run_id
         # Retried reward errors with a stored video are judged again from it: the rollout finished.
         stored: dict[tuple[EpisodeKey, int], EpisodeResult] = {}
         if pending:
@@ -575,18 +621,18 @@ class Evaluator:
                     bar.update()
         finally:
             self.store.release_claims()
-        if elsewhere:
-            _note_elsewhere(self.store.path, self.cfg.run_id, elsewhere)
         return Summary(
             self.cfg.env,
             scrub_spec(self.cfg.reward),
-            self.estimates(),
+            estimates(self.cfg, self.store),
             ran,
             errors,
             time.perf_counter() - start,
             reasons,
             rejudged=len(rejudge),
             samples=samples,
+            elsewhere=elsewhere,
+            workers=int(ran > 0),
         )
 
     def _claimed(
@@ -613,32 +659,9 @@ class Evaluator:
         for row in rejudge:
             if claim([(row.key, row.episode_index)], row.sample):
                 yield self.rejudge(row)
-        for task, sample, batch in self._batches(pending):
+        for task, sample, batch in batches(pending, self.cfg.batch_size):
             if claimed := claim(batch, sample):
                 yield from self.run_batch(task, claimed, sample)
-
-    def _batches(
-        self, pending: list[tuple[EpisodeKey, int, int]]
-    ) -> Iterable[tuple[str, int, list[tuple[EpisodeKey, int]]]]:
-        """Batches of one task and sample each (a Meta-World env holds one scene per rollout; the
-        episodes batch as they would without extra samples), near-equal in size."""
-        groups: dict[tuple[int, str], list[tuple[EpisodeKey, int]]] = {}
-        for key, index, sample in pending:
-            groups.setdefault((sample, key.task), []).append((key, index))
-        for (sample, task), entries in groups.items():
-            count = -(-len(entries) // self.cfg.batch_size)
-            for part in np.array_split(np.arange(len(entries)), count):
-                yield task, sample, [entries[j] for j in part]
-
-    def estimates(self) -> dict[tuple[str, str], SuccessEstimate]:
-        """Per (policy, task), over exactly the planned episodes (a store may hold more seeds)."""
-        c = self.cfg
-        planned = {key for key, _ in self.plan()}
-        cells: dict[tuple[str, str], list[float | None]] = {}
-        for r in self.store.results(run_id=c.run_id, env=c.env, reward=c.reward):
-            if r.key in planned:
-                cells.setdefault((r.key.policy, r.key.task), []).append(r.outcome)
-        return {cell: success_rate(x) for cell, x in cells.items()}
 
     def close(self, finished: bool = True) -> None:
         """Release simulators and the reward model; a finished run also completes its recorded dataset
@@ -666,8 +689,22 @@ def _note_elsewhere(store: Path, run_id: str, elsewhere: dict[str, int]) -> None
 
 
 def evaluate(cfg: EvalConfig, store_path: str | Path, progress: bool = True) -> Summary:
-    """Run (or finish) an evaluation into the store at ``store_path``; returns its summary."""
-    with ResultStore(store_path) as store:
+    """Run (or finish) an evaluation into the store at ``store_path``; returns its summary. With
+    ``cfg.workers`` N > 1, spawned processes run it together (`_in_workers`)."""
+    summary = _in_workers(cfg, store_path, progress) if cfg.workers > 1 else _in_process(cfg, store_path, progress)[0]
+    if summary.elsewhere:
+        _note_elsewhere(Path(store_path), cfg.run_id, summary.elsewhere)
+    return summary
+
+
+def _in_process(
+    cfg: EvalConfig, store_path: str | Path, progress: bool, threads: int | None = None
+) -> tuple[Summary, str]:
+    """This process's evaluation of the store, on ``threads`` torch threads (None: as they are):
+    its summary and its name as a holder of claims."""
+    from wpe.torch_utils import torch_threads
+
+    with torch_threads(threads), ResultStore(store_path) as store:
         evaluator = Evaluator(cfg, store, progress)
         try:
             summary = evaluator.run()
@@ -675,7 +712,66 @@ def evaluate(cfg: EvalConfig, store_path: str | Path, progress: bool = True) -> 
             evaluator.close(finished=False)
             raise
         evaluator.close()
-        return summary
+        return summary, store.holder
+
+
+def _in_workers(cfg: EvalConfig, store_path: str | Path, progress: bool) -> Summary:
+    """Run an evaluation in up to ``cfg.workers`` spawned processes, no more than it has batches
+    left (an idle worker would only take threads from the rest), each an evaluation of the same
+    store with an equal share of this process's torch threads: the store's claims split the
+    batches between them, and one progress bar follows the store. Started together, the workers
+    plan the same batches as one process would, so the episodes (and, where kernels do not depend
+    on the thread count, their every bit) are the same as one process's."""
+    import torch
+
+    from wpe.processes import worker_pool
+
+    start = time.perf_counter()
+    one = replace(cfg, workers=1)
+    with ResultStore(store_path) as store:
+        plan = planned_episodes(one)
+        store.plan(plan)
+        pending = pending_episodes(one, store, plan)
+        workers = min(cfg.workers, sum(1 for _ in batches(pending, cfg.batch_size)))
+        if workers < 2:
+            return _in_process(one, store_path, progress)[0]
+        threads = max(1, torch.get_num_threads() // workers)
+        total = len(pending)
+        with (
+            tqdm(total=total, desc=f"evaluate {cfg.env}", unit="ep", disable=not progress) as bar,
+            worker_pool(workers) as pool,
+        ):
+            futures = [pool.submit(_in_process, one, str(store_path), False, threads) for _ in range(workers)]
+            while True:
+                done, running = wait(futures, timeout=5.0, return_when=FIRST_EXCEPTION)  # a poll costs ~30 ms
+                bar.update(total - len(pending_episodes(one, store, plan)) - bar.n)
+                for f in done:
+                    f.result()  # a worker's error ends the others (`worker_pool`) and is raised here
+                if not running:
+                    break
+            parts = [f.result() for f in futures]
+        holders = {holder for _, holder in parts}
+        elsewhere: dict[str, int] = {}
+        reasons: dict[str, int] = {}
+        for s, _ in parts:
+            for holder, n in s.elsewhere.items():
+                if holder not in holders:
+                    elsewhere[holder] = max(elsewhere.get(holder, 0), n)
+            for reason, n in s.error_reasons.items():
+                reasons[reason] = reasons.get(reason, 0) + n
+        return Summary(
+            cfg.env,
+            scrub_spec(cfg.reward),
+            estimates(one, store),
+            sum(s.ran for s, _ in parts),
+            sum(s.errors for s, _ in parts),
+            time.perf_counter() - start,
+            reasons,
+            rejudged=sum(s.rejudged for s, _ in parts),
+            samples=sum(s.samples for s, _ in parts),
+            elsewhere=elsewhere,
+            workers=sum(s.workers for s, _ in parts),
+        )
 
 
 def rescore(

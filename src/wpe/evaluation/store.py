@@ -370,7 +370,7 @@ class ResultStore:
             for run_id in run_ids:
                 for r in self._db.execute(f"SELECT * FROM {claims} WHERE run_id = ?{pick}", (run_id, *params)):
                     if r["owner"] != self._owner and not self._stale(r, now, pid):
-                        held[EpisodeKey(*(r[c] for c in _KEY))] = f"pid {r['pid']} on {r['host']}"
+                        held[EpisodeKey(*(r[c] for c in _KEY))] = _holder(r["pid"], r["host"])
                 done |= self.done(run_id, include_errors=not retry_errors, sample=sample)
             mine = [(k, i) for k, i in entries if k not in done and k not in held]
             self._db.executemany(
@@ -388,6 +388,11 @@ class ResultStore:
             self._beat = threading.Thread(target=self._heartbeat, name="wpe-store-heartbeat", daemon=True)
             self._beat.start()
         return mine, others
+
+    @property
+    def holder(self) -> str:
+        """How `claim` names this process to the other evaluations of the store."""
+        return _holder(os.getpid(), self._host)
 
     def release_claims(self) -> None:
         """Give up this store object's claims (stored or not): a later run takes what is left."""
@@ -562,6 +567,10 @@ def pool_outcomes(results: Iterable[EpisodeResult]) -> dict[tuple[str, str], lis
     for key in sorted(seen, key=lambda k: (k.policy, k.task, k.run_id, k.seed)):
         out.setdefault((key.policy, key.task), []).append(seen[key])
     return out
+
+
+def _holder(pid: int, host: str) -> str:
+    return f"pid {pid} on {host}"
 
 
 def _alive(pid: int) -> bool:
