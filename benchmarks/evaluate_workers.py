@@ -15,13 +15,11 @@ small-batch kernels round differently with the thread count).
 from __future__ import annotations
 
 import argparse
-import platform
 import statistics
 import tempfile
 from pathlib import Path
 
-import torch
-
+from machine import machine
 from wpe.cli.args import comma_list
 from wpe.demo import demo_configs
 from wpe.evaluation.evaluate import evaluate
@@ -108,11 +106,7 @@ def main() -> None:
     write_json(
         args.out,
         {
-            "machine": {
-                "platform": platform.platform(),
-                "torch": torch.__version__,
-                "threads": torch.get_num_threads(),
-            },
+            "machine": machine(),
             "suite": str(args.suite.relative_to(REPO) if args.suite.resolve().is_relative_to(REPO) else args.suite),
             "tasks": list(args.tasks),
             "policies": list(specs),

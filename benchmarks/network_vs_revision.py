@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import argparse
 import importlib.util
-import platform
 import statistics
 import subprocess
 import sys
@@ -29,6 +28,7 @@ from pathlib import Path
 
 import torch
 
+from machine import machine
 from wpe.io import write_json
 from wpe.model.run import load_world_model
 from wpe.rollout.config import SamplerConfig
@@ -118,11 +118,7 @@ def main() -> None:
     write_json(
         args.out,
         {
-            "machine": {
-                "platform": platform.platform(),
-                "torch": torch.__version__,
-                "threads": torch.get_num_threads(),
-            },
+            "machine": machine(),
             "revision": subprocess.run(
                 ["git", "-C", str(REPO), "rev-parse", args.rev], capture_output=True, text=True
             ).stdout.strip(),

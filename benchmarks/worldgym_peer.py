@@ -27,7 +27,6 @@ from __future__ import annotations
 import argparse
 import importlib
 import json
-import platform
 import statistics
 import sys
 import time
@@ -38,6 +37,7 @@ from pathlib import Path
 
 import torch
 
+from machine import machine
 from wpe.io import write_json
 from wpe.model.diffusion import Diffusion, ScheduleConfig
 from wpe.model.dit import DiT
@@ -193,7 +193,7 @@ def main() -> None:
                 agreement[b] = same_noise_agreement(wm_mod, diffusion_mod, net, ours, start, actions, args)
 
     result = {
-        "machine": {"platform": platform.platform(), "torch": torch.__version__, "threads": torch.get_num_threads()},
+        "machine": machine(),
         "shape": {k: getattr(args, k) for k in ("dim", "depth", "heads", "channels", "latent", "window")},
         "rollout": {"start_frames": args.start, "new_frames": args.frames, "ddim_steps": 10, "horizon": 1},
         "rounds": args.rounds,
