@@ -49,6 +49,10 @@ def test_demo_on_a_subset_writes_the_report(tmp_path, capsys, four_gpus):
     assert len(result["cells"]) == 4
     html = (out / "report.html").read_text()
     assert "bc-3000" in html and "<video" in html
+    # The shipped classifier found none of its reach validation successes, and does find button presses.
+    blind = "Tasks the reward cannot judge (its own validation):\n\n- reach-v3: the classifier found 0 of its 12"
+    assert blind in printed and blind in (out / "agreement.md").read_text() and "- button-press-v3" not in printed
+    assert "<li>reach-v3: the classifier found 0 of its 12" in html
     # Resumable: a second run rolls nothing out again.
     assert main(args) == 0
     assert "episodes run now: 0" in capsys.readouterr().out

@@ -93,6 +93,7 @@ def run_demo(
     """Evaluate the suite's policies in its world model and write ``out/report.html``, in
     ``workers`` processes (None: `resolve_workers`'s choice for ``device``)."""
     from wpe.evaluation.agreement import agreement, format_table, write_table
+    from wpe.evaluation.flags import blind_tasks
     from wpe.io import write_json
     from wpe.report import write_report
 
@@ -125,12 +126,13 @@ def run_demo(
         wpe = {c: x for c, x in store.outcomes(wpe_env, suite.reward, RUN_ID).items() if c in cells}
         true = {c: x for c, x in store.outcomes("metaworld", SIM_REWARD, RUN_ID).items() if c in cells}
     result = agreement(wpe, true)
-    write_table(result, out / "agreement.md")
+    notes = blind_tasks(suite.reward, result.tasks)
+    write_table(result, out / "agreement.md", notes)
     write_json(out / "agreement.json", result.to_dict())
     report = write_report(
         out, [store_path], wpe_env, suite.reward, run_id=RUN_ID, title="wpe demo: metaworld-5 policy family"
     )
-    print(format_table(result))
+    print(format_table(result, notes))
     print(
         f"world-model episodes run now: {summary.ran} in {summary.seconds:.0f} s"
         + (f" by {summary.workers} processes" if summary.workers > 1 else "")

@@ -22,6 +22,7 @@ from wpe.evaluation.flags import (
     FlagConfig,
     FlagsError,
     auroc,
+    blind_tasks,
     compute_flags,
     judge_threshold,
     score_flag,
@@ -55,11 +56,13 @@ def test_auroc_known_answers():
     assert estimate.low < 0.5 < estimate.high and p > 0.05
 
 
-def _classifier(path: Path, threshold: float) -> None:
-    """A classifier checkpoint (untrained weights) whose metadata holds ``threshold``."""
+def _classifier(path: Path, threshold: float, per_task: dict | None = None) -> None:
+    """A classifier checkpoint (untrained weights) whose metadata holds ``threshold`` and, if given,
+    validation rates ``per_task``."""
     net = VideoClassifier(n_tasks=1, frames=2, resolution=16, width=8)
     meta = {"format": FORMAT, "tasks": [TASK], "instructions": {}, "frames": 2, "resolution": 16, "width": 8,
-            "temperature": 1.0, "threshold": threshold, "bf16": False}  # fmt: skip
+            "temperature": 1.0, "threshold": threshold, "bf16": False,
+            "validation": {} if per_task is None else {"per_task": per_task}}  # fmt: skip
     save_file({k: v.contiguous() for k, v in net.state_dict().items()}, str(path), {META_KEY: json.dumps(meta)})
 
 
@@ -72,6 +75,38 @@ def test_judge_threshold(tmp_path):
     assert judge_threshold("sim")[0] is None
     threshold, why = judge_threshold(f"classifier:{tmp_path / 'missing.safetensors'}")
     assert threshold is None and "missing.safetensors" in why
+
+
+def test_blind_tasks_are_those_whose_validation_successes_the_classifier_missed(tmp_path, capsys):
+    per_task = {
+        TASK: {"positives": 12, "negatives": 100, "tpr": 0.0, "fpr": 0.01},
+        "push-v3": {"positives": 6, "negatives": 50, "tpr": 0.5, "fpr": 0.0},  # at the bar: not blind
+        "drawer-open-v3": {"positives": 0, "negatives": 50, "tpr": None, "fpr": 0.1},
+    }
+    _classifier(tmp_path / "c.safetensors", 0.5, per_task)
+    clf = f"classifier:{tmp_path / 'c.safetensors'}"
+    notes = blind_tasks(clf, [TASK, "push-v3", "drawer-open-v3", "pick-place-v3"])
+    assert len(notes) == 3 and notes[0].startswith(f"{TASK}: the classifier found 0 of its 12 validation successes")
+    assert notes[1].startswith("drawer-open-v3: the classifier's validation held no success")
+    assert notes[2].startswith("pick-place-v3: the classifier's validation held no success")
+    assert blind_tasks(clf, ["push-v3"], min_tpr=0.6)[0].startswith("push-v3: the classifier found 3 of its 6")
+    assert blind_tasks(VLM, [TASK]) == [] and blind_tasks("sim", [TASK]) == []
+    _classifier(tmp_path / "old.safetensors", 0.5)  # a checkpoint from before the per-task rates
+    assert "records no validation per task" in blind_tasks(f"classifier:{tmp_path / 'old.safetensors'}", [TASK])[0]
+    assert "missing.safetensors" in blind_tasks(f"classifier:{tmp_path / 'missing.safetensors'}", [TASK])[0]
+    # `wpe compare`, its agreement.md and the report say so under the agreement figures.
+    path, env = _store(tmp_path / "s", clf)
+    argv = ["compare", "--store", str(path), "--wpe-env", env, "--wpe-reward", clf, "--true-reward", "sim"]
+    assert main([*argv, "--n-boot", "10", "--out", str(tmp_path / "cmp")]) == 0
+    assert (
+        f"Tasks the reward cannot judge (its own validation):\n\n- {TASK}: the classifier found 0"
+        in capsys.readouterr().out
+    )
+    assert f"- {TASK}: the classifier found 0 of its 12" in (tmp_path / "cmp" / "agreement.md").read_text()
+    html = write_report(tmp_path / "report", [path], env, clf, run_id="r", n_boot=10).read_text()
+    assert f"cannot judge (its own validation):</p><ul><li>{TASK}: the classifier found 0 of its 12" in html
+    path, env = _store(tmp_path / "v")
+    assert "cannot judge" not in write_report(tmp_path / "vlm", [path], env, VLM, run_id="r", n_boot=10).read_text()
 
 
 def _run(tmp_path: Path) -> Path:

@@ -49,6 +49,19 @@ def test_trains_well_above_chance_on_held_out_episodes(trained):
     assert col["accuracy"]["value"] >= 0.8 and col["fpr"]["value"] <= 0.2, col
 
 
+def test_validation_is_recorded_per_task(trained):
+    """Per task, the decided validation successes and failures: together they are the pooled rates."""
+    v = ClassifierReward.load(trained[1]).meta["validation"]
+    per_task = v["per_task"]
+    assert sorted(per_task) == sorted(TASKS)
+    assert sum(t["positives"] for t in per_task.values()) == v["positives"]
+    assert sum(t["positives"] + t["negatives"] for t in per_task.values()) == v["episodes"]
+    found = sum(t["tpr"] * t["positives"] for t in per_task.values())
+    false_alarms = sum(t["fpr"] * t["negatives"] for t in per_task.values())
+    assert found == pytest.approx(v["tpr"] * v["positives"])
+    assert false_alarms == pytest.approx(v["fpr"] * (v["episodes"] - v["positives"]))
+
+
 def test_checkpoint_round_trip_and_config(trained):
     data, ckpt = trained
     r1, r2 = ClassifierReward.load(ckpt), ClassifierReward.load(ckpt)

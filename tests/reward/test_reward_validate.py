@@ -12,7 +12,7 @@ from reward_helpers import GREEN, RED, colour_video, episode, run_cli, write_dat
 from wpe.data import Episode
 from wpe.errors import DatasetError
 from wpe.reward import RewardModel, Verdict
-from wpe.reward.validate import agreement, validate_reward
+from wpe.reward.validate import agreement, format_table, validate_reward
 
 LABELS = [True, True, True, False, False, False, True, False, True, False]
 PREDS = [True, False, None, False, True, False, True, None, True, False]
@@ -65,8 +65,13 @@ def test_validate_dataset_on_a_tiny_fixed_set(tmp_path):
     assert (col["episodes_in_split"], col["unlabelled"], col["episodes"]) == (11, 1, 10)
     assert col["confusion"] == agreement(LABELS, PREDS)["confusion"] and col["accuracy"]["se"] == pytest.approx(1 / 9)
     # per task: t0 = episodes 0,2,4,6,8 -> correct 0,6,8, unknown 2; t1 = 1,3,5,7,9 -> correct 3,5,9, unknown 7
-    both = {"episodes": 5, "correct": 3, "unknown": 1}
-    assert col["per_task"] == {"t0": both, "t1": both}
+    # and its rates: t0 finds its 3 decided successes and calls its 1 failure a success, t1 the reverse
+    assert col["per_task"] == {
+        "t0": {"episodes": 5, "correct": 3, "unknown": 1, "tp": 3, "fn": 0, "tn": 0, "fp": 1, "tpr": 1.0, "fpr": 1.0},
+        "t1": {"episodes": 5, "correct": 3, "unknown": 1, "tp": 0, "fn": 1, "tn": 3, "fp": 0, "tpr": 0.0, "fpr": 0.0},
+    }
+    table = format_table(res).splitlines()
+    assert [line.split()[-3:] for line in table if "TPR / FPR" in line] == [["3/3", "/", "1/1"], ["0/1", "/", "0/3"]]
     assert json.loads(out.read_text())["columns"][0]["confusion"] == col["confusion"]
     assert [v["success"] for v in col["verdicts"]] == PREDS
     with pytest.raises(DatasetError, match="no episodes in split 'val'"):

@@ -229,15 +229,17 @@ def _outcomes(stores: list[str], env: str, reward: str, run_id: str | None) -> d
 
 def run_compare(args: argparse.Namespace) -> int:
     from wpe.evaluation.agreement import agreement, format_table, scatter_plot, write_table
+    from wpe.evaluation.flags import blind_tasks
     from wpe.io import write_json
 
     wpe = _outcomes(args.stores, args.wpe_env, args.wpe_reward, args.run_id)
     true = _outcomes(args.stores, args.true_env, args.true_reward, args.run_id)
     result = agreement(wpe, true, n_boot=args.n_boot)
-    print(format_table(result))
+    notes = blind_tasks(args.wpe_reward, result.tasks)
+    print(format_table(result, notes))
     if args.out:
         out = Path(args.out)
-        write_table(result, out / "agreement.md")
+        write_table(result, out / "agreement.md", notes)
         scatter_plot(result, out / "scatter.png", title=f"{args.wpe_env} vs {args.true_env}")
         write_json(out / "agreement.json", result.to_dict())
         print(f"wrote {out / 'agreement.md'}, {out / 'agreement.json'}, {out / 'scatter.png'}")

@@ -182,9 +182,9 @@ def metric_scopes(result: Agreement) -> list[tuple[str, dict[str, Estimate], dic
     return [*rows, ("pooled", result.pooled, result.ceiling, result.rollout_ceiling)]
 
 
-def format_table(result: Agreement) -> str:
+def format_table(result: Agreement, reward_notes: Sequence[str] = ()) -> str:
     """Markdown tables: metrics per task and pooled, each above its two ceilings, then every
-    policy's values and bias."""
+    policy's values and bias, then ``reward_notes`` (`wpe.evaluation.flags.blind_tasks`)."""
     pct = round(100 * result.confidence)
     lines = [
         f"Agreement of WPE with true values; [{pct}% bootstrap interval, "
@@ -216,11 +216,13 @@ def format_table(result: Agreement) -> str:
                          f"{result.true[k]:.3f} ± {result.true_se[k]:.3f} |")  # fmt: skip
     lines += ["", "| policy | bias (WPE - true) |", "|---|---|"]
     lines += [f"| {p} | {_fmt(e)} |" for p, e in result.bias_per_policy.items()]
+    if reward_notes:
+        lines += ["", "Tasks the reward cannot judge (its own validation):", "", *(f"- {n}" for n in reward_notes)]
     return "\n".join(lines) + "\n"
 
 
-def write_table(result: Agreement, path: str | Path) -> None:
-    write_bytes(path, format_table(result).encode())
+def write_table(result: Agreement, path: str | Path, reward_notes: Sequence[str] = ()) -> None:
+    write_bytes(path, format_table(result, reward_notes).encode())
 
 
 # An absolute or home path in a spec or message: a ``/`` (or ``~/``) after none of a word character,

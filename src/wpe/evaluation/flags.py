@@ -18,6 +18,10 @@ Flags of a world-model episode (sample 0, the rollout whose verdict counts):
   each world-model rollout stored (`wpe.evaluation.evaluate.rollout_file`); stores older than those
   records have none.
 
+Per task, for a classifier reward: whether its own validation found the task's successes at all
+(`blind_tasks`, from the per-task rates its checkpoint records). A pooled TPR can hide a task whose
+successes it never finds; there a rollout is judged a success only by a false alarm, whatever it shows.
+
 A flag's risk is the direction that should mean "less trust": -margin, disagreement, distance. Its
 AUROC is the chance that a rollout whose verdict is wrong (it differs from the paired true outcome:
 same policy, task and scene seed) has a higher risk than one whose verdict is right, ties counting
@@ -49,6 +53,7 @@ from wpe.evaluation.store import EpisodeKey, EpisodeResult, ResultStore
 from wpe.secrets import scrub_spec
 
 FLAGS = ("margin", "disagreement", "distance")
+MIN_TASK_TPR = 0.5  # below this validation TPR on a task, a classifier is called blind to it (`blind_tasks`)
 LABELS = {"margin": "judge margin", "disagreement": "sample disagreement", "distance": "action distance"}
 Start = tuple[str, str, int]  # (policy, task, seed)
 
@@ -233,6 +238,40 @@ def judge_threshold(reward: str) -> tuple[float | None, str]:
             return None, f"the classifier's threshold is unknown: {exc}"
         return threshold, f"classifier: |p - {threshold:.3f}|, its checkpoint's threshold"
     return None, f"reward {scrub_spec(reward)!r} gives no score to measure a margin on"
+
+
+# --- tasks the judge cannot see ----------------------------------------------------------
+
+
+def blind_tasks(reward: str, tasks: Sequence[str], min_tpr: float = MIN_TASK_TPR) -> list[str]:
+    """One note per task of ``tasks`` whose successes a classifier reward's own validation found less
+    often than ``min_tpr`` (or never saw): there the world model's values are the judge's, not the
+    world model's. Empty for rewards without a recorded validation (VLM judges, the simulator)."""
+    kind, _, arg = reward.partition(":")
+    if kind != "classifier":
+        return []
+    from wpe.reward.base import RewardError
+    from wpe.reward.classifier import ClassifierReward
+
+    try:
+        per_task = ClassifierReward.load(arg, "cpu").meta["validation"].get("per_task")  # only its metadata
+    except RewardError as exc:
+        return [f"the classifier's validation per task is unknown: {exc}"]
+    if per_task is None:
+        return ["the classifier's checkpoint records no validation per task (trained before wpe recorded it): "
+                "whether it sees each task's successes is unknown"]  # fmt: skip
+    notes = []
+    for task in tasks:
+        v = per_task.get(task)
+        if v is None or not v["positives"]:
+            notes.append(f"{task}: the classifier's validation held no success of it; whether it sees one is untested")
+        elif v["tpr"] < min_tpr:
+            found = round(v["tpr"] * v["positives"])
+            notes.append(
+                f"{task}: the classifier found {found} of its {v['positives']} validation successes (TPR "
+                f"{v['tpr']:.2f} < {min_tpr:g}); WPE values of this task say little about the world model"
+            )
+    return notes
 
 
 # --- action distance ------------------------------------------------------------------------

@@ -21,7 +21,7 @@ from wpe import __version__
 from wpe.evaluation.agreement import METRICS, Agreement, Estimate, agreement, display_spec, metric_scopes, scatter_plot
 from wpe.evaluation.calibrate import Calibrated, Calibration, CalibrationError, calibrate, paired_cells
 from wpe.evaluation.evaluate import SIM_REWARD
-from wpe.evaluation.flags import FLAGS, FlagConfig, Flags, FlagsError, compute_flags
+from wpe.evaluation.flags import FLAGS, FlagConfig, Flags, FlagsError, blind_tasks, compute_flags
 from wpe.evaluation.flags import LABELS as FLAG_LABELS
 from wpe.evaluation.stats import GROUP_SIZE
 from wpe.io import write_bytes
@@ -171,7 +171,7 @@ def _summary(result: Agreement) -> str:
     return "<h2>Policies</h2>" + _table(head, rows, note, attrs)
 
 
-def _metrics(result: Agreement) -> str:
+def _metrics(result: Agreement, reward_notes: Sequence[str]) -> str:
     scopes = metric_scopes(result)
     rows, attrs = [], []
     n = result.rollouts()
@@ -194,7 +194,9 @@ def _metrics(result: Agreement) -> str:
         "can be higher or lower."
     )
     head = ["scope", *(_e(LABELS.get(m, m)) for m in METRICS)]
-    return "<h2>Agreement</h2>" + _table(head, rows, note, attrs)
+    blind = "".join(f"<li>{_d(n)}</li>" for n in reward_notes)
+    blind = f'<p class="bad">Tasks the reward cannot judge (its own validation):</p><ul>{blind}</ul>' if blind else ""
+    return "<h2>Agreement</h2>" + _table(head, rows, note, attrs) + blind
 
 
 def _calibration(cal: Calibration | str) -> str:
@@ -416,7 +418,7 @@ def write_report(
         f"{len(result.tasks)} task(s). Written {datetime.now(UTC):%Y-%m-%d %H:%M} UTC by wpe {_e(__version__)}.</p>",
         _sources(result, [wpe, true]),
         _summary(result),
-        _metrics(result),
+        _metrics(result, blind_tasks(wpe_reward, result.tasks)),
         "<h2>WPE against true values</h2>",
         f'<img id="scatter" src="{_e(scatter.relative_to(out).as_posix())}" alt="WPE against true success rate, '
         'one panel per task, a marker per policy, grouped-SE error bars, y = x dashed">',

@@ -15,8 +15,9 @@ accuracy subject to validation FPR <= ``max_fpr`` (ties: the higher threshold), 
 judge errs towards "failure" rather than reporting successes that did not happen.
 
 Checkpoint: one safetensors file; the JSON config (task vocabulary, K, resolution,
-temperature, threshold, validation numbers) is its metadata, so weights and config are
-written together atomically and loading never unpickles.
+temperature, threshold, validation numbers, pooled and per task) is its metadata, so weights and
+config are written together atomically and loading never unpickles. The per-task rates say where
+the classifier cannot judge at all (`wpe.evaluation.flags.blind_tasks`).
 """
 
 from __future__ import annotations
@@ -138,6 +139,19 @@ def rates(pred: np.ndarray, labels: np.ndarray) -> dict[str, float | None]:
         "tpr": float(tp / pos) if pos else None,
         "fpr": float(fp / neg) if neg else 0.0,
     }
+
+
+def task_rates(pred: np.ndarray, labels: np.ndarray, task_ids: np.ndarray, tasks: Sequence[str]) -> dict[str, dict]:
+    """Per task: its validation successes and failures and the share of each the decision got right
+    (TPR, FPR): a pooled TPR can hide a task whose successes the classifier never sees."""
+    out = {}
+    for i, task in enumerate(tasks):
+        m = task_ids == i
+        if m.any():
+            r = rates(pred[m], labels[m])
+            out[task] = {"positives": int(labels[m].sum()), "negatives": int((~labels[m]).sum()),
+                         "tpr": r["tpr"], "fpr": r["fpr"]}  # fmt: skip
+    return out
 
 
 def choose_threshold(probs: np.ndarray, labels: np.ndarray, max_fpr: float) -> float:
@@ -286,6 +300,7 @@ def _train(
     threshold = choose_threshold(probs, labels, cfg.max_fpr)
     validation = {"episodes": len(val), "positives": int(labels.sum()), "loss": best_loss, "best_step": best_step}
     validation.update(rates(probs >= threshold, labels))
+    validation["per_task"] = task_rates(probs >= threshold, labels, tv.numpy(), list(vocab))
     meta = {
         "format": FORMAT,
         "version": 1,

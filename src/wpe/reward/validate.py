@@ -125,12 +125,20 @@ def validate_dataset(
             )
         bar.update(len(episodes))
     bar.close()
-    per_task: dict[str, dict[str, int]] = {}
-    for row in rows:
-        t = per_task.setdefault(row["task"], {"episodes": 0, "correct": 0, "unknown": 0})
-        t["episodes"] += 1
-        t["unknown"] += int(row["success"] is None)
-        t["correct"] += int(row["success"] is not None and row["success"] == row["label"])
+    per_task: dict[str, dict[str, Any]] = {}
+    for task in dict.fromkeys(row["task"] for row in rows):
+        mine = [row for row in rows if row["task"] == task]
+        labels = [row["label"] for row in mine]
+        preds = [row["success"] for row in mine]
+        a = agreement(labels, preds)
+        per_task[task] = {
+            "episodes": len(mine),
+            "correct": a["confusion"]["tp"] + a["confusion"]["tn"],
+            "unknown": a["unknown"],
+            **a["confusion"],
+            "tpr": a["tpr"]["value"],
+            "fpr": a["fpr"]["value"],
+        }
     return {
         "data": str(ds.path),
         "split": split,
@@ -170,6 +178,11 @@ def _rate(r: dict[str, Any]) -> str:
     return f"{r['value']:.3f}" + ("" if r["se"] is None else f" ± {r['se']:.3f}")
 
 
+def _task_rates(t: dict[str, Any]) -> str:
+    """Decided successes found and decided failures called successes, as counts: TP/(TP+FN) / FP/(FP+TN)."""
+    return f"{t['tp']}/{t['tp'] + t['fn']} / {t['fp']}/{t['fp'] + t['tn']}"
+
+
 def format_table(result: dict[str, Any]) -> str:
     cols = result["columns"]
     names = [Path(c["data"]).name or c["data"] for c in cols]
@@ -192,6 +205,10 @@ def format_table(result: dict[str, Any]) -> str:
         )
     )
     lines.append(line("unlabelled, skipped", [str(c["unlabelled"]) for c in cols]))
+    # Per task: a pooled TPR can hide a task whose successes are never found.
+    for task in dict.fromkeys(t for c in cols for t in c["per_task"]):
+        cells = [c["per_task"].get(task) for c in cols]
+        lines.append(line(f"{task[:12]} TPR / FPR", ["-" if t is None else _task_rates(t) for t in cells]))
     lines.append(f"unknowns: {result['unknown_rule']}")
     return "\n".join(lines)
 
