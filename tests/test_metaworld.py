@@ -112,6 +112,30 @@ def test_unknown_task_or_camera_lists_valid_names():
         ExpertPolicy("push-v9", noise=0.0, seed=0)
 
 
+def test_goal_marker_draws_the_goal_in_blue_and_changes_nothing_else():
+    """Reach's goal, a red dot by a red arm, is drawn as a blue sphere; the same actions from the
+    same seed give the same states, and outside the marker the same pixels."""
+    runs = {}
+    for marker in (None, 0.05):
+        with MetaWorldSim(MetaWorldConfig("reach-v3", goal_marker=marker)) as sim:
+            runs[marker] = rollout(sim, 7)
+    for a, b in zip(runs[None], runs[0.05], strict=True):
+        assert np.array_equal(a.state, b.state)
+
+    def blue(frame):
+        r, g, b = (frame[..., i].astype(int) for i in range(3))
+        return (b > r + 60) & (b > g + 30)
+
+    first, marked = runs[None][0].frame, runs[0.05][0].frame
+    # A sphere of 5 cm covers a few pixels, which are blue, and no other pixel changes.
+    assert blue(first).sum() == 0 and 5 <= blue(marked).sum() <= 40
+    assert np.array_equal((first != marked).any(-1), blue(marked))
+    with pytest.raises(MetaWorldError, match="task 'button-press-v3' has no 'goal' site"):
+        MetaWorldSim(MetaWorldConfig("button-press-v3", goal_marker=0.05))
+    with pytest.raises(MetaWorldError, match="goal_marker must be a radius > 0"):
+        MetaWorldConfig("reach-v3", goal_marker=0.0)
+
+
 def test_resolution_128_and_episode_limit():
     with MetaWorldSim(MetaWorldConfig("drawer-open-v3", resolution=128, max_steps=2)) as sim:
         obs = sim.reset(0)

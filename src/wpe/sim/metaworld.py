@@ -95,6 +95,18 @@ class MetaWorldConfig:
     fovy: float | None = 40.0  # vertical field of view in degrees (zoom); None keeps the model's
     max_steps: int = 150
     masks: bool = True
+    # Radius (m) of the task's goal site drawn as a translucent blue sphere, for instance the
+    # task's success distance (reach: 0.05). None keeps Meta-World's marker: on reach a 2 cm red
+    # dot, about one pixel at 64 px and hidden by the red arm, so no judge of the video can tell a
+    # reach that succeeds. Rendering only: sites do not collide, the physics is the same.
+    goal_marker: float | None = None
+
+    def __post_init__(self) -> None:
+        if self.goal_marker is not None and not self.goal_marker > 0:
+            raise MetaWorldError(f"goal_marker must be a radius > 0 (m) or None, got {self.goal_marker}")
+
+
+GOAL_MARKER_RGBA = (0.1, 0.4, 1.0, 0.45)  # blue, which no robot part or task object of metaworld-5 is
 
 
 def _body_labels(model: mujoco.MjModel) -> np.ndarray:
@@ -143,6 +155,13 @@ class MetaWorldSim:
 
         if config.fovy is not None:
             model.cam_fovy[self._cam] = config.fovy
+        if config.goal_marker is not None:
+            goal = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, "goal")
+            if goal < 0:
+                self._env.close()
+                raise MetaWorldError(f"goal_marker: task {config.task!r} has no 'goal' site to draw")
+            model.site_size[goal, 0] = config.goal_marker
+            model.site_rgba[goal] = GOAL_MARKER_RGBA
         model.light_castshadow[:] = 0
         model.vis.quality.offsamples = 0
         self._renderer: mujoco.Renderer | None = mujoco.Renderer(model, config.resolution, config.resolution)
