@@ -142,8 +142,8 @@ def rates(pred: np.ndarray, labels: np.ndarray) -> dict[str, float | None]:
 
 
 def task_rates(pred: np.ndarray, labels: np.ndarray, task_ids: np.ndarray, tasks: Sequence[str]) -> dict[str, dict]:
-    """Per task: its validation successes and failures and the share of each the decision got right
-    (TPR, FPR): a pooled TPR can hide a task whose successes the classifier never sees."""
+    """Per task: its validation successes and failures, the share of its successes found (TPR) and
+    of its failures called successes (FPR). A pooled TPR can hide a task whose successes it never finds."""
     out = {}
     for i, task in enumerate(tasks):
         m = task_ids == i

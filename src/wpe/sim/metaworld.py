@@ -97,8 +97,8 @@ class MetaWorldConfig:
     masks: bool = True
     # Radius (m) of the task's goal site drawn as a translucent blue sphere, for instance the
     # task's success distance (reach: 0.05). None keeps Meta-World's marker: on reach a 2 cm red
-    # dot, about one pixel at 64 px and hidden by the red arm, so no judge of the video can tell a
-    # reach that succeeds. Rendering only: sites do not collide, the physics is the same.
+    # dot, about one pixel at 64 px and often behind the red arm (docs/evaluation.md: what that does
+    # to a judge). Rendering only: sites do not collide, the physics is the same.
     goal_marker: float | None = None
 
     def __post_init__(self) -> None:
