@@ -18,6 +18,7 @@ successes still compare), with how many replays reproduced their recorded outcom
 from __future__ import annotations
 
 import argparse
+import json
 from dataclasses import replace
 from pathlib import Path
 
@@ -50,12 +51,10 @@ def parse_render(text: str) -> dict[str, float]:
 def rerender(sources: list[Path], task: str, render: dict[str, float], out: Path) -> dict[str, int]:
     """The labelled episodes of ``task`` in ``sources`` (every split), replayed in Meta-World under
     ``render`` into one dataset at ``out``; counts of episodes and of outcomes that differ. A
-    complete dataset already at ``out`` is counted, not rendered again (the study resumes)."""
-    if (out / "meta.json").is_file():
-        ds = open_dataset(out)
-        recs = list(ds.records())
-        return {"episodes": len(recs), "successes": sum(bool(r.success) for r in recs),
-                "outcomes_differing_from_the_recording": 0}  # fmt: skip  # checked when it was written
+    dataset written to the end is not rendered again: its counts, saved beside it, are returned (the
+    study resumes)."""
+    if (counts := out / "counts.json").is_file():
+        return json.loads(counts.read_text())
     sim = MetaWorldSim(MetaWorldConfig(task=task, masks=False, **render))
     writer = NativeWriter(out, DatasetInfo(fps=sim.fps, height=64, width=64, action_dim=4))
     episodes = successes = differ = 0
@@ -76,7 +75,9 @@ def rerender(sources: list[Path], task: str, render: dict[str, float], out: Path
             writer.add(name, replace(ep, frames=np.stack(frames[: len(ep.frames)]), success=success, masks=None))
     writer.finalize()
     sim.close()
-    return {"episodes": episodes, "successes": successes, "outcomes_differing_from_the_recording": differ}
+    result = {"episodes": episodes, "successes": successes, "outcomes_differing_from_the_recording": differ}
+    write_json(out / "counts.json", result)
+    return result
 
 
 def auroc(scores: list[float], labels: list[bool]) -> float | None:
