@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 
 import pytest
 
 from wpe.cli.main import main
+from wpe.evaluation.store import EpisodeResult, ResultStore
 from wpe.policies.suite import SUITE_DIR, SuiteError
 from wpe.suite import Suite
 
@@ -53,9 +55,14 @@ def test_demo_on_a_subset_writes_the_report(tmp_path, capsys, four_gpus):
     blind = "Tasks the reward cannot judge (its own validation):\n\n- reach-v3: the classifier found 0 of its 12"
     assert blind in printed and blind in (out / "agreement.md").read_text() and "- button-press-v3" not in printed
     assert "<li>reach-v3: the classifier found 0 of its 12" in html
-    # Resumable: a second run rolls nothing out again.
+    # Resumable: a second run rolls nothing out again. Its report shows its own cells even where the
+    # store holds true episodes of a cell it has no world-model episodes of (copied in from elsewhere).
+    with ResultStore(out / "results.db") as store:
+        row = next(r for r in store.results(env="metaworld") if r.key.task == "reach-v3")
+        store.record(EpisodeResult(replace(row.key, policy="bc:elsewhere.safetensors"), 0, "ok", True, 1.0, None))
     assert main(args) == 0
     assert "episodes run now: 0" in capsys.readouterr().out
+    assert "elsewhere" not in (out / "report.html").read_text()
 
 
 def test_demo_refuses_unknown_names(tmp_path, capsys):

@@ -130,7 +130,13 @@ def run_demo(
     write_table(result, out / "agreement.md", notes)
     write_json(out / "agreement.json", result.to_dict())
     report = write_report(
-        out, [store_path], wpe_env, suite.reward, run_id=RUN_ID, title="wpe demo: metaworld-5 policy family"
+        out,
+        [store_path],
+        wpe_env,
+        suite.reward,
+        run_id=RUN_ID,
+        title="wpe demo: metaworld-5 policy family",
+        cells=cells,
     )
     print(format_table(result, notes))
     print(

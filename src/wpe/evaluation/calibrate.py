@@ -42,7 +42,7 @@ is too small for the confidence asked).
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable, Mapping
+from collections.abc import Collection, Iterable, Mapping
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from statistics import NormalDist
@@ -262,10 +262,14 @@ def _by_seed(rows: Iterable[EpisodeResult], source: str) -> dict[Cell, dict[int,
 
 
 def paired_cells(
-    stores: Iterable[str | Path], wpe: tuple[str, str], true: tuple[str, str], run_id: str | None = None
+    stores: Iterable[str | Path],
+    wpe: tuple[str, str],
+    true: tuple[str, str],
+    run_id: str | None = None,
+    cells: Collection[Cell] | None = None,
 ) -> dict[Cell, PairedCell]:
-    """Every cell with world-model outcomes, by seed, beside its true ones (possibly none);
-    ``wpe`` and ``true`` are (env, reward) sources. Stores are opened read-only."""
+    """Every cell with world-model outcomes (of ``cells`` where given), by seed, beside its true ones
+    (possibly none); ``wpe`` and ``true`` are (env, reward) sources. Stores are opened read-only."""
     rows: dict[tuple[str, str], list[EpisodeResult]] = {wpe: [], true: []}
     for path in stores:
         if not Path(path).is_file():
@@ -273,7 +277,9 @@ def paired_cells(
         with ResultStore(path, readonly=True) as store:
             for env, reward in rows:
                 where = {"env": env, "reward": reward} | ({"run_id": run_id} if run_id else {})
-                rows[env, reward] += store.results(**where)
+                rows[env, reward] += [
+                    r for r in store.results(**where) if cells is None or (r.key.policy, r.key.task) in cells
+                ]
     w, t = (_by_seed(rows[s], f"{s[0]} / {scrub_spec(s[1])}") for s in (wpe, true))
     if not w:
         raise CalibrationError(f"no world-model outcomes of env {wpe[0]!r} with reward {scrub_spec(wpe[1])!r}")

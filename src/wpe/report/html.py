@@ -10,7 +10,7 @@ pooled over tasks (their mean) and the ranks those give.
 from __future__ import annotations
 
 import html
-from collections.abc import Sequence
+from collections.abc import Collection, Sequence
 from datetime import UTC, datetime
 from pathlib import Path
 
@@ -19,7 +19,7 @@ import scipy.stats
 
 from wpe import __version__
 from wpe.evaluation.agreement import METRICS, Agreement, Estimate, agreement, display_spec, metric_scopes, scatter_plot
-from wpe.evaluation.calibrate import Calibrated, Calibration, CalibrationError, calibrate, paired_cells
+from wpe.evaluation.calibrate import Calibrated, Calibration, CalibrationError, Cell, calibrate, paired_cells
 from wpe.evaluation.evaluate import SIM_REWARD
 from wpe.evaluation.flags import FLAGS, FlagConfig, Flags, FlagsError, blind_tasks, compute_flags
 from wpe.evaluation.flags import LABELS as FLAG_LABELS
@@ -387,18 +387,21 @@ def write_report(
     title: str = "World-model policy evaluation",
     n_boot: int = 1000,
     train_data: Sequence[str | Path] = (),
+    cells: Collection[Cell] | None = None,
 ) -> Path:
     """Write ``out_dir/report.html`` and its ``assets/``; returns the html's path. ``train_data``: the
-    world model's training datasets, for the trust flags' action distance (else from its statistics)."""
+    world model's training datasets, for the trust flags' action distance (else from its statistics).
+    ``cells``: show only these (policy, task) cells, where the stores hold others too (a demo's store
+    keeps the cells of its earlier calls); else every cell, and WPE and true must cover the same."""
     out, paths = Path(out_dir), [Path(s) for s in stores]
     wpe_reward, true_reward = scrub_spec(wpe_reward), scrub_spec(true_reward)  # shown, and stored so
     if videos_per_task < 0:
         raise ReportError(f"videos_per_task must be >= 0, got {videos_per_task}")
-    wpe = load_source("WPE", paths, wpe_env, wpe_reward, run_id)
-    true = load_source("true", paths, true_env, true_reward, run_id)
+    wpe = load_source("WPE", paths, wpe_env, wpe_reward, run_id, cells)
+    true = load_source("true", paths, true_env, true_reward, run_id, cells)
     result = agreement(wpe.outcomes, true.outcomes, n_boot=n_boot)
     # The reward model's verdicts on the true videos, if they were re-scored (`wpe rescore`).
-    judged = load_rows("judged", paths, true_env, wpe_reward, run_id) if wpe_reward != true_reward else None
+    judged = load_rows("judged", paths, true_env, wpe_reward, run_id, cells) if wpe_reward != true_reward else None
     try:
         flags: Flags | str = compute_flags(
             paths, wpe_env, wpe_reward, true_env, true_reward, run_id, train_data, FlagConfig(n_boot=n_boot)
@@ -406,7 +409,8 @@ def write_report(
     except FlagsError as exc:  # e.g. a simulator-only comparison: the rest of the report stands
         flags = str(exc)
     try:
-        cal: Calibration | str = calibrate(paired_cells(paths, (wpe_env, wpe_reward), (true_env, true_reward), run_id))
+        paired = paired_cells(paths, (wpe_env, wpe_reward), (true_env, true_reward), run_id, cells)
+        cal: Calibration | str = calibrate(paired)
     except CalibrationError as exc:
         cal = str(exc)
     scatter = out / "assets" / "scatter.png"

@@ -8,10 +8,12 @@ Stores are opened read-only: a report reads stores on read-only media and change
 
 from __future__ import annotations
 
+from collections.abc import Collection
 from dataclasses import dataclass
 from pathlib import Path
 
 from wpe.errors import WpeError
+from wpe.evaluation.calibrate import Cell
 from wpe.evaluation.store import EpisodeResult, ResultStore, pool_outcomes
 from wpe.secrets import scrub_spec
 
@@ -83,20 +85,38 @@ def _open(path: Path) -> ResultStore:
     return ResultStore(path, readonly=True)
 
 
-def load_rows(label: str, stores: list[Path], env: str, reward: str, run_id: str | None = None) -> Source:
-    """The rows of (env, reward) in the stores; the source may be empty."""
+def load_rows(
+    label: str,
+    stores: list[Path],
+    env: str,
+    reward: str,
+    run_id: str | None = None,
+    cells: Collection[Cell] | None = None,
+) -> Source:
+    """The rows of (env, reward) in the stores, only those of ``cells`` where given; the source may
+    be empty."""
     reward = scrub_spec(reward)
     where = {"env": env, "reward": reward} | ({"run_id": run_id} if run_id else {})
     rows: list[Row] = []
     for path in stores:
         with _open(path) as store:
-            rows += [Row(path, r) for r in store.results(**where)]
+            rows += [
+                Row(path, r) for r in store.results(**where) if cells is None or (r.key.policy, r.key.task) in cells
+            ]
     return Source(label, env, reward, run_id, rows, pool_outcomes(r.result for r in rows))
 
 
-def load_source(label: str, stores: list[Path], env: str, reward: str, run_id: str | None = None) -> Source:
-    """The rows of (env, reward); a ReportError naming the stores and what they do hold if none."""
-    source = load_rows(label, stores, env, reward, run_id)
+def load_source(
+    label: str,
+    stores: list[Path],
+    env: str,
+    reward: str,
+    run_id: str | None = None,
+    cells: Collection[Cell] | None = None,
+) -> Source:
+    """The rows of (env, reward) (of ``cells`` where given); a ReportError naming the stores and what
+    they do hold if none."""
+    source = load_rows(label, stores, env, reward, run_id, cells)
     if not source.rows:
         held = set()
         for path in stores:
