@@ -3,13 +3,16 @@
 from __future__ import annotations
 
 import json
+import shutil
 from dataclasses import replace
 
 import pytest
 
 from wpe.cli.main import main
+from wpe.demo import demo_configs
 from wpe.evaluation.store import EpisodeResult, ResultStore
 from wpe.policies.suite import SUITE_DIR, SuiteError
+from wpe.reproduce import fix_render, reproduce
 from wpe.suite import Suite
 
 
@@ -71,3 +74,41 @@ def test_demo_refuses_unknown_names(tmp_path, capsys):
     assert main(["demo", "--out", str(tmp_path), "--tasks", "sweep-v3"]) == 2
     with pytest.raises(SuiteError, match="no suite description"):
         Suite.load(tmp_path)
+
+
+def test_the_demo_measures_truth_in_its_world_models_render(tmp_path):
+    """--verify-truth renders Meta-World as the suite's world model saw it (a suite rebuilt with
+    `wpe reproduce --goal-marker`, say), not with the evaluation defaults."""
+    (tmp_path / "world_model").mkdir()
+    shutil.copyfile(SUITE_DIR / "suite.json", tmp_path / "suite.json")
+    config = json.loads((SUITE_DIR / "world_model" / "config.json").read_text())
+    config["data"]["render"] = {"fovy": 25.0, "goal_marker": 0.05}
+    (tmp_path / "world_model" / "config.json").write_text(json.dumps(config))
+    suite = Suite.load(tmp_path)
+    true, _ = demo_configs(suite, suite.specs(["random"]), ("reach-v3",))
+    assert (true.fovy, true.goal_marker, true.camera, true.frame_skip) == (25.0, 0.05, "corner2", 4)
+    shipped = Suite.load()
+    true, _ = demo_configs(shipped, shipped.specs(["random"]), ("reach-v3",))
+    assert (true.fovy, true.goal_marker) == (40.0, None)
+
+
+def test_a_reproduce_work_dir_keeps_the_render_of_its_first_call(tmp_path, monkeypatch):
+    import wpe.collect
+    import wpe.reproduce
+
+    work = tmp_path / "goal"
+    seen = []
+    monkeypatch.setattr(wpe.collect, "collect", lambda cfg, out: seen.append(cfg))
+    assert reproduce(work, tmp_path / "suite", ["data"], fovy=25.0, goal_marker=0.05) is None
+    assert (seen[0].fovy, seen[0].goal_marker) == (25.0, 0.05)  # the stages render as asked
+    monkeypatch.setattr(wpe.reproduce, "evaluate", lambda cfg, store: seen.append(cfg))
+    reproduce(work, tmp_path / "suite", ["truth"])  # a resume without flags keeps the render
+    assert (seen[1].fovy, seen[1].goal_marker) == (25.0, 0.05)
+    with pytest.raises(SuiteError, match="not {'goal_marker': 0.05}; use another --work"):
+        fix_render(work, fovy=40.0)
+    # A work dir from before render.json was written rendered the default.
+    old = tmp_path / "old"
+    (old / "data").mkdir(parents=True)
+    with pytest.raises(SuiteError, match="with the default render"):
+        fix_render(old, goal_marker=0.05)
+    assert fix_render(old) == {} and fix_render(old, fovy=40.0) == {}

@@ -126,12 +126,28 @@ def test_goal_marker_draws_the_goal_in_blue_and_changes_nothing_else():
         r, g, b = (frame[..., i].astype(int) for i in range(3))
         return (b > r + 60) & (b > g + 30)
 
-    first, marked = runs[None][0].frame, runs[0.05][0].frame
+    plain, marked = runs[None][1].frame, runs[0.05][1].frame
     # A sphere of 5 cm covers a few pixels, which are blue, and no other pixel changes.
-    assert blue(first).sum() == 0 and 5 <= blue(marked).sum() <= 40
-    assert np.array_equal((first != marked).any(-1), blue(marked))
-    with pytest.raises(MetaWorldError, match="task 'button-press-v3' has no 'goal' site"):
-        MetaWorldSim(MetaWorldConfig("button-press-v3", goal_marker=0.05))
+    assert blue(plain).sum() == 0 and 5 <= blue(marked).sum() <= 40
+    assert np.array_equal((plain != marked).any(-1), blue(marked))
+    # It is drawn where the episode's goal is from the first frame on (`project` puts it there).
+    # At another field of view (`project`'s fovy), as the camera zoomed to it draws them.
+    with MetaWorldSim(MetaWorldConfig("reach-v3", goal_marker=0.05)) as sim:
+        for fovy in (40.0, 25.0):
+            with MetaWorldSim(MetaWorldConfig("reach-v3", goal_marker=0.05, fovy=fovy)) as drawn:
+                for seed in range(3):
+                    obs = drawn.reset(seed)
+                    rows, cols = np.nonzero(blue(obs.frame))
+                    centre = sim.project(obs.state[None, -3:], fovy=fovy)[0]
+                    assert np.abs(centre - (rows.mean(), cols.mean())).max() < 1.0
+    # A task without a goal site renders as without the option, so one render serves a suite of tasks.
+    frames = []
+    for marker in (None, 0.05):
+        with MetaWorldSim(MetaWorldConfig("button-press-v3", goal_marker=marker)) as sim:
+            frames.append(sim.reset(3).frame)
+    assert np.array_equal(*frames)
+    assert MetaWorldConfig("reach-v3").render() == {}
+    assert MetaWorldConfig("reach-v3", fovy=25.0, goal_marker=0.05).render() == {"fovy": 25.0, "goal_marker": 0.05}
     with pytest.raises(MetaWorldError, match="goal_marker must be a radius > 0"):
         MetaWorldConfig("reach-v3", goal_marker=0.0)
 

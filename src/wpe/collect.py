@@ -34,6 +34,8 @@ class CollectConfig:
     perturb: tuple[str, ...] = ("none",)  # Meta-World expert only: wpe.policies.scripted.PERTURBATIONS
     resolution: int = 64
     camera: str = "corner2"
+    fovy: float = 40.0  # Meta-World: vertical field of view (degrees); smaller zooms in
+    goal_marker: float | None = None  # Meta-World: `MetaWorldConfig.goal_marker`
     n_squares: int = 1  # gridworld only
     test_fraction: float = 0.2  # share of scene indices held out as the test split
     seed: int = 0
@@ -70,7 +72,9 @@ def is_test_index(i: int, fraction: float) -> bool:
 def provenance(cfg: CollectConfig) -> dict:
     """What must stay the same for a re-run to add to (or resume) an existing dataset."""
     keep = ("env", "max_steps", "policy", "resolution", "camera", "n_squares", "test_fraction", "seed", "masks")
-    return {"collect": {k: v for k, v in asdict(cfg).items() if k in keep}}
+    # The render only where it is not the default, so datasets from before it was an option resume.
+    render = _metaworld_config(cfg, cfg.tasks[0]).render() if cfg.env == "metaworld" else {}
+    return {"collect": {k: v for k, v in asdict(cfg).items() if k in keep} | render}
 
 
 def plan_jobs(cfg: CollectConfig) -> list[Job]:
@@ -89,16 +93,26 @@ def plan_jobs(cfg: CollectConfig) -> list[Job]:
     return jobs
 
 
+def _metaworld_config(cfg: CollectConfig, task: str):
+    from wpe.sim.metaworld import MetaWorldConfig
+
+    return MetaWorldConfig(
+        task=task,
+        camera=cfg.camera,
+        resolution=cfg.resolution,
+        fovy=cfg.fovy,
+        max_steps=cfg.max_steps,
+        masks=cfg.masks,
+        goal_marker=cfg.goal_marker,
+    )
+
+
 def make_sim(cfg: CollectConfig, task: str):
     """The simulator for one task; also validates task and camera names."""
     if cfg.env == "metaworld":
-        from wpe.sim.metaworld import MetaWorldConfig, MetaWorldSim
+        from wpe.sim.metaworld import MetaWorldSim
 
-        return MetaWorldSim(
-            MetaWorldConfig(
-                task=task, camera=cfg.camera, resolution=cfg.resolution, max_steps=cfg.max_steps, masks=cfg.masks
-            )
-        )
+        return MetaWorldSim(_metaworld_config(cfg, task))
     if cfg.env == "gridworld":
         from wpe.sim.gridworld import GridWorld, GridWorldConfig
 
@@ -196,6 +210,7 @@ def _dataset_info(cfg: CollectConfig) -> DatasetInfo:
             action_names=list(sim.action_names),
             camera=cfg.camera if cfg.env == "metaworld" else "",
             source=cfg.env,
+            render=sim.config.render() if cfg.env == "metaworld" else {},
         )
     finally:
         sim.close()

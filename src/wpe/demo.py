@@ -16,8 +16,10 @@ from pathlib import Path
 
 from wpe.evaluation.evaluate import SIM_REWARD, EvalConfig, evaluate
 from wpe.evaluation.store import EpisodeKey, EpisodeResult, ResultStore
+from wpe.model.run import read_config
 from wpe.policies.suite import SUITE_DIR, SuiteError
 from wpe.processes import resolve_workers
+from wpe.sim.vector import world_model_render
 from wpe.suite import Suite
 
 RUN_ID = "demo"
@@ -72,8 +74,9 @@ def demo_configs(
         device=device,
         workers=resolve_workers(workers, device),
     )
+    render = world_model_render(read_config(suite.world_model).data)  # the true frames look like the model's
     return (
-        EvalConfig(**common, env="metaworld", episodes=suite.true_episodes),
+        EvalConfig(**common, env="metaworld", episodes=suite.true_episodes, **render),
         EvalConfig(**common, env=suite.env, reward=suite.reward, episodes=episodes),
     )
 

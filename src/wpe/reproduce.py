@@ -26,11 +26,15 @@ inside a stage):
 13. ``pack``        the shipped directory: exported world model (bf16 EMA weights), classifier,
                     policies, true outcomes and the first seed's true videos
 
-The suite directory it packs is what `wpe demo` reads.
+The suite directory it packs is what `wpe demo` reads. Every stage renders Meta-World one way,
+fixed in ``render.json`` by the first call on a work dir (default: the shipped suite's render;
+``fovy`` and ``goal_marker`` make frames in which the goal shows, docs/evaluation.md); the world
+model carries it to whatever samples from it.
 """
 
 from __future__ import annotations
 
+import json
 import shutil
 from collections.abc import Callable
 from pathlib import Path
@@ -66,12 +70,43 @@ def family(root: Path) -> dict[str, str]:
     return {n: s.replace("{root}", str(root.resolve())) for n, s in POLICIES.items()}
 
 
+RENDER = "render.json"  # the work dir's `MetaWorldConfig.render`: {} for the default render
+
+
+def _render(work: Path) -> dict[str, float | None]:
+    path = work / RENDER
+    return json.loads(path.read_text()) if path.is_file() else {}
+
+
+def fix_render(work: Path, fovy: float | None = None, goal_marker: float | None = None) -> dict[str, float | None]:
+    """The work dir's render, fixed by its first call: ``fovy`` and ``goal_marker`` as
+    `MetaWorldConfig` takes them, None for the default's (or on a later call, the work dir's)."""
+    from wpe.sim.metaworld import MetaWorldConfig
+
+    path = work / RENDER
+    if path.is_file():
+        have = _render(work)
+    else:  # a work dir from before render.json rendered the default
+        have = {} if any(work.iterdir()) else None
+    asked = {k: v for k, v in (("fovy", fovy), ("goal_marker", goal_marker)) if v is not None}
+    want = MetaWorldConfig(task=TASKS[0], **((have or {}) | asked)).render()
+    if have is not None and want != have:
+        raise SuiteError(
+            f"{work}: its stages render Meta-World with {have or 'the default render'}, not {want}; "
+            "use another --work for another render"
+        )
+    if not path.is_file():
+        write_json(path, want)
+    return want
+
+
 def _collect(work: Path, name: str, **settings) -> None:
     from wpe.collect import CollectConfig, collect
 
-    collect(
-        CollectConfig(env="metaworld", tasks=TASKS, max_steps=MAX_STEPS, test_fraction=0.25, **settings), work / name
+    cfg = CollectConfig(
+        env="metaworld", tasks=TASKS, max_steps=MAX_STEPS, test_fraction=0.25, **_render(work), **settings
     )
+    collect(cfg, work / name)
 
 
 def _codec(work: Path) -> None:
@@ -160,6 +195,7 @@ def _rollouts(work: Path, name: str, seed: int, episodes: int, record: str | Non
         run_id=name,
         record=record,
         save_videos=record is None,
+        **_render(work),
     )
     evaluate(cfg, work / f"{name}.db")
 
@@ -286,11 +322,19 @@ STAGES: dict[str, tuple[str, Callable[[Path], None]]] = {
 }
 
 
-def reproduce(work: str | Path, out: str | Path, stages: list[str] | None = None) -> Path | None:
+def reproduce(
+    work: str | Path,
+    out: str | Path,
+    stages: list[str] | None = None,
+    fovy: float | None = None,
+    goal_marker: float | None = None,
+) -> Path | None:
     """Run the recipe's stages into ``work`` (skipping complete ones; a ``.done`` marker is written
-    only when a stage returns) and, once every stage is complete, pack the suite into ``out``."""
+    only when a stage returns) and, once every stage is complete, pack the suite into ``out``.
+    ``fovy`` and ``goal_marker``: the render of a new work dir (`fix_render`)."""
     work = Path(work)
     work.mkdir(parents=True, exist_ok=True)
+    fix_render(work, fovy, goal_marker)
     for name in [s for s in STAGES if s in (stages or STAGES)]:  # recipe order, whatever the order asked
         marker, run = STAGES[name]
         if name.startswith("world_model") or not (work / marker).exists():  # training resumes to its last step

@@ -56,6 +56,24 @@ def add_workers_arg(parser: argparse.ArgumentParser | argparse._ArgumentGroup, d
     )
 
 
+def add_render_args(
+    parser: argparse.ArgumentParser | argparse._ArgumentGroup, camera: str, fovy: float, goal_marker: float | None
+) -> None:
+    """``--camera``, ``--fovy`` and ``--goal-marker``: how Meta-World frames look (`MetaWorldConfig`)."""
+    parser.add_argument("--camera", default=camera, help=f"Meta-World camera (default {camera})")
+    parser.add_argument(
+        "--fovy", type=float, default=fovy, help=f"vertical field of view, degrees; smaller zooms in (default {fovy:g})"
+    )
+    parser.add_argument(
+        "--goal-marker",
+        type=float,
+        default=goal_marker,
+        metavar="RADIUS",
+        help="draw the task's goal as a translucent blue sphere of this radius in m, e.g. 0.05, reach's success "
+        "distance (tasks without a goal site render as usual; default: Meta-World's own marker)",
+    )
+
+
 SAMPLER = "sampler."  # argparse dest prefix of the SamplerConfig flags
 
 

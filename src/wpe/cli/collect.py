@@ -7,7 +7,7 @@ import signal
 import sys
 import threading
 
-from wpe.cli.args import comma_list
+from wpe.cli.args import add_render_args, comma_list
 from wpe.cli.data import format_summary
 from wpe.collect import CollectConfig, collect
 from wpe.policies.scripted import PERTURBATIONS
@@ -31,7 +31,8 @@ def register(sub: argparse._SubParsersAction) -> None:
         + "; ".join(f"{k}: {v}" for k, v in PERTURBATIONS.items()),
     )
     p.add_argument("--resolution", type=int, default=64, choices=[64, 128, 256])
-    p.add_argument("--camera", default="corner2")
+    d = CollectConfig(env="metaworld", tasks=())
+    add_render_args(p, d.camera, d.fovy, d.goal_marker)
     p.add_argument("--n-squares", type=int, default=1, help="gridworld: number of squares")
     p.add_argument("--test-fraction", type=float, default=0.2)
     p.add_argument("--seed", type=int, default=0)
@@ -52,6 +53,8 @@ def run(args: argparse.Namespace) -> int:
         perturb=args.perturb,
         resolution=args.resolution,
         camera=args.camera,
+        fovy=args.fovy,
+        goal_marker=args.goal_marker,
         n_squares=args.n_squares,
         test_fraction=args.test_fraction,
         seed=args.seed,

@@ -48,7 +48,8 @@ def format_summary(s: dict) -> str:
         f"episodes    {s['episodes']}  " + "  ".join(f"{k}: {v}" for k, v in s["splits"].items()),
         f"frames      {s['frames']}",
         f"resolution  {s['resolution'][0]}x{s['resolution'][1]} @ {s['fps']:g} fps"
-        + (f", camera {s['camera']}" if s["camera"] else ""),
+        + (f", camera {s['camera']}" if s["camera"] else "")
+        + "".join(f", {k.replace('_', ' ')} {v:g}" for k, v in s["render"].items() if v is not None),
         f"actions     dim {s['action_dim']}",
     ]
     stats = s["action_stats"]

@@ -11,6 +11,7 @@ from typing import Any
 
 from wpe.cli.args import (
     add_device_arg,
+    add_render_args,
     add_sampler_args,
     add_workers_arg,
     comma_list,
@@ -72,8 +73,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     s = e.add_argument_group("simulator (a world model's data settings take precedence)")
     s.add_argument("--resolution", type=int, default=d.resolution)
-    s.add_argument("--camera", default=d.camera)
-    s.add_argument("--fovy", type=float, default=d.fovy)
+    add_render_args(s, d.camera, d.fovy, d.goal_marker)
     s.add_argument("--frame-skip", type=int, default=d.frame_skip, help="raw steps per observation")
     w = e.add_argument_group("world model")
     add_sampler_args(w, d.sampler)

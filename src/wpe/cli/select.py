@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import argparse
 
-from wpe.cli.args import add_device_arg, comma_list
+from wpe.cli.args import add_device_arg, add_render_args, comma_list
 from wpe.evaluation.evaluate import SIM_REWARD, EvalConfig
 from wpe.evaluation.select import RULES, SelectConfig, Selection
 from wpe.secrets import scrub_spec
@@ -42,8 +42,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     t.add_argument("--batch-size", type=int, default=e.batch_size, help="rollouts advanced together")
     t.add_argument("--no-videos", action="store_true", help="do not store rollout videos")
     t.add_argument("--resolution", type=int, default=e.resolution)
-    t.add_argument("--camera", default=e.camera)
-    t.add_argument("--fovy", type=float, default=e.fovy)
+    add_render_args(t, e.camera, e.fovy, e.goal_marker)
     t.add_argument("--frame-skip", type=int, default=e.frame_skip)
     add_device_arg(t, e.device)
     p = s.add_argument_group("prior: values the allocation starts from (never in the bounds)")
@@ -73,6 +72,7 @@ def run_select(args: argparse.Namespace) -> int:
         resolution=args.resolution,
         camera=args.camera,
         fovy=args.fovy,
+        goal_marker=args.goal_marker,
         frame_skip=args.frame_skip,
         device=args.device,
     )

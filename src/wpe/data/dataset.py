@@ -35,6 +35,9 @@ class DatasetInfo:
     camera: str = ""
     source: str = ""
     action_stats: dict[str, list[float]] = field(default_factory=dict)  # mean, std, min, max, q01, q99
+    # A simulator's render options beyond camera and resolution where they differ from its defaults
+    # (Meta-World: `MetaWorldConfig.render`), so that the simulator can match these frames.
+    render: dict[str, float | None] = field(default_factory=dict)
 
     def to_json(self) -> dict:
         return asdict(self)
@@ -131,6 +134,7 @@ class Dataset(abc.ABC):
             "action_dim": info.action_dim,
             "action_names": info.action_names,
             "camera": info.camera,
+            "render": info.render,
             "source": info.source,
             "action_stats": info.action_stats,
             "tasks": tasks,
@@ -139,13 +143,13 @@ class Dataset(abc.ABC):
         }
 
 
-SAME_STREAM = ("height", "width", "action_dim", "fps", "camera")
+SAME_STREAM = ("height", "width", "action_dim", "fps", "camera", "render")
 
 
 class ConcatDataset(Dataset):
     """Several datasets read as one. Episode ids get the part's index as a prefix (``"1:train/x"``)
     so they stay unique. Every part must share the ``match`` fields of their info (by default
-    frame size, action dimension, frame rate and camera); ``info`` is the first part's with action
+    frame size, action dimension, frame rate, camera and render); ``info`` is the first part's with action
     statistics pooled over all parts (mean and std exact, weighted by frames; min/max exact;
     q01/q99 the outermost of the parts'), or none where action dimensions differ."""
 

@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from wpe.data.dataset import Dataset, DatasetInfo, EpisodeRecord, action_stats
+from wpe.data.dataset import SAME_STREAM, Dataset, DatasetInfo, EpisodeRecord, action_stats
 from wpe.data.episode import Episode, first_non_finite
 from wpe.data.resize import resize_image, resize_masks
 from wpe.data.video import read_video, video_info, write_video
@@ -263,7 +263,7 @@ class NativeWriter:
                     "provenance",
                 )
             old = existing.info
-            for name in ("fps", "height", "width", "action_dim", "camera"):
+            for name in SAME_STREAM:
                 if getattr(old, name) != getattr(info, name):
                     raise DatasetError(
                         meta_path,

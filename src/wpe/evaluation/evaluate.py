@@ -83,11 +83,13 @@ class EvalConfig:
     # simulator's success label) into this native dataset: labelled policy rollouts to train a
     # reward classifier or a world model on.
     record: str | None = None
-    # The simulator: Meta-World runs and the first frames of world-model rollouts. A
-    # world model's own data settings (resolution, camera, frame skip) override these.
+    # The simulator: Meta-World runs and the first frames of world-model rollouts. A world model's
+    # own data settings (resolution, camera, fovy, goal marker, frame skip) override these, so its
+    # start frames look like its training frames.
     resolution: int = 64
     camera: str = "corner2"
     fovy: float = 40.0
+    goal_marker: float | None = None  # `MetaWorldConfig.goal_marker`
     frame_skip: int = 4
     # World-model episodes start from these images (`wpe.evaluation.starts`: the WorldGym harness's
     # layout, its folders the tasks) instead of the simulator's first frames of the scene seeds.
@@ -287,8 +289,21 @@ class Evaluator:
             if unknown := sorted(set(cfg.tasks) - set(self._starts.tasks)):
                 raise EvaluationError(f"{cfg.starts}: no tasks {unknown}; its tasks are {sorted(self._starts.tasks)}")
         from wpe.sim.metaworld import MetaWorldSim
+        from wpe.sim.vector import world_model_render
 
         self.action_dim = self._wm.action_dim if self._wm else MetaWorldSim.action_dim
+        # The simulator's render (`MetaWorldVectorEnv` arguments): a world model's own where there is one.
+        self.render = (
+            world_model_render(self._wm.config.data)
+            if self._wm
+            else {
+                "frame_skip": cfg.frame_skip,
+                "resolution": cfg.resolution,
+                "camera": cfg.camera,
+                "fovy": cfg.fovy,
+                "goal_marker": cfg.goal_marker,
+            }
+        )
         self._judges_mp4 = False
         if cfg.reward != SIM_REWARD:
             from wpe.reward.factory import make_reward, vlm_protocol
@@ -316,19 +331,10 @@ class Evaluator:
             self._sims.pop(old).close()
         key = (task, n)
         if key not in self._sims:
-            c = self.cfg
             if self._wm is not None:
-                env = MetaWorldVectorEnv.from_world_model(self._wm, n, task, max_steps=c.max_steps, fovy=c.fovy)
+                env = MetaWorldVectorEnv.from_world_model(self._wm, n, task, max_steps=self.cfg.max_steps)
             else:
-                env = MetaWorldVectorEnv(
-                    n,
-                    task,
-                    frame_skip=c.frame_skip,
-                    max_steps=c.max_steps,
-                    camera=c.camera,
-                    resolution=c.resolution,
-                    fovy=c.fovy,
-                )
+                env = MetaWorldVectorEnv(n, task, max_steps=self.cfg.max_steps, **self.render)
             self._sims[key] = env
         return self._sims[key]
 
@@ -451,15 +457,19 @@ class Evaluator:
                 width=env.width,
                 action_dim=env.action_dim,
                 action_names=list(sim.action_names),
-                camera=c.camera,
+                camera=sim.config.camera,
                 source="metaworld",
+                render=sim.config.render(),
             )
+            # The goal marker only where drawn, so records from before it was an option resume.
+            marker = {"goal_marker": sim.config.goal_marker} if sim.config.goal_marker is not None else {}
             provenance = {
                 "writer": "wpe evaluate",
                 "env": "metaworld",
                 "resolution": env.height,
-                "camera": c.camera,
-                "fovy": c.fovy,
+                "camera": sim.config.camera,
+                "fovy": sim.config.fovy,
+                **marker,
             }
             self._writer = NativeWriter(c.record, info, provenance)
         episode_id = f"train/{key.task}__{_slug(key.policy)}__{key.seed:06d}"
@@ -569,9 +579,11 @@ class Evaluator:
             "max_steps": c.max_steps,
             "history": c.history,
             "max_calls": c.max_calls,
-            "fovy": c.fovy,
+            "fovy": self.render["fovy"],
             "device": self.device.type,  # cpu or cuda: the two draw different noise and round differently
         }
+        if self.render["goal_marker"] is not None:  # only where drawn: earlier stores resume
+            out["goal_marker"] = self.render["goal_marker"]
         if self._wm is None:
             out.update(resolution=c.resolution, camera=c.camera, frame_skip=c.frame_skip)
         else:

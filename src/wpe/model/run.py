@@ -52,6 +52,7 @@ class RunData:
     action_low: tuple[float, ...] | None = None  # the data's range: rollouts clip raw actions to it
     action_high: tuple[float, ...] | None = None
     camera: str | None = None
+    render: dict[str, float | None] = field(default_factory=dict)  # `DatasetInfo.render`
     path: str | None = None  # the (first) training dataset on the machine that trained it; not exported
     paths: tuple[str, ...] = ()
 

@@ -270,6 +270,7 @@ class PlaySession:
             action_dim=k * a_dim,
             camera=self.wm.config.data.camera,
             source=f"wpe play {self.cfg.run}",
+            render=dict(self.wm.config.data.render),
         )
         writer = NativeWriter(out / "episodes", info, {"writer": "wpe play", "run": str(Path(self.cfg.run).resolve())})
         n = 0

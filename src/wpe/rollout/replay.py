@@ -62,6 +62,7 @@ def replay_dataset(
         action_dim=k * ds.info.action_dim,
         camera=ds.info.camera,
         source=f"world model {run}",
+        render=dict(ds.info.render),
     )
     # The dataset's provenance must match to resume: the settings every replay has recorded, and the
     # others where they differ from their defaults, so outputs started before those existed resume;

@@ -96,14 +96,26 @@ class MetaWorldConfig:
     max_steps: int = 150
     masks: bool = True
     # Radius (m) of the task's goal site drawn as a translucent blue sphere, for instance the
-    # task's success distance (reach: 0.05). None keeps Meta-World's marker: on reach a 2 cm red
-    # dot, about one pixel at 64 px and often behind the red arm (docs/evaluation.md: what that does
-    # to a judge). Rendering only: sites do not collide, the physics is the same.
+    # task's success distance (reach: 0.05); a task without a goal site (button-press) is drawn as
+    # usual. None keeps Meta-World's marker: on reach a 2 cm red dot, about one pixel at 64 px and
+    # often behind the red arm (docs/evaluation.md: what that does to a judge). Rendering only:
+    # sites do not collide, the physics is the same.
     goal_marker: float | None = None
 
     def __post_init__(self) -> None:
         if self.goal_marker is not None and not self.goal_marker > 0:
             raise MetaWorldError(f"goal_marker must be a radius > 0 (m) or None, got {self.goal_marker}")
+
+    def render(self) -> dict[str, float | None]:
+        """The render options (`RENDER_OPTIONS`) that differ from the defaults: what a dataset of
+        these frames records, so a simulator can match them. Empty for the default render, as in
+        datasets from before it was recorded."""
+        return {k: getattr(self, k) for k in RENDER_OPTIONS if getattr(self, k) != DEFAULT_RENDER[k]}
+
+
+# Options of how frames look beyond camera and resolution (which datasets record on their own).
+RENDER_OPTIONS = ("fovy", "goal_marker")
+DEFAULT_RENDER = {k: MetaWorldConfig.__dataclass_fields__[k].default for k in RENDER_OPTIONS}
 
 
 GOAL_MARKER_RGBA = (0.1, 0.4, 1.0, 0.45)  # blue, which no robot part or task object of metaworld-5 is
@@ -155,11 +167,8 @@ class MetaWorldSim:
 
         if config.fovy is not None:
             model.cam_fovy[self._cam] = config.fovy
-        if config.goal_marker is not None:
-            goal = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, "goal")
-            if goal < 0:
-                self._env.close()
-                raise MetaWorldError(f"goal_marker: task {config.task!r} has no 'goal' site to draw")
+        goal = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, "goal")
+        if config.goal_marker is not None and goal >= 0:
             model.site_size[goal, 0] = config.goal_marker
             model.site_rgba[goal] = GOAL_MARKER_RGBA
         model.light_castshadow[:] = 0
@@ -181,6 +190,12 @@ class MetaWorldSim:
             raise ValueError(f"seed must be non-negative, got {seed}")
         self._env.seed(seed)
         state, _ = self._env.reset()
+        if self.config.goal_marker is not None:
+            # Meta-World's reset moves the goal site without updating its world position, so the first
+            # frame would draw the goal where the previous episode had it (one stale pixel at the
+            # default render, kept so its frames stay those of the shipped data). Kinematics only:
+            # the next step starts from the same state either way.
+            mujoco.mj_forward(self._env.model, self._env.data)
         self._t = 0
         return self._observe(state)
 
@@ -211,6 +226,26 @@ class MetaWorldSim:
             mask=None if mask is None else np.ascontiguousarray(mask),
             state=np.asarray(state, dtype=np.float32),
         )
+
+    def project(self, points: np.ndarray, fovy: float | None = None) -> np.ndarray:
+        """(N, 2) float (row, column) in this sim's frames of world points (N, 3) (m) at the current
+        state, pixel centres at integers; NaN for points behind the camera. Off-frame points fall
+        outside [-0.5, resolution - 0.5). ``fovy``: as this camera would see them at that field of
+        view (default: its own)."""
+        data, cam = self._env.data, self._cam
+        # Camera axes in world coordinates are the columns of cam_xmat: x right, y up, looking down -z.
+        local = (np.asarray(points, np.float64) - data.cam_xpos[cam]) @ data.cam_xmat[cam].reshape(3, 3)
+        depth = -local[:, 2]
+        fovy = self._env.model.cam_fovy[cam] if fovy is None else fovy
+        scale = 1.0 / np.tan(np.deg2rad(fovy) / 2)  # square frames: one scale
+        with np.errstate(divide="ignore", invalid="ignore"):
+            x, y = local[:, 0] / depth * scale, local[:, 1] / depth * scale  # [-1, 1] across the frame
+        n = self.config.resolution
+        pixels = np.stack([(1 - y) * n / 2 - 0.5, (1 + x) * n / 2 - 0.5], axis=1)
+        if self._flip:
+            pixels = n - 1 - pixels
+        pixels[depth <= 0] = np.nan
+        return pixels
 
     def _labels(self, objid: np.ndarray, objtype: np.ndarray) -> np.ndarray:
         mask = np.full(objid.shape, MASK_BACKGROUND, dtype=np.uint8)

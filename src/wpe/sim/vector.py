@@ -24,10 +24,18 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from wpe.rollout.base import RolloutError, RolloutVectorEnv
-from wpe.sim.metaworld import INSTRUCTIONS, MetaWorldConfig, MetaWorldSim
+from wpe.sim.metaworld import DEFAULT_RENDER, INSTRUCTIONS, MetaWorldConfig, MetaWorldSim
 
 if TYPE_CHECKING:
-    from wpe.model.run import WorldModel
+    from wpe.model.run import RunData, WorldModel
+
+
+def world_model_render(data: RunData) -> dict[str, Any]:
+    """`MetaWorldVectorEnv` arguments that render the frames a world model was trained on: its frame
+    skip, resolution (square frames: `MetaWorldVectorEnv.from_world_model` checks), camera and its
+    data's render options (`DatasetInfo.render`)."""
+    camera = data.camera or "corner2"
+    return {"frame_skip": data.frame_skip, "resolution": data.height, "camera": camera, **DEFAULT_RENDER, **data.render}
 
 
 class MetaWorldVectorEnv(RolloutVectorEnv):
@@ -43,6 +51,7 @@ class MetaWorldVectorEnv(RolloutVectorEnv):
         camera: str = "corner2",
         resolution: int = 64,
         fovy: float | None = 40.0,
+        goal_marker: float | None = None,
         masks: bool = False,
         max_episode_steps: int | None = None,
     ):
@@ -68,7 +77,13 @@ class MetaWorldVectorEnv(RolloutVectorEnv):
                 self.sims.append(
                     MetaWorldSim(
                         MetaWorldConfig(
-                            task=t, camera=camera, resolution=resolution, fovy=fovy, max_steps=max_steps, masks=masks
+                            task=t,
+                            camera=camera,
+                            resolution=resolution,
+                            fovy=fovy,
+                            max_steps=max_steps,
+                            masks=masks,
+                            goal_marker=goal_marker,
                         )
                     )
                 )
@@ -87,14 +102,13 @@ class MetaWorldVectorEnv(RolloutVectorEnv):
     def from_world_model(
         cls, world_model: WorldModel, num_envs: int = 1, task: str | Sequence[str] = "reach-v3", **kwargs: Any
     ) -> MetaWorldVectorEnv:
-        """The simulator a world model was trained on: its resolution, camera and frame skip."""
+        """The simulator a world model was trained on (`world_model_render`); ``kwargs`` override it."""
         data = world_model.config.data
         if data.height != data.width:
             raise RolloutError(
                 cls.name, None, f"Meta-World renders square frames; the world model wants {data.height}x{data.width}"
             )
-        kw = {"frame_skip": data.frame_skip, "resolution": data.height, "camera": data.camera or "corner2", **kwargs}
-        return cls(num_envs, task, **kw)
+        return cls(num_envs, task, **{**world_model_render(data), **kwargs})
 
     def _start(
         self, indices: list[int], seeds: list[int], options: dict[str, Any]

@@ -264,6 +264,7 @@ def _run_config(
             action_low=None if low is None else tuple(low),
             action_high=None if high is None else tuple(high),
             camera=info.camera,
+            render=dict(info.render),
             path=str(paths[0].resolve()),
             paths=tuple(str(p.resolve()) for p in paths),
         ),
