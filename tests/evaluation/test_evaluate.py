@@ -70,6 +70,12 @@ def test_failing_policies_are_errors_and_the_run_goes_on(tmp_path):
     assert [(r.task, r.success, r.length) for r in ds.records()] == [("reach-v3", False, 17)] * 2
     ep = ds.load(ds.records()[0].episode_id)
     assert ep.frames.shape == (17, 64, 64, 3) and ep.actions.shape == (17, 4) and np.abs(ep.actions).max() <= 1
+    # With the simulator's state at every frame: the recorded actions replayed from the scene's seed give them.
+    from wpe.sim.metaworld import MetaWorldConfig, MetaWorldSim
+
+    with MetaWorldSim(MetaWorldConfig("reach-v3", masks=False)) as sim:
+        states = [sim.reset(ep.seed).state] + [sim.step(a)[0].state for a in ep.actions[:-1]]
+    assert ep.states.shape == (17, 39) and np.array_equal(ep.states, np.stack(states))
 
 
 def test_killed_run_resumes_to_the_same_results(tmp_path):

@@ -80,7 +80,7 @@ class EvalConfig:
     retry_errors: bool = False
     save_videos: bool = True
     # Also write every finished true-simulator episode (every raw frame, the executed actions, the
-    # simulator's success label) into this native dataset: labelled policy rollouts to train a
+    # simulator's state at each frame and its success label) into this native dataset: labelled policy rollouts to train a
     # reward classifier or a world model on.
     record: str | None = None
     # The simulator: Meta-World runs and the first frames of world-model rollouts. A world model's
@@ -486,6 +486,7 @@ class Evaluator:
                 actions=actions,
                 instruction=sim.instruction,
                 success=success,
+                states=env.states(i),
                 task=key.task,
                 source=f"wpe evaluate: {key.policy}",
                 seed=key.seed,

@@ -12,8 +12,8 @@ its first frame; passing those frames to ``WorldModelEnv.reset(options={"frames"
 starts the world model from the same images. Extra info keys: ``success`` (any raw step of
 this env step succeeded), ``success_any`` (at any step since reset), ``state`` (B, 39)
 simulator states (what scripted experts read; ``state(i)`` gives rollout i's), ``task``. `video` gives the frames at
-world-model frame rate; `video(i, raw=True)` every raw step's frame; `masks` the
-segmentation masks where ``masks=True``.
+world-model frame rate; `video(i, raw=True)` every raw step's frame, `states(i)` the state at each
+of them; `masks` the segmentation masks where ``masks=True``.
 """
 
 from __future__ import annotations
@@ -96,6 +96,7 @@ class MetaWorldVectorEnv(RolloutVectorEnv):
         self._success = np.zeros(b, bool)
         self._success_any = np.zeros(b, bool)
         self._raw: list[list[np.ndarray]] = [[] for _ in range(b)]
+        self._states: list[list[np.ndarray]] = [[] for _ in range(b)]  # per raw step, as _raw
         self._masks: list[list[np.ndarray]] = [[] for _ in range(b)]
 
     @classmethod
@@ -119,6 +120,7 @@ class MetaWorldVectorEnv(RolloutVectorEnv):
             self._state[i] = obs.state
             self._success[i] = self._success_any[i] = False
             self._raw[i] = [obs.frame]
+            self._states[i] = [obs.state]
             self._masks[i] = [] if obs.mask is None else [obs.mask]
             out[i] = (obs.frame, INSTRUCTIONS[self.tasks[i]])
         return out
@@ -131,6 +133,7 @@ class MetaWorldVectorEnv(RolloutVectorEnv):
                 obs, ok = sim.step(a)
                 self._success[i] |= ok
                 self._raw[i].append(obs.frame)
+                self._states[i].append(obs.state)
                 if obs.mask is not None:
                     self._masks[i].append(obs.mask)
             self._state[i] = obs.state
@@ -162,6 +165,12 @@ class MetaWorldVectorEnv(RolloutVectorEnv):
         if not frames:
             raise RolloutError(self.name, index, "no video: the sub-env was never reset")
         return np.stack(frames if raw else frames[:: self.frame_skip])
+
+    def states(self, index: int) -> np.ndarray:
+        """float32 (T, 39): `state` at every raw step since reset, one per frame of ``video(index, raw=True)``."""
+        if not self._states[index]:
+            raise RolloutError(self.name, index, "no states: the sub-env was never reset")
+        return np.stack(self._states[index])
 
     def masks(self, index: int, raw: bool = False) -> np.ndarray:
         """uint8 (T, H, W) segmentation masks like `video` (needs ``masks=True``)."""
