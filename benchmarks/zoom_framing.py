@@ -10,7 +10,10 @@ pixels to spare, the share of episodes at which it is at every step, and the clo
 the frame's edge (pixels, negative outside).
 
     python benchmarks/zoom_framing.py --data runs/framing/expert --data runs/framing/random \\
-        --fovy 40 --fovy 30 --fovy 25          # results/zoom_framing.json
+        --data runs/framing/bc --fovy 40 --fovy 30 --fovy 25 --fovy 20 --fovy 15   # results/zoom_framing.json
+
+(``wpe collect ... --seed 1000`` makes the first two; ``wpe evaluate --env metaworld ... --record``
+the third, policy rollouts with their states.)
 """
 
 from __future__ import annotations
