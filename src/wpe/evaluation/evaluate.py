@@ -80,8 +80,8 @@ class EvalConfig:
     retry_errors: bool = False
     save_videos: bool = True
     # Also write every finished true-simulator episode (every raw frame, the executed actions, the
-    # simulator's state at each frame and its success label) into this native dataset: labelled policy rollouts to train a
-    # reward classifier or a world model on.
+    # simulator's state at each frame and its success label) into this native dataset: labelled
+    # policy rollouts to train a reward classifier or a world model on.
     record: str | None = None
     # The simulator: Meta-World runs and the first frames of world-model rollouts. A world model's
     # own data settings (resolution, camera, fovy, goal marker, frame skip) override these, so its
