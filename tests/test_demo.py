@@ -8,6 +8,7 @@ from dataclasses import replace
 
 import pytest
 
+from wpe import torch_utils
 from wpe.cli.main import main
 from wpe.demo import demo_configs
 from wpe.evaluation.store import EpisodeResult, ResultStore
@@ -90,6 +91,16 @@ def test_the_demo_measures_truth_in_its_world_models_render(tmp_path):
     shipped = Suite.load()
     true, _ = demo_configs(shipped, shipped.specs(["random"]), ("reach-v3",))
     assert (true.fovy, true.goal_marker) == (40.0, None)
+
+
+@pytest.mark.parametrize("native, sampled", [(True, "bf16"), (False, "fp32"), (None, "bf16")])
+def test_the_demo_samples_in_fp32_where_bf16_would_be_emulated(monkeypatch, native, sampled):
+    monkeypatch.setattr(torch_utils, "native_cpu_bf16", lambda: native)
+    suite = Suite.load()
+    _, wpe = demo_configs(suite, suite.specs(["random"]), ("reach-v3",), device="cpu")
+    assert wpe.sampler.precision == sampled
+    _, wpe = demo_configs(suite, suite.specs(["random"]), ("reach-v3",), device="cpu", precision="bf16")
+    assert wpe.sampler.precision == "bf16"
 
 
 def test_a_reproduce_work_dir_keeps_the_render_of_its_first_call(tmp_path, monkeypatch):

@@ -19,8 +19,10 @@ from wpe.evaluation.store import EpisodeKey, EpisodeResult, ResultStore
 from wpe.model.run import read_config
 from wpe.policies.suite import SUITE_DIR, SuiteError
 from wpe.processes import resolve_workers
+from wpe.rollout.config import SamplerConfig
 from wpe.sim.vector import world_model_render
 from wpe.suite import Suite
+from wpe.torch_utils import resolve_device, resolve_precision
 
 RUN_ID = "demo"
 
@@ -60,10 +62,12 @@ def demo_configs(
     batch_size: int = 14,
     device: str = "auto",
     workers: int | None = None,
+    precision: str = "auto",
 ) -> tuple[EvalConfig, EvalConfig]:
     """The demo's two evaluations of the policies ``specs`` (`Suite.specs`): the true one in
     Meta-World (the suite's number of true episodes) and the WPE one, ``episodes`` rollouts per cell
-    in the suite's world model, in ``workers`` processes (None: `resolve_workers`'s choice)."""
+    in the suite's world model sampled at ``precision`` (`resolve_precision`: auto is bf16 except on
+    a CPU without native bf16), in ``workers`` processes (None: `resolve_workers`'s choice)."""
     common = dict(
         policies=tuple(specs.values()),
         tasks=tasks,
@@ -75,9 +79,10 @@ def demo_configs(
         workers=resolve_workers(workers, device),
     )
     render = world_model_render(read_config(suite.world_model).data)  # the true frames look like the model's
+    sampler = SamplerConfig(precision=resolve_precision(precision, resolve_device(device)))
     return (
         EvalConfig(**common, env="metaworld", episodes=suite.true_episodes, **render),
-        EvalConfig(**common, env=suite.env, reward=suite.reward, episodes=episodes),
+        EvalConfig(**common, env=suite.env, reward=suite.reward, episodes=episodes, sampler=sampler),
     )
 
 
@@ -92,9 +97,10 @@ def run_demo(
     progress: bool = True,
     device: str = "auto",
     workers: int | None = None,
+    precision: str = "auto",
 ) -> dict:
     """Evaluate the suite's policies in its world model and write ``out/report.html``, in
-    ``workers`` processes (None: `resolve_workers`'s choice for ``device``)."""
+    ``workers`` processes (None: `resolve_workers`'s choice for ``device``), sampling at ``precision``."""
     from wpe.evaluation.agreement import agreement, format_table, write_table
     from wpe.evaluation.flags import blind_tasks
     from wpe.io import write_json
@@ -107,7 +113,7 @@ def run_demo(
     specs = suite.specs(policies)
     out = Path(out)
     store_path = out / "results.db"
-    true_cfg, wpe_cfg = demo_configs(suite, specs, tuple(tasks), episodes, batch_size, device, workers)
+    true_cfg, wpe_cfg = demo_configs(suite, specs, tuple(tasks), episodes, batch_size, device, workers, precision)
     with ResultStore(store_path) as store:
         # Shipped and measured truth share keys: mixing them in one store would pass one off as the other.
         truth = store.results(env="metaworld", reward=SIM_REWARD, run_id=RUN_ID)

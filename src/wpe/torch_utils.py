@@ -5,8 +5,10 @@ host-to-device copies."""
 from __future__ import annotations
 
 import contextlib
+import functools
 import os
 import re
+import warnings
 from collections.abc import Iterator
 
 import torch
@@ -56,10 +58,49 @@ def torch_threads(n: int | None) -> Iterator[None]:
         torch.set_num_threads(old)
 
 
+BF16_EMULATED = (
+    "bf16 on this CPU ({capability}) has no native support, so torch emulates it: several times slower "
+    "than fp32 here (on an AVX2-only host, rollouts of the shipped world model ran 5.9x slower: "
+    "benchmarks/precision_host.py). fp32 (--precision fp32, or no --bf16) runs faster, but rounds "
+    "differently: its results can differ from a bf16 run's."
+)
+
+
+@functools.cache
+def native_cpu_bf16() -> bool | None:
+    """Whether this CPU has oneDNN's bf16 kernels (AVX512 or AMX), None where torch cannot say. Without
+    them bf16 matmuls and convolutions fall back to emulation (on an AVX2-only host, 512^3 matmuls ran at
+    1.2 GFLOP/s in bf16 against 186 in fp32)."""
+    probe = getattr(torch.ops.mkldnn, "_is_mkldnn_bf16_supported", None)  # what torch's own tests ask
+    try:
+        return None if probe is None else bool(probe())
+    except RuntimeError:
+        return None
+
+
+def resolve_precision(name: str, device: torch.device | str) -> str:
+    """``bf16`` or ``fp32`` from ``name`` (``auto``: bf16 except on a CPU without native bf16)."""
+    if name != "auto":
+        return name
+    return "fp32" if torch.device(device).type == "cpu" and native_cpu_bf16() is False else "bf16"
+
+
+@functools.cache
+def _warn_if_bf16_emulated() -> None:
+    if native_cpu_bf16() is False:
+        warnings.warn(
+            BF16_EMULATED.format(capability=torch.backends.cpu.get_cpu_capability()), RuntimeWarning, stacklevel=3
+        )
+
+
 def bf16_autocast(device: torch.device | str, enabled: bool = True) -> torch.autocast:
     """bf16 autocast for the device the tensors live on: autocast only affects ops of its own
-    device type, so one hard-coded to "cpu" would silently run a CUDA model in fp32."""
-    return torch.autocast(torch.device(device).type, dtype=torch.bfloat16, enabled=enabled)
+    device type, so one hard-coded to "cpu" would silently run a CUDA model in fp32. On a CPU without
+    native bf16 the first use in a process warns (`BF16_EMULATED`)."""
+    kind = torch.device(device).type
+    if enabled and kind == "cpu":
+        _warn_if_bf16_emulated()
+    return torch.autocast(kind, dtype=torch.bfloat16, enabled=enabled)
 
 
 def resolve_device(name: str | torch.device | None = "auto") -> torch.device:

@@ -8,6 +8,7 @@ import json
 import os
 import subprocess
 import sys
+import warnings
 from datetime import timedelta
 
 import pytest
@@ -15,6 +16,7 @@ import torch
 import torch.distributed as dist
 
 from tiny_runs import TINY, tiny_train_config
+from wpe import torch_utils
 from wpe.cli.main import build_parser
 from wpe.errors import WpeError
 from wpe.torch_utils import resolve_device
@@ -41,6 +43,26 @@ def test_more_ranks_than_gpus_and_bad_names_are_clear_errors(four_gpus, monkeypa
         resolve_device("cuda:7")
     with pytest.raises(WpeError, match=r"expected auto\|cpu\|cuda\|cuda:N"):
         resolve_device("gpu")
+
+
+def test_bf16_on_a_cpu_without_native_bf16_warns_once_per_process(monkeypatch):
+    """Emulated bf16 is several times slower than fp32 (an AVX2-only host): say so at the first use."""
+    for native, warns in ((False, 1), (True, 0), (None, 0)):
+        monkeypatch.setattr(torch_utils, "native_cpu_bf16", lambda native=native: native)
+        torch_utils._warn_if_bf16_emulated.cache_clear()
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            with torch_utils.bf16_autocast("cpu", enabled=False):  # fp32 asked: nothing to say
+                pass
+            for _ in range(3):
+                with torch_utils.bf16_autocast("cpu"):
+                    assert torch.is_autocast_enabled("cpu")
+        assert [str(w.message).split(" (")[0] for w in caught] == ["bf16 on this CPU"] * warns
+        # auto: fp32 only where bf16 would be emulated; an explicit precision stays
+        auto = torch_utils.resolve_precision("auto", "cpu")
+        assert auto == ("fp32" if native is False else "bf16")
+        assert torch_utils.resolve_precision("auto", "cuda") == torch_utils.resolve_precision("bf16", "cpu") == "bf16"
+    torch_utils._warn_if_bf16_emulated.cache_clear()
 
 
 def test_without_cuda_auto_is_the_cpu_and_cuda_an_error(monkeypatch):

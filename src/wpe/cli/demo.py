@@ -20,6 +20,13 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="measure the true values in Meta-World instead of reading the shipped ones (use a fresh --out)",
     )
     p.add_argument("--suite", help="suite directory (default: the repository's artifacts/metaworld-5)")
+    p.add_argument(
+        "--precision",
+        choices=["auto", "bf16", "fp32"],
+        default="auto",
+        help="world-model sampling; auto: bf16, except fp32 on a CPU without native bf16 (AVX2), where bf16 is "
+        "emulated and about 6x slower; the documented figures were measured in both (default auto)",
+    )
     add_device_arg(p)  # the world model, BC policies and the reward classifier
     add_workers_arg(p, default="auto")
     p.set_defaults(func=run)
@@ -53,6 +60,7 @@ def run(args: argparse.Namespace) -> int:
         args.suite or SUITE_DIR,
         device=args.device,
         workers=args.workers,
+        precision=args.precision,
     )
     return 0
 
