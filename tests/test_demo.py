@@ -65,7 +65,9 @@ def test_demo_on_a_subset_writes_the_report(tmp_path, capsys, four_gpus):
         row = next(r for r in store.results(env="metaworld") if r.key.task == "reach-v3")
         store.record(EpisodeResult(replace(row.key, policy="bc:elsewhere.safetensors"), 0, "ok", True, 1.0, None))
     assert main(args) == 0
-    assert "episodes run now: 0" in capsys.readouterr().out
+    printed = capsys.readouterr().out
+    assert "episodes run now: 0" in printed
+    assert f"sampled in {torch_utils.resolve_precision('auto', 'cpu')}" in printed  # fp32 on a CPU without bf16
     assert "elsewhere" not in (out / "report.html").read_text()
 
 

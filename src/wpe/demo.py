@@ -151,6 +151,6 @@ def run_demo(
     print(
         f"world-model episodes run now: {summary.ran} in {summary.seconds:.0f} s"
         + (f" by {summary.workers} processes" if summary.workers > 1 else "")
-        + f"; report: {report}"
+        + f", sampled in {wpe_cfg.sampler.precision}; report: {report}"
     )
     return {"report": str(report), "agreement": result.to_dict(), "seconds": summary.seconds}

@@ -61,8 +61,9 @@ def torch_threads(n: int | None) -> Iterator[None]:
 BF16_EMULATED = (
     "bf16 on this CPU ({capability}) has no native support, so torch emulates it: several times slower "
     "than fp32 here (on an AVX2-only host, rollouts of the shipped world model ran 5.9x slower: "
-    "benchmarks/precision_host.py). fp32 (--precision fp32, or no --bf16) runs faster, but rounds "
-    "differently: its results can differ from a bf16 run's."
+    "benchmarks/precision_host.py). fp32 runs faster (--precision fp32 for rollouts and training; a policy "
+    "or classifier trained with --bf16 runs in bf16), but rounds differently: its results can differ from "
+    "a bf16 run's."
 )
 
 
