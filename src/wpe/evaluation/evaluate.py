@@ -461,15 +461,14 @@ class Evaluator:
                 source="metaworld",
                 render=sim.config.render(),
             )
-            # The goal marker only where drawn, so records from before it was an option resume.
-            marker = {"goal_marker": sim.config.goal_marker} if sim.config.goal_marker is not None else {}
+            # Plus the render options that are not the defaults, so records from before they were resume.
             provenance = {
                 "writer": "wpe evaluate",
                 "env": "metaworld",
                 "resolution": env.height,
                 "camera": sim.config.camera,
                 "fovy": sim.config.fovy,
-                **marker,
+                **sim.config.render(),
             }
             self._writer = NativeWriter(c.record, info, provenance)
         episode_id = f"train/{key.task}__{_slug(key.policy)}__{key.seed:06d}"
