@@ -26,10 +26,11 @@ inside a stage):
 13. ``pack``        the shipped directory: exported world model (bf16 EMA weights), classifier,
                     policies, true outcomes and the first seed's true videos
 
-The suite directory it packs is what `wpe demo` reads. Every stage renders Meta-World one way,
-fixed in ``render.json`` by the first call on a work dir (default: the shipped suite's render;
-``fovy`` and ``goal_marker`` make frames in which the goal shows, docs/evaluation.md); the world
-model carries it to whatever samples from it.
+The suite directory it packs is what `wpe demo` reads. Every stage renders Meta-World one way and
+trains in one precision, both fixed in ``recipe.json`` by the first call on a work dir (default: the
+shipped suite's render; ``fovy`` and ``goal_marker`` make frames in which the goal shows,
+docs/evaluation.md; precision bf16, or fp32 on a CPU without native bf16). The world model carries
+its render to whatever samples from it.
 """
 
 from __future__ import annotations
@@ -70,30 +71,46 @@ def family(root: Path) -> dict[str, str]:
     return {n: s.replace("{root}", str(root.resolve())) for n, s in POLICIES.items()}
 
 
-RENDER = "render.json"  # the work dir's `MetaWorldConfig.render`: {} for the default render
+RECIPE = "recipe.json"  # what a work dir's first call fixed: {"render": ..., "precision": ...}
+LEGACY_RENDER = "render.json"  # before recipe.json (2026-12-22): the render alone, training in bf16
 
 
-def _render(work: Path) -> dict[str, float | None]:
-    path = work / RENDER
-    return json.loads(path.read_text()) if path.is_file() else {}
+def _recipe(work: Path) -> dict:
+    return json.loads((work / RECIPE).read_text())
 
 
-def fix_render(work: Path, fovy: float | None = None, goal_marker: float | None = None) -> dict[str, float | None]:
-    """The work dir's render, fixed by its first call: ``fovy`` and ``goal_marker`` as
-    `MetaWorldConfig` takes them, None for the default's (or on a later call, the work dir's)."""
+def _describe(recipe: dict) -> str:
+    return f"{recipe['render'] or 'the default render'} in {recipe['precision']}"
+
+
+def fix_recipe(
+    work: Path, fovy: float | None = None, goal_marker: float | None = None, precision: str = "auto"
+) -> dict:
+    """The work dir's settings, fixed by its first call: its Meta-World render (``fovy`` and
+    ``goal_marker`` as `MetaWorldConfig` takes them; None: the default's) and the precision of every
+    training stage and world-model replay (``auto``: bf16, except fp32 on a CPU without native bf16,
+    where bf16 training of the world model ran 30x slower). On a later call None and ``auto`` keep
+    the work dir's; anything else that differs is refused."""
     from wpe.sim.metaworld import MetaWorldConfig
+    from wpe.torch_utils import resolve_device, resolve_precision
 
-    path = work / RENDER
+    path = work / RECIPE
     if path.is_file():
-        have = _render(work)
-    else:  # a work dir from before render.json rendered the default
-        have = {} if any(work.iterdir()) else None
+        have = _recipe(work)
+    elif any(work.iterdir()):  # a work dir from before recipe.json
+        legacy = work / LEGACY_RENDER
+        have = {"render": json.loads(legacy.read_text()) if legacy.is_file() else {}, "precision": "bf16"}
+    else:
+        have = None
     asked = {k: v for k, v in (("fovy", fovy), ("goal_marker", goal_marker)) if v is not None}
-    want = MetaWorldConfig(task=TASKS[0], **((have or {}) | asked)).render()
+    render = MetaWorldConfig(task=TASKS[0], **((have["render"] if have else {}) | asked)).render()
+    if precision == "auto":
+        precision = have["precision"] if have else resolve_precision("auto", resolve_device("auto"))
+    want = {"render": render, "precision": precision}
     if have is not None and want != have:
         raise SuiteError(
-            f"{work}: its stages render Meta-World with {have or 'the default render'}, not {want}; "
-            "use another --work for another render"
+            f"{work}: its stages render Meta-World with {_describe(have)}, not {_describe(want)}; "
+            "use another --work for other settings"
         )
     if not path.is_file():
         write_json(path, want)
@@ -104,7 +121,7 @@ def _collect(work: Path, name: str, **settings) -> None:
     from wpe.collect import CollectConfig, collect
 
     cfg = CollectConfig(
-        env="metaworld", tasks=TASKS, max_steps=MAX_STEPS, test_fraction=0.25, **_render(work), **settings
+        env="metaworld", tasks=TASKS, max_steps=MAX_STEPS, test_fraction=0.25, **_recipe(work)["render"], **settings
     )
     collect(cfg, work / name)
 
@@ -112,7 +129,8 @@ def _collect(work: Path, name: str, **settings) -> None:
 def _codec(work: Path) -> None:
     from wpe.training.codec import CodecTrainConfig, train_codec
 
-    train_codec(work / "data", work / "codec", CodecTrainConfig(steps=1500, batch_size=32, base_channels=32))
+    cfg = CodecTrainConfig(steps=1500, batch_size=32, base_channels=32, precision=_recipe(work)["precision"])
+    train_codec(work / "data", work / "codec", cfg)
 
 
 def _world_model(work: Path) -> None:
@@ -132,6 +150,7 @@ def _world_model(work: Path) -> None:
         steps=4750,
         ckpt_every=250,
         val_every=1000,
+        precision=_recipe(work)["precision"],
     )
     train(
         work / "data",
@@ -161,6 +180,7 @@ def _fine_tune(work: Path, name: str, init: str, data: tuple[str, ...]) -> None:
         ckpt_every=250,
         val_every=500,
         init_from=str(work / init),
+        precision=_recipe(work)["precision"],
     )
     data = [work / d for d in data]
     train(
@@ -195,16 +215,18 @@ def _rollouts(work: Path, name: str, seed: int, episodes: int, record: str | Non
         run_id=name,
         record=record,
         save_videos=record is None,
-        **_render(work),
+        **_recipe(work)["render"],
     )
     evaluate(cfg, work / f"{name}.db")
 
 
 def _replays(work: Path, names: tuple[str, ...]) -> None:
+    from wpe.rollout.config import SamplerConfig
     from wpe.rollout.replay import replay_dataset
 
+    sampler = SamplerConfig(precision=_recipe(work)["precision"])
     for name in names:
-        replay_dataset(work / "world_model_failures", work / name, work / "replays" / name, split="train")
+        replay_dataset(work / "world_model_failures", work / name, work / "replays" / name, "train", sampler=sampler)
 
 
 def _reward_val(work: Path) -> None:
@@ -218,7 +240,7 @@ def _reward(work: Path) -> None:
     train_classifier(
         [work / "reward_data", work / "data", work / "failure_data", *(work / "replays" / n for n in REPLAYED)],
         work / "reward.safetensors",
-        ClassifierConfig(steps=1500, shift=4, bf16=True),
+        ClassifierConfig(steps=1500, shift=4, bf16=_recipe(work)["precision"] == "bf16"),
         progress=True,
         val_data=[work / "reward_val", work / "replays" / "reward_val"],
     )
@@ -328,13 +350,14 @@ def reproduce(
     stages: list[str] | None = None,
     fovy: float | None = None,
     goal_marker: float | None = None,
+    precision: str = "auto",
 ) -> Path | None:
     """Run the recipe's stages into ``work`` (skipping complete ones; a ``.done`` marker is written
     only when a stage returns) and, once every stage is complete, pack the suite into ``out``.
-    ``fovy`` and ``goal_marker``: the render of a new work dir (`fix_render`)."""
+    ``fovy``, ``goal_marker`` and ``precision``: the settings of a new work dir (`fix_recipe`)."""
     work = Path(work)
     work.mkdir(parents=True, exist_ok=True)
-    fix_render(work, fovy, goal_marker)
+    fix_recipe(work, fovy, goal_marker, precision)
     for name in [s for s in STAGES if s in (stages or STAGES)]:  # recipe order, whatever the order asked
         marker, run = STAGES[name]
         if name.startswith("world_model") or not (work / marker).exists():  # training resumes to its last step

@@ -35,13 +35,21 @@ def register(sub: argparse._SubParsersAction) -> None:
     r.add_argument("--work", default="runs/metaworld-5", help="directory for the stages' outputs")
     r.add_argument("--out", default="runs/metaworld-5/suite", help="suite directory to pack (wpe demo --suite)")
     r.add_argument("--stages", type=comma_list(), help="only these stages (default: all, in order)")
-    g = r.add_argument_group("render of a new work dir (fixed by its first call; default: the shipped suite's)")
+    g = r.add_argument_group("settings of a new work dir (fixed by its first call, in its recipe.json)")
     g.add_argument("--fovy", type=float, help="vertical field of view in degrees; smaller zooms in (shipped: 40)")
     g.add_argument(
         "--goal-marker",
         type=float,
         metavar="RADIUS",
         help="draw the goal as a blue sphere of this radius (m), e.g. 0.05",
+    )
+    g.add_argument(
+        "--precision",
+        choices=["auto", "bf16", "fp32"],
+        default="auto",
+        help="of the training stages and world-model replays; auto: bf16 (the shipped suite's), except fp32 on a "
+        "CPU without native bf16, where bf16 training ran 30x slower (default auto; a later call keeps the work "
+        "dir's)",
     )
     r.set_defaults(func=run_reproduce)
 
@@ -71,7 +79,8 @@ def run_reproduce(args: argparse.Namespace) -> int:
 
     if args.stages and (unknown := sorted(set(args.stages) - set(STAGES))):
         raise SuiteError(f"unknown stages {unknown}; stages are {list(STAGES)}")
-    out = reproduce(args.work, args.out, list(args.stages) if args.stages else None, args.fovy, args.goal_marker)
+    stages = list(args.stages) if args.stages else None
+    out = reproduce(args.work, args.out, stages, args.fovy, args.goal_marker, args.precision)
     print(
         f"suite packed in {out}; run `wpe demo --suite {out}`"
         if out
