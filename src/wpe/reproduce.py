@@ -104,8 +104,9 @@ def fix_recipe(
         have = None
     asked = {k: v for k, v in (("fovy", fovy), ("goal_marker", goal_marker)) if v is not None}
     render = MetaWorldConfig(task=TASKS[0], **((have["render"] if have else {}) | asked)).render()
-    if precision == "auto":
-        precision = have["precision"] if have else resolve_precision("auto", resolve_device("auto"))
+    precision = (
+        have["precision"] if have and precision == "auto" else resolve_precision(precision, resolve_device("auto"))
+    )
     want = {"render": render, "precision": precision}
     if have is not None and want != have:
         raise SuiteError(

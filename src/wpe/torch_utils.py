@@ -81,6 +81,8 @@ def native_cpu_bf16() -> bool | None:
 
 def resolve_precision(name: str, device: torch.device | str) -> str:
     """``bf16`` or ``fp32`` from ``name`` (``auto``: bf16 except on a CPU without native bf16)."""
+    if name not in ("auto", "bf16", "fp32"):
+        raise ValueError(f"precision must be 'auto', 'bf16' or 'fp32', got {name!r}")
     if name != "auto":
         return name
     return "fp32" if torch.device(device).type == "cpu" and native_cpu_bf16() is False else "bf16"
