@@ -163,8 +163,10 @@ def test_a_reproduce_work_dir_from_before_recipe_json_keeps_its_render_and_bf16(
     with pytest.raises(SuiteError, match="in bf16, not the default render in fp32"):
         fix_recipe(old, precision="fp32")
     assert fix_recipe(old) == fix_recipe(old, fovy=40.0) == {"render": {}, "precision": "bf16"}
+    (new := tmp_path / "new").mkdir()
     with pytest.raises(ValueError, match="precision must be 'auto', 'bf16' or 'fp32', got 'fp16'"):
-        reproduce(tmp_path / "new", tmp_path / "suite", ["data"], precision="fp16")
+        fix_recipe(new, precision="fp16")
+    assert not (new / "recipe.json").exists()
     goal = tmp_path / "goal"  # a work dir of 2026-12-22: its render in render.json
     goal.mkdir()
     (goal / "render.json").write_text(json.dumps({"fovy": 25.0, "goal_marker": 0.05}))
