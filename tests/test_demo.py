@@ -123,7 +123,6 @@ def test_a_reproduce_work_dir_keeps_the_render_of_its_first_call(tmp_path, monke
 
 @pytest.mark.parametrize("native, precision", [(True, "bf16"), (False, "fp32"), (None, "bf16")])
 def test_reproduce_trains_in_the_precision_its_work_dir_fixed(tmp_path, monkeypatch, native, precision):
-    import wpe.reproduce
     import wpe.reward.classifier
     import wpe.rollout.replay
     import wpe.training.codec

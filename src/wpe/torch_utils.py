@@ -79,9 +79,13 @@ def native_cpu_bf16() -> bool | None:
         return None
 
 
+PRECISIONS = ("bf16", "fp32")  # what a network runs in
+PRECISION_CHOICES = ("auto", *PRECISIONS)  # what a user may ask for (`resolve_precision`)
+
+
 def resolve_precision(name: str, device: torch.device | str) -> str:
     """``bf16`` or ``fp32`` from ``name`` (``auto``: bf16 except on a CPU without native bf16)."""
-    if name not in ("auto", "bf16", "fp32"):
+    if name not in PRECISION_CHOICES:
         raise ValueError(f"precision must be 'auto', 'bf16' or 'fp32', got {name!r}")
     if name != "auto":
         return name

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 
 from wpe.cli.args import add_device_arg, add_workers_arg, comma_list
+from wpe.torch_utils import PRECISION_CHOICES
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -22,7 +23,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--suite", help="suite directory (default: the repository's artifacts/metaworld-5)")
     p.add_argument(
         "--precision",
-        choices=["auto", "bf16", "fp32"],
+        choices=PRECISION_CHOICES,
         default="auto",
         help="world-model sampling; auto: bf16, except fp32 on a CPU without native bf16 (AVX2), where bf16 is "
         "emulated and about 6x slower; the documented figures were measured in both (default auto)",
@@ -45,7 +46,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     g.add_argument(
         "--precision",
-        choices=["auto", "bf16", "fp32"],
+        choices=PRECISION_CHOICES,
         default="auto",
         help="of the training stages and world-model replays; auto: bf16 (the shipped suite's), except fp32 on a "
         "CPU without native bf16, where bf16 training ran 30x slower (default auto; a later call keeps the work "

@@ -12,7 +12,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
 
-PRECISIONS = ("bf16", "fp32")
+from wpe.torch_utils import PRECISIONS
+
 DEFAULT_CONTEXT = 4
 
 
