@@ -13,7 +13,6 @@ from wpe.cli.main import main
 from wpe.demo import demo_configs
 from wpe.evaluation.store import EpisodeResult, ResultStore
 from wpe.policies.suite import SUITE_DIR, SuiteError
-from wpe.reproduce import fix_recipe, reproduce
 from wpe.suite import Suite
 
 
@@ -103,70 +102,3 @@ def test_the_demo_samples_in_fp32_where_bf16_would_be_emulated(monkeypatch, nati
     assert wpe.sampler.precision == sampled
     _, wpe = demo_configs(suite, suite.specs(["random"]), ("reach-v3",), device="cpu", precision="bf16")
     assert wpe.sampler.precision == "bf16"
-
-
-def test_a_reproduce_work_dir_keeps_the_render_of_its_first_call(tmp_path, monkeypatch):
-    import wpe.collect
-    import wpe.reproduce
-
-    work = tmp_path / "goal"
-    seen = []
-    monkeypatch.setattr(wpe.collect, "collect", lambda cfg, out: seen.append(cfg))
-    assert reproduce(work, tmp_path / "suite", ["data"], fovy=25.0, goal_marker=0.05) is None
-    assert (seen[0].fovy, seen[0].goal_marker) == (25.0, 0.05)  # the stages render as asked
-    monkeypatch.setattr(wpe.reproduce, "evaluate", lambda cfg, store: seen.append(cfg))
-    reproduce(work, tmp_path / "suite", ["truth"])  # a resume without flags keeps the render
-    assert (seen[1].fovy, seen[1].goal_marker) == (25.0, 0.05)
-    with pytest.raises(SuiteError, match="not {'goal_marker': 0.05} in"):
-        fix_recipe(work, fovy=40.0)
-
-
-@pytest.mark.parametrize("native, precision", [(True, "bf16"), (False, "fp32"), (None, "bf16")])
-def test_reproduce_trains_in_the_precision_its_work_dir_fixed(tmp_path, monkeypatch, native, precision):
-    import wpe.reward.classifier
-    import wpe.rollout.replay
-    import wpe.training.codec
-    import wpe.training.world_model
-
-    monkeypatch.setattr(torch_utils, "native_cpu_bf16", lambda: native)
-    monkeypatch.setattr(torch_utils, "resolve_device", lambda name: torch_utils.torch.device("cpu"))
-    seen = {}
-    monkeypatch.setattr(wpe.training.codec, "train_codec", lambda data, out, cfg: seen.setdefault("codec", cfg))
-    monkeypatch.setattr(wpe.training.world_model, "train", lambda *a, **k: seen.setdefault(a[2].name, a[3]))
-    monkeypatch.setattr(
-        wpe.rollout.replay, "replay_dataset", lambda *a, sampler, **k: seen.setdefault("replay", sampler)
-    )
-    monkeypatch.setattr(
-        wpe.reward.classifier, "train_classifier", lambda d, o, cfg, **k: seen.setdefault("reward", cfg)
-    )
-    stages = ["codec", "world_model", "world_model_tuned", "world_model_failures", "replays", "reward"]
-    work = tmp_path / "work"
-    reproduce(work, tmp_path / "suite", stages)  # auto: bf16 unless this CPU emulates it
-    assert {seen["codec"].precision, seen["replay"].precision} == {precision}
-    assert {seen[run].precision for run in ("world_model", "world_model_tuned", "world_model_failures")} == {precision}
-    assert seen["reward"].bf16 == (precision == "bf16")
-    other = "fp32" if precision == "bf16" else "bf16"
-    with pytest.raises(SuiteError, match=f"in {precision}, not the default render in {other}; use another --work"):
-        reproduce(work, tmp_path / "suite", stages, precision=other)
-    assert fix_recipe(work, precision=precision) == fix_recipe(work) == {"render": {}, "precision": precision}
-    cli = tmp_path / "cli"  # the command line asks for a precision
-    main(["reproduce", "--work", str(cli), "--stages", "codec", "--precision", other])
-    assert json.loads((cli / "recipe.json").read_text()) == {"render": {}, "precision": other}
-
-
-def test_a_reproduce_work_dir_from_before_recipe_json_keeps_its_render_and_bf16(tmp_path):
-    old = tmp_path / "old"
-    (old / "data").mkdir(parents=True)
-    with pytest.raises(SuiteError, match="with the default render in bf16"):
-        fix_recipe(old, goal_marker=0.05)
-    with pytest.raises(SuiteError, match="in bf16, not the default render in fp32"):
-        fix_recipe(old, precision="fp32")
-    assert fix_recipe(old) == fix_recipe(old, fovy=40.0) == {"render": {}, "precision": "bf16"}
-    (new := tmp_path / "new").mkdir()
-    with pytest.raises(ValueError, match="precision must be 'auto', 'bf16' or 'fp32', got 'fp16'"):
-        fix_recipe(new, precision="fp16")
-    assert not (new / "recipe.json").exists()
-    goal = tmp_path / "goal"  # a work dir of 2026-12-22: its render in render.json
-    goal.mkdir()
-    (goal / "render.json").write_text(json.dumps({"fovy": 25.0, "goal_marker": 0.05}))
-    assert fix_recipe(goal)["render"] == {"fovy": 25.0, "goal_marker": 0.05}

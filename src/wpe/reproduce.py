@@ -1,8 +1,7 @@
 """`wpe reproduce`: the recipe of the metaworld-5 benchmark suite, from nothing to the shipped directory.
 
-Stages (each writes one directory under the work dir and is skipped once complete, so an
-interrupted reproduce resumes; collection, world-model training and evaluation also resume
-inside a stage):
+Stages (each complete once its marker exists, so an interrupted reproduce resumes; collection,
+world-model training and evaluation also resume inside a stage):
 
 1. ``data``         expert demonstrations with Gaussian action noise, 5 tasks, 64 px
 2. ``codec``        the conv autoencoder (frames <-> 16x16x8 latents)
@@ -23,14 +22,22 @@ inside a stage):
                     in which a failure looks like a success are labelled failures; its
                     early-stopping step, temperature and threshold are chosen on ``reward_val``
 12. ``truth``       the family's true values in Meta-World on scenes 1000+ (the evaluation scenes)
-13. ``pack``        the shipped directory: exported world model (bf16 EMA weights), classifier,
-                    policies, true outcomes and the first seed's true videos
+13. ``pack``        the shipped directory: the last world model, classifier, policies, true
+                    outcomes and the first seed's true videos
 
-The suite directory it packs is what `wpe demo` reads. Every stage renders Meta-World one way and
-trains in one precision, both fixed in ``recipe.json`` by the first call on a work dir (default: the
-shipped suite's render; ``fovy`` and ``goal_marker`` make frames in which the goal shows,
-docs/evaluation.md; precision bf16, or fp32 on a CPU without native bf16). The world model carries
-its render to whatever samples from it.
+Seven stages make a product that later stages or the pack read: the codec, the three world models
+(each exported as its bf16 EMA weights, which is what the next fine-tune starts from), the
+policies, the classifier and the truth. A products dir (``--products``, in the repository) keeps
+each one as its stage finishes and gives it to a work dir that lacks it, so a lost machine costs the
+stage in progress; the data sets are deterministic per seed and remade where a missing stage needs
+them.
+
+The suite directory it packs is what `wpe demo` reads. Every stage renders Meta-World one way, trains
+in one precision and starts from scratch or from another world model (``warm_start``: its codec and
+weights start the codec and world-model stages, with shorter schedules), all fixed in
+``recipe.json`` by the first call on a work dir (default: the shipped suite's render; ``fovy`` and
+``goal_marker`` make frames in which the goal shows, docs/evaluation.md; precision bf16, or fp32
+on a CPU without native bf16). The world model carries its render to whatever samples from it.
 """
 
 from __future__ import annotations
@@ -71,7 +78,7 @@ def family(root: Path) -> dict[str, str]:
     return {n: s.replace("{root}", str(root.resolve())) for n, s in POLICIES.items()}
 
 
-RECIPE = "recipe.json"  # what a work dir's first call fixed: {"render": ..., "precision": ...}
+RECIPE = "recipe.json"  # what a work dir's first call fixed: {"render": ..., "precision": ..., "warm_start": ...}
 LEGACY_RENDER = "render.json"  # before recipe.json (2026-12-22): the render alone, training in bf16
 
 
@@ -80,26 +87,41 @@ def _recipe(work: Path) -> dict:
 
 
 def _describe(recipe: dict) -> str:
-    return f"{recipe['render'] or 'the default render'} in {recipe['precision']}"
+    start = f", warm-started from {recipe['warm_start']}" if recipe["warm_start"] else ""
+    return f"{recipe['render'] or 'the default render'} in {recipe['precision']}{start}"
 
 
 def fix_recipe(
-    work: Path, fovy: float | None = None, goal_marker: float | None = None, precision: str = "auto"
+    work: Path,
+    fovy: float | None = None,
+    goal_marker: float | None = None,
+    precision: str = "auto",
+    warm_start: str | None = None,
+    products: Path | None = None,
 ) -> dict:
     """The work dir's settings, fixed by its first call: its Meta-World render (``fovy`` and
-    ``goal_marker`` as `MetaWorldConfig` takes them; None: the default's) and the precision of every
+    ``goal_marker`` as `MetaWorldConfig` takes them; None: the default's), the precision of every
     training stage and world-model replay (``auto``: bf16, except fp32 on a CPU without native bf16,
-    where bf16 training of the world model ran 30x slower). On a later call None and ``auto`` keep
-    the work dir's; anything else that differs is refused."""
+    where bf16 training of the world model ran 30x slower) and the world-model run whose codec and
+    weights the codec and world-model stages start from (``warm_start``, the path as given; None:
+    from scratch). On a later call None and ``auto`` keep the work dir's; anything else that differs
+    is refused. A products dir serves one recipe: a new work dir takes its settings, and a work dir
+    of other settings is refused."""
+    from wpe.model.run import read_config
     from wpe.sim.metaworld import MetaWorldConfig
     from wpe.torch_utils import resolve_device, resolve_precision
 
     path = work / RECIPE
+    kept = products / RECIPE if products else None
+    where = f"{work}: its stages render", "--work"
     if path.is_file():
-        have = _recipe(work)
+        have = {"warm_start": None} | _recipe(work)  # recipes of before 2026-12-24 trained from scratch
     elif any(work.iterdir()):  # a work dir from before recipe.json
         legacy = work / LEGACY_RENDER
-        have = {"render": json.loads(legacy.read_text()) if legacy.is_file() else {}, "precision": "bf16"}
+        render = json.loads(legacy.read_text()) if legacy.is_file() else {}
+        have = {"render": render, "precision": "bf16", "warm_start": None}
+    elif kept and kept.is_file():
+        have, where = json.loads(kept.read_text()), (f"{products}: its products were made rendering", "--products")
     else:
         have = None
     asked = {k: v for k, v in (("fovy", fovy), ("goal_marker", goal_marker)) if v is not None}
@@ -107,14 +129,25 @@ def fix_recipe(
     precision = (
         have["precision"] if have and precision == "auto" else resolve_precision(precision, resolve_device("auto"))
     )
-    want = {"render": render, "precision": precision}
+    if warm_start is None and have:
+        warm_start = have["warm_start"]
+    if warm_start is not None and have is None:
+        read_config(Path(warm_start))  # refused now if it is no world-model run, not hours into the recipe
+    want = {"render": render, "precision": precision, "warm_start": warm_start}
     if have is not None and want != have:
         raise SuiteError(
-            f"{work}: its stages render Meta-World with {_describe(have)}, not {_describe(want)}; "
-            "use another --work for other settings"
+            f"{where[0]} Meta-World with {_describe(have)}, not {_describe(want)}; "
+            f"use another {where[1]} for other settings"
+        )
+    if kept and kept.is_file() and (made := json.loads(kept.read_text())) != want:
+        raise SuiteError(
+            f"{products}: its products were made rendering Meta-World with {_describe(made)}, not "
+            f"{_describe(want)} as {work}'s stages; use another --products for other settings"
         )
     if not path.is_file():
         write_json(path, want)
+    if kept and not kept.is_file():
+        write_json(kept, want)
     return want
 
 
@@ -127,83 +160,90 @@ def _collect(work: Path, name: str, **settings) -> None:
     collect(cfg, work / name)
 
 
+# Warm-started from a world model of another render, the codec and the world model need fewer steps
+# (measured in docs/evaluation.md, "Rebuilding on the goal render").
+CODEC_STEPS, WARM_CODEC_STEPS = 1500, 500
+WORLD_MODEL_STEPS, WARM_WORLD_MODEL_STEPS = 4750, 2000
+WARM_START = "warm_start"  # the work dir's copy of the recipe's warm-start run
+
+
+def _warm(work: Path) -> Path | None:
+    return work / WARM_START if _recipe(work)["warm_start"] else None
+
+
 def _codec(work: Path) -> None:
+    from wpe.model.run import read_config
     from wpe.training.codec import CodecTrainConfig, train_codec
 
-    cfg = CodecTrainConfig(steps=1500, batch_size=32, base_channels=32, precision=_recipe(work)["precision"])
-    train_codec(work / "data", work / "codec", cfg)
+    warm = _warm(work)
+    cfg = CodecTrainConfig(
+        steps=WARM_CODEC_STEPS if warm else CODEC_STEPS,
+        batch_size=32,
+        base_channels=32,
+        precision=_recipe(work)["precision"],
+        init_from=str(warm / read_config(warm).codec) if warm else None,
+    )
+    partial = work / "codec.partial"  # the stage's product appears whole or not at all
+    shutil.rmtree(partial, ignore_errors=True)
+    train_codec(work / "data", partial, cfg)
+    partial.rename(work / "codec")
 
 
-def _world_model(work: Path) -> None:
+def _train_world_model(work: Path, name: str, data: tuple[str, ...], **settings) -> None:
+    """Train (or resume) the run ``name``_train on ``data``, then export its EMA weights (bf16) as the
+    stage's product ``exports/name``: what later stages start from, a products dir keeps and the
+    pack ships."""
     from wpe.studies.validation import FidelityValidation
+    from wpe.training.checkpoint import export_run
     from wpe.training.config import TrainConfig
     from wpe.training.latents import DEFAULT_CACHE
     from wpe.training.world_model import train
 
-    run = work / "world_model"
+    run, paths = work / f"{name}_train", [work / d for d in data]
+    codec = settings.pop("codec", "")
     cfg = TrainConfig(
+        frame_skip=4, clip_length=8, batch_size=8, ckpt_every=250, precision=_recipe(work)["precision"], **settings
+    )
+    resume = (run / "latest.json").is_file()
+    train(paths, codec, run, cfg, resume=resume, cache_dir=DEFAULT_CACHE, validate=FidelityValidation(paths))
+    export_run(run, work / EXPORTS / name, "bf16")
+
+
+def _world_model(work: Path) -> None:
+    warm = _warm(work)
+    _train_world_model(
+        work,
+        "world_model",
+        ("data",),
+        codec=str(work / "codec"),
         preset="cpu",
-        frame_skip=4,
-        clip_length=8,
-        batch_size=8,
         lr=3e-4,
         warmup_steps=200,
-        steps=4750,
-        ckpt_every=250,
-        val_every=1000,
-        precision=_recipe(work)["precision"],
-    )
-    train(
-        work / "data",
-        work / "codec",
-        run,
-        cfg,
-        resume=(run / "latest.json").is_file(),
-        cache_dir=DEFAULT_CACHE,
-        validate=FidelityValidation(work / "data"),
+        steps=WARM_WORLD_MODEL_STEPS if warm else WORLD_MODEL_STEPS,
+        val_every=500 if warm else 1000,
+        init_from=str(warm) if warm else None,
     )
 
 
 def _fine_tune(work: Path, name: str, init: str, data: tuple[str, ...]) -> None:
-    from wpe.studies.validation import FidelityValidation
-    from wpe.training.config import TrainConfig
-    from wpe.training.latents import DEFAULT_CACHE
-    from wpe.training.world_model import train
-
-    run = work / name
-    cfg = TrainConfig(
-        frame_skip=4,
-        clip_length=8,
-        batch_size=8,
-        lr=1e-4,
-        warmup_steps=50,
-        steps=1500,
-        ckpt_every=250,
-        val_every=500,
-        init_from=str(work / init),
-        precision=_recipe(work)["precision"],
-    )
-    data = [work / d for d in data]
-    train(
-        data,
-        "",
-        run,
-        cfg,
-        resume=(run / "latest.json").is_file(),
-        cache_dir=DEFAULT_CACHE,
-        validate=FidelityValidation(data),
+    _train_world_model(
+        work, name, data, lr=1e-4, warmup_steps=50, steps=1500, val_every=500, init_from=str(work / EXPORTS / init)
     )
 
 
 def _policies(work: Path) -> None:
     from wpe.policies.bc import BCConfig, train_bc
 
-    out = work / "policies"
-    train_bc(work / "data", out / "train", BCConfig(steps=BC_STEPS[-1], save_at=BC_STEPS[:-1], max_noise=0.1))
+    train = work / "policies_train"
+    train_bc(work / "data", train, BCConfig(steps=BC_STEPS[-1], save_at=BC_STEPS[:-1], max_noise=0.1))
+    partial = work / "policies.partial"
+    shutil.rmtree(partial, ignore_errors=True)
+    partial.mkdir()
     for step in BC_STEPS:
-        src = out / "train" / ("final" if step == BC_STEPS[-1] else f"step-{step:06d}")
+        src = train / ("final" if step == BC_STEPS[-1] else f"step-{step:06d}")
         for ext in (".safetensors", ".json"):
-            shutil.copyfile(src.with_suffix(ext), out / f"bc-{step:04d}{ext}")
+            shutil.copyfile(src.with_suffix(ext), partial / f"bc-{step:04d}{ext}")
+    partial.rename(work / "policies")
 
 
 def _rollouts(work: Path, name: str, seed: int, episodes: int, record: str | None) -> None:
@@ -226,8 +266,9 @@ def _replays(work: Path, names: tuple[str, ...]) -> None:
     from wpe.rollout.replay import replay_dataset
 
     sampler = SamplerConfig(precision=_recipe(work)["precision"])
+    model = work / EXPORTS / "world_model_failures"
     for name in names:
-        replay_dataset(work / "world_model_failures", work / name, work / "replays" / name, "train", sampler=sampler)
+        replay_dataset(model, work / name, work / "replays" / name, "train", sampler=sampler)
 
 
 def _reward_val(work: Path) -> None:
@@ -247,37 +288,28 @@ def _reward(work: Path) -> None:
     )
 
 
-def pack(
-    work: Path,
-    out: Path,
-    truth_store: Path | None = None,
-    truth_run: str = "truth",
-    names: dict[str, str] | None = None,
-) -> Path:
-    """Write the shipped suite directory from a work dir's stage outputs. ``names`` maps the
-    policy specs of the truth store to suite names (default: the specs the recipe used)."""
-    from wpe.training.checkpoint import export_run
+def _truth(work: Path) -> None:
+    _rollouts(work, "truth", TRUE_SEED, TRUE_EPISODES, None)
+    write_truth(work / "truth.db", work / "truth", {spec: name for name, spec in family(work).items()})
 
-    out.mkdir(parents=True, exist_ok=True)
-    export_run(work / "world_model_failures", out / "world_model", "bf16")
-    shutil.copyfile(work / "reward.safetensors", out / "reward.safetensors")
-    (out / "policies").mkdir(exist_ok=True)
-    for step in BC_STEPS:
-        for ext in (".safetensors", ".json"):
-            shutil.copyfile(work / "policies" / f"bc-{step:04d}{ext}", out / "policies" / f"bc-{step:04d}{ext}")
-    names = names or {spec: name for name, spec in family(work).items()}
-    episodes = []
-    store_path = truth_store or work / "truth.db"
+
+def write_truth(store_path: Path, out: Path, names: dict[str, str], truth_run: str = "truth") -> Path:
+    """The truth as a suite ships it, from the true episodes of run ``truth_run`` in a store: ``out``
+    /truth.json, every cell's outcomes on the evaluation scenes, and videos/ of the first scene of
+    every cell (the report shows them). ``names`` maps the store's policy specs to suite names."""
     with ResultStore(store_path) as store:
         rows = store.results(run_id=truth_run, env="metaworld", reward=SIM_REWARD, status="ok")
+    partial = out.with_name(out.name + ".partial")
+    shutil.rmtree(partial, ignore_errors=True)
+    episodes = []
     for r in rows:
         if r.key.policy not in names:
             continue
         video = None
-        if r.key.seed == TRUE_SEED and r.video:  # the report shows the first scene of every cell
+        if r.key.seed == TRUE_SEED and r.video:
             video = f"{names[r.key.policy]}/{r.key.task}.mp4"
-            (out / "videos" / video).parent.mkdir(parents=True, exist_ok=True)
-            shutil.copyfile(store_path.parent / r.video, out / "videos" / video)
+            (partial / "videos" / video).parent.mkdir(parents=True, exist_ok=True)
+            shutil.copyfile(store_path.parent / r.video, partial / "videos" / video)
         episodes.append(
             {
                 "policy": names[r.key.policy],
@@ -298,9 +330,23 @@ def pack(
             f"{store_path}: run {truth_run!r} lacks ok episodes of scenes {min(want)}-{max(want)} "
             f"for {short[:5]}{' ...' if len(short) > 5 else ''}"
         )
+    partial.mkdir(parents=True, exist_ok=True)
     write_json(
-        out / "truth.json", {"source": "Meta-World (metaworld 3.1.1), success at any step", "episodes": episodes}
+        partial / "truth.json", {"source": "Meta-World (metaworld 3.1.1), success at any step", "episodes": episodes}
     )
+    shutil.rmtree(out, ignore_errors=True)
+    partial.rename(out)
+    return out
+
+
+def pack(work: Path, out: Path) -> Path:
+    """Write the shipped suite directory from a work dir's products: the last world model, the
+    classifier, the policies and the truth."""
+    out.mkdir(parents=True, exist_ok=True)
+    shutil.copytree(work / EXPORTS / "world_model_failures", out / "world_model", dirs_exist_ok=True)
+    shutil.copyfile(work / "reward.safetensors", out / "reward.safetensors")
+    shutil.copytree(work / "policies", out / "policies", dirs_exist_ok=True)
+    shutil.copytree(work / "truth", out, dirs_exist_ok=True)
     write_json(
         out / "suite.json",
         {
@@ -315,34 +361,74 @@ def pack(
     return out
 
 
-STAGES: dict[str, tuple[str, Callable[[Path], None]]] = {
-    "data": ("data.done", lambda w: _collect(w, "data", noise=(0.0, 0.1, 0.3, 0.5, 1.0), episodes=16)),
-    "codec": ("codec/codec.json", _codec),
-    "world_model": ("world_model/latest.json", _world_model),
-    "policies": ("policies.done", _policies),
+EXPORTS = "exports"  # the world-model stages' products, beside their training runs
+# name -> (marker, what the stage reads, how it runs). A stage is complete once its marker exists: a
+# ``.done`` file written when it returns, or its product, which appears whole (renamed into place).
+STAGES: dict[str, tuple[str, tuple[str, ...], Callable[[Path], None]]] = {
+    "data": ("data.done", (), lambda w: _collect(w, "data", noise=(0.0, 0.1, 0.3, 0.5, 1.0), episodes=16)),
+    "codec": ("codec", ("data",), _codec),
+    "world_model": (f"{EXPORTS}/world_model", ("data", "codec"), _world_model),
+    "policies": ("policies", ("data",), _policies),
     "reward_data": (
         "reward_data.done",
+        ("policies",),
         lambda w: _rollouts(w, "reward_data", REWARD_SEED, REWARD_EPISODES, str(w / "reward_data")),
     ),
     "world_model_tuned": (
-        "world_model_tuned/latest.json",
+        f"{EXPORTS}/world_model_tuned",
+        ("data", "reward_data", "world_model"),
         lambda w: _fine_tune(w, "world_model_tuned", "world_model", ("data", "reward_data")),
     ),
     "failure_data": (
         "failure_data.done",
+        (),
         lambda w: _collect(
             w, "failure_data", noise=FAILURE_NOISE, perturb=FAILURE_MODES, episodes=FAILURE_EPISODES, seed=FAILURE_SEED
         ),
     ),
     "world_model_failures": (
-        "world_model_failures/latest.json",
+        f"{EXPORTS}/world_model_failures",
+        ("data", "reward_data", "failure_data", "world_model_tuned"),
         lambda w: _fine_tune(w, "world_model_failures", "world_model_tuned", ("data", "reward_data", "failure_data")),
     ),
-    "replays": ("replays.done", lambda w: _replays(w, REPLAYED)),
-    "reward_val": ("reward_val.done", _reward_val),
-    "reward": ("reward.safetensors", _reward),
-    "truth": ("truth.done", lambda w: _rollouts(w, "truth", TRUE_SEED, TRUE_EPISODES, None)),
+    "replays": (
+        "replays.done",
+        ("reward_data", "failure_data", "world_model_failures"),
+        lambda w: _replays(w, REPLAYED),
+    ),
+    "reward_val": ("reward_val.done", ("policies", "world_model_failures"), _reward_val),
+    "reward": ("reward.safetensors", ("reward_data", "data", "failure_data", "replays", "reward_val"), _reward),
+    "truth": ("truth", ("policies",), _truth),
 }
+# The stages whose product later stages or the pack read, which a products dir keeps (the others
+# make data sets, deterministic per seed, that are re-made where they are needed).
+PRODUCTS = ("codec", "world_model", "policies", "world_model_tuned", "world_model_failures", "reward", "truth")
+PACKED = ("world_model_failures", "reward", "policies", "truth")  # what `pack` reads
+
+
+def _copy(src: Path, dst: Path) -> None:
+    """Copy a product file or directory so that it appears whole at ``dst``."""
+    partial = dst.with_name(dst.name + ".partial")
+    shutil.rmtree(partial, ignore_errors=True)
+    partial.parent.mkdir(parents=True, exist_ok=True)
+    if src.is_dir():
+        shutil.copytree(src, partial)
+    else:
+        shutil.copyfile(src, partial)
+    partial.rename(dst)
+
+
+def _to_run(work: Path, goal: list[str]) -> list[str]:
+    """The incomplete stages that ``goal`` needs, itself included, in recipe order: a complete stage
+    needs nothing rerun, so data sets whose products are all there are not made again."""
+    need: set[str] = set()
+    todo = [g for g in goal if not (work / STAGES[g][0]).exists()]
+    while todo:
+        name = todo.pop()
+        if name not in need:
+            need.add(name)
+            todo += [d for d in STAGES[name][1] if not (work / STAGES[d][0]).exists()]
+    return [s for s in STAGES if s in need]
 
 
 def reproduce(
@@ -352,21 +438,41 @@ def reproduce(
     fovy: float | None = None,
     goal_marker: float | None = None,
     precision: str = "auto",
+    warm_start: str | None = None,
+    products: str | Path | None = None,
 ) -> Path | None:
-    """Run the recipe's stages into ``work`` (skipping complete ones; a ``.done`` marker is written
-    only when a stage returns) and, once every stage is complete, pack the suite into ``out``.
-    ``fovy``, ``goal_marker`` and ``precision``: the settings of a new work dir (`fix_recipe`)."""
+    """Run the recipe's stages into ``work`` (skipping complete ones; training stages resume to
+    their last checkpoint) and, once the pack's inputs are complete, pack the suite into ``out``.
+    ``stages``: only these (each run if incomplete, whatever it needs being taken as there);
+    default: every incomplete stage the pack needs. ``products``: a directory (in the repository,
+    say) that keeps each finished stage's product: a stage's product found there is taken instead
+    of running the stage, and a stage run here puts its product there, so a lost work dir costs at
+    most the stage in progress and the data sets. ``fovy``, ``goal_marker``, ``precision`` and
+    ``warm_start``: the settings of a new work dir (`fix_recipe`)."""
     work = Path(work)
     work.mkdir(parents=True, exist_ok=True)
-    fix_recipe(work, fovy, goal_marker, precision)
-    for name in [s for s in STAGES if s in (stages or STAGES)]:  # recipe order, whatever the order asked
-        marker, run = STAGES[name]
-        if name.startswith("world_model") or not (work / marker).exists():  # training resumes to its last step
-            print(f"== stage {name}", flush=True)
-            run(work)
-            if marker.endswith(".done"):
-                (work / marker).write_text("ok\n")
-    if not all((work / marker).exists() for marker, _ in STAGES.values()):
+    products = Path(products) if products else None
+    recipe = fix_recipe(work, fovy, goal_marker, precision, warm_start, products)
+    if recipe["warm_start"] and not (work / WARM_START).exists():
+        kept = products / WARM_START if products else None
+        _copy(kept if kept and kept.exists() else Path(recipe["warm_start"]), work / WARM_START)
+    if products and recipe["warm_start"] and not (products / WARM_START).exists():
+        _copy(work / WARM_START, products / WARM_START)
+    for name in PRODUCTS:
+        marker = STAGES[name][0]
+        if products and (products / marker).exists() and not (work / marker).exists():
+            print(f"== stage {name}: its product taken from {products}", flush=True)
+            _copy(products / marker, work / marker)
+    goal = [s for s in STAGES if s in stages] if stages else list(PACKED)
+    for name in _to_run(work, goal) if not stages else [g for g in goal if not (work / STAGES[g][0]).exists()]:
+        marker, _, run = STAGES[name]
+        print(f"== stage {name}", flush=True)
+        run(work)
+        if marker.endswith(".done"):
+            (work / marker).write_text("ok\n")
+        if products and name in PRODUCTS:
+            _copy(work / marker, products / marker)
+    if not all((work / STAGES[s][0]).exists() for s in PACKED):
         return None
     print("== stage pack", flush=True)
     return pack(work, Path(out))

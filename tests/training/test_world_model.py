@@ -260,6 +260,32 @@ def test_fine_tune_starts_from_another_run_on_several_datasets(grid_data, identi
         )
 
 
+def test_a_warm_start_takes_another_runs_weights_onto_a_codec_of_its_own(grid_data, identity_codec, tmp_path):
+    from wpe.model.codecs import ConvAutoencoder
+
+    torch.manual_seed(0)  # two random codecs: latents of one shape, not the same latents
+    ConvAutoencoder(4, 4, 8).save(old := tmp_path / "old_codec")
+    ConvAutoencoder(4, 4, 8).save(new := tmp_path / "new_codec")
+    base = tmp_path / "base"
+    train(grid_data, old, base, _cfg(), cache_dir=None, progress=False)
+    warm = tmp_path / "warm"
+    train(
+        grid_data, new, warm, _cfg(steps=2, lr=0.0, init_from=str(base), val_every=100), cache_dir=None, progress=False
+    )
+    for name, w in _weights(base).items():
+        assert torch.equal(_weights(warm)[name], w), name
+    assert (
+        json.loads((warm / "config.json").read_text())["model"]
+        == json.loads((base / "config.json").read_text())["model"]
+    )
+    kept = load_file(str(warm / "codec" / "model.safetensors"))  # the run samples with the codec it trained on
+    for name, w in load_file(str(new / "model.safetensors")).items():
+        assert torch.equal(kept[name], w), name
+    assert not torch.equal(kept["encoder.0.weight"], load_file(str(old / "model.safetensors"))["encoder.0.weight"])
+    with pytest.raises(TrainingError, match=f"{identity_codec}: its latents are 3x32x32, the model takes 4x8x8"):
+        train(grid_data, identity_codec, tmp_path / "bad", _cfg(init_from=str(base)), cache_dir=None, progress=False)
+
+
 def test_action_dropout_withholds_that_share_of_frame_actions(grid_data, identity_codec, tmp_path, monkeypatch):
     from wpe.model.dit import DiT
 

@@ -35,7 +35,17 @@ def register(sub: argparse._SubParsersAction) -> None:
     r = sub.add_parser("reproduce", help="rebuild every artifact of the metaworld-5 suite from nothing (resumable)")
     r.add_argument("--work", default="runs/metaworld-5", help="directory for the stages' outputs")
     r.add_argument("--out", default="runs/metaworld-5/suite", help="suite directory to pack (wpe demo --suite)")
-    r.add_argument("--stages", type=comma_list(), help="only these stages (default: all, in order)")
+    r.add_argument(
+        "--stages",
+        type=comma_list(),
+        help="only these stages, each if incomplete (default: every incomplete stage the suite needs, in order)",
+    )
+    r.add_argument(
+        "--products",
+        help="directory that keeps each finished stage's product (codec, world models, policies, classifier, "
+        "truth): taken from there instead of rerunning the stage, put there when a stage finishes here; a new "
+        "work dir takes its recipe",
+    )
     g = r.add_argument_group("settings of a new work dir (fixed by its first call, in its recipe.json)")
     g.add_argument("--fovy", type=float, help="vertical field of view in degrees; smaller zooms in (shipped: 40)")
     g.add_argument(
@@ -51,6 +61,12 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="of the training stages and world-model replays; auto: bf16 (the shipped suite's), except fp32 on a "
         "CPU without native bf16, where bf16 training ran 30x slower (default auto; a later call keeps the work "
         "dir's)",
+    )
+    g.add_argument(
+        "--warm-start",
+        metavar="RUN",
+        help="a world-model run (of another render, say) whose codec and weights the codec and world-model stages "
+        "start from, with shorter schedules (default: from scratch)",
     )
     r.set_defaults(func=run_reproduce)
 
@@ -81,7 +97,9 @@ def run_reproduce(args: argparse.Namespace) -> int:
     if args.stages and (unknown := sorted(set(args.stages) - set(STAGES))):
         raise SuiteError(f"unknown stages {unknown}; stages are {list(STAGES)}")
     stages = list(args.stages) if args.stages else None
-    out = reproduce(args.work, args.out, stages, args.fovy, args.goal_marker, args.precision)
+    out = reproduce(
+        args.work, args.out, stages, args.fovy, args.goal_marker, args.precision, args.warm_start, args.products
+    )
     print(
         f"suite packed in {out}; run `wpe demo --suite {out}`"
         if out

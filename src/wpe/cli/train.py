@@ -23,13 +23,18 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--batch-size", type=int, default=c.batch_size)
     p.add_argument("--lr", type=float, default=c.lr)
     p.add_argument("--precision", choices=["bf16", "fp32"], default=c.precision)
+    p.add_argument("--init-from", help="warm start: a codec directory of the same architecture to start from")
     add_device_arg(p, c.device)
     p.set_defaults(func=run_train_codec)
 
     t = TrainConfig()
     p = sub.add_parser("train", help="train the world model (torchrun for several processes)")
     p.add_argument("--data", required=True, action="append", help="dataset directory (repeat to train on several)")
-    p.add_argument("--codec", help="codec directory (from train-codec); --resume and --init-from use the run's own")
+    p.add_argument(
+        "--codec",
+        help="codec directory (from train-codec); --resume uses the run's own, --init-from too unless this is given "
+        "(a warm start: the run's weights on this codec's latents of the same shape)",
+    )
     p.add_argument("--out", required=True, help="run directory")
     p.add_argument("--preset", choices=sorted(PRESETS), default=t.preset)
     p.add_argument("--resume", action="store_true", help="continue the run in --out exactly where it stopped")

@@ -15,7 +15,7 @@ from torch.optim.lr_scheduler import CosineAnnealingLR
 from wpe.data import open_dataset
 from wpe.errors import WpeError
 from wpe.io import write_json
-from wpe.model.codecs import ConvAutoencoder, frames_to_unit
+from wpe.model.codecs import ConvAutoencoder, frames_to_unit, load_codec
 from wpe.torch_utils import resolve_device, to_device
 from wpe.train_loop import TrainLoop
 
@@ -35,6 +35,7 @@ class CodecTrainConfig:
     val_every: int = 250
     seed: int = 0
     device: str = "auto"  # auto|cpu|cuda|cuda:N (`wpe.torch_utils.resolve_device`)
+    init_from: str | None = None  # a codec directory of the same architecture to start from (a warm start)
 
 
 def _frames(dataset, split: str, limit: int | None = None) -> np.ndarray:
@@ -77,7 +78,7 @@ def train_codec(data: str | Path, out: str | Path, cfg: CodecTrainConfig, progre
     val_all = _frames(dataset, cfg.val_split, limit=cfg.val_frames)
     val = val_all[rng.choice(len(val_all), size=min(cfg.val_frames, len(val_all)), replace=False)]
     device = resolve_device(cfg.device)
-    codec = ConvAutoencoder(cfg.downsample, cfg.latent_channels, cfg.base_channels).to(device)
+    codec = _initial_codec(cfg).to(device)
     codec.latent_shape(dataset.info.height, dataset.info.width)
     history = []
     start = time.perf_counter()
@@ -120,6 +121,21 @@ def train_codec(data: str | Path, out: str | Path, cfg: CodecTrainConfig, progre
     codec.save(out)
     write_json(Path(out) / "train_metrics.json", result)
     return result
+
+
+def _initial_codec(cfg: CodecTrainConfig) -> ConvAutoencoder:
+    """A fresh autoencoder, or the one in ``cfg.init_from`` when its architecture is the one asked for."""
+    fresh = ConvAutoencoder(cfg.downsample, cfg.latent_channels, cfg.base_channels)
+    if not cfg.init_from:
+        return fresh
+    init = load_codec(cfg.init_from)
+    if not isinstance(init, ConvAutoencoder) or init.config_dict() != fresh.config_dict():
+        have = init.config_dict() if isinstance(init, ConvAutoencoder) else type(init).__name__
+        raise WpeError(
+            f"{cfg.init_from}: a codec {have} cannot start the training of {fresh.config_dict()}; "
+            "pass the same --downsample, --latent-channels and --base-channels"
+        )
+    return init
 
 
 def _check_finite(loss: torch.Tensor, grad_norm: torch.Tensor | None, step: int) -> None:

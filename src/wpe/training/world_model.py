@@ -127,7 +127,7 @@ def train(
     torch.manual_seed(cfg.seed)  # the caller's seed, also on resume: the codec and DiT draw their init from it
     dataset = open_datasets(paths)
     info = dataset.info
-    start = _start_from(info, paths, Path(codec_dir), run, cfg, resume, device)
+    start = _start_from(info, paths, Path(codec_dir) if codec_dir else None, run, cfg, resume, device)
     codec = load_codec(start.codec_dir).to(device).eval()
     latent_shape = codec.latent_shape(info.height, info.width)
     normalizer = _normalizer(start, info, data)
@@ -173,7 +173,7 @@ class _Start:
 def _start_from(
     info: DatasetInfo,
     paths: list[Path],
-    codec_dir: Path,
+    codec_dir: Path | None,
     run: Path,
     cfg: TrainConfig,
     resume: bool,
@@ -186,7 +186,8 @@ def _start_from(
         init_ckpt = latest_checkpoint(Path(cfg.init_from))
         if init_ckpt is None:
             raise CheckpointError(f"{cfg.init_from}: no checkpoint to start from")
-        start = _Start(cfg, Path(cfg.init_from) / "codec", init_cfg, init_ckpt)  # the latent space of its weights
+        # A fine-tune keeps the latent space of its weights; a warm start names a codec of its own.
+        start = _Start(cfg, codec_dir or Path(cfg.init_from) / init_cfg.codec, init_cfg, init_ckpt)
     if resume:
         if latest_checkpoint(run) is None:
             raise CheckpointError(f"{run}: nothing to resume (no checkpoint)")
@@ -230,6 +231,11 @@ def _model_config(start: _Start, info: DatasetInfo, latent_shape: tuple[int, int
             raise TrainingError(
                 f"clip length {length} and frame skip {cfg.frame_skip} do not fit the model's "
                 f"window {model_cfg.max_frames} and action input {model_cfg.action_dim}"
+            )
+        if (model_cfg.in_channels, model_cfg.latent_size) != (c, h):
+            raise TrainingError(
+                f"{start.codec_dir}: its latents are {c}x{h}x{w}, the model takes "
+                f"{model_cfg.in_channels}x{model_cfg.latent_size}x{model_cfg.latent_size}"
             )
     else:
         model_cfg = replace(
