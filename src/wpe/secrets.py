@@ -12,7 +12,9 @@ import re
 _SECRET_NAME = (
     r"(?:api_?key|access_key|secret_key|private_key|key|\w*token\w*|\w*secret\w*|\w*passw(?:or)?d\w*|auth\w*)"
 )
-_SECRET_OPT = re.compile(rf"(?i)(?<![\w])({_SECRET_NAME})=([^&,()\s]*)")
+# A value runs to the next separator; a colon right before a space or the end is the message's
+# ("...?api_key=X: gave up"), not the value's.
+_SECRET_OPT = re.compile(rf"(?i)(?<![\w])({_SECRET_NAME})=([^&,()\s]*?)(?=:?(?:[&,()\s]|$))")
 _URL_USERINFO = re.compile(r"(?i)(\w+://)[^/@\s]+@")
 _TOKEN_SHAPES = re.compile(r"\b(?:sk-[\w-]{8,}|hf_\w{8,}|gh[pousr]_\w{8,}|xox[abp]-[\w-]{8,})")
 

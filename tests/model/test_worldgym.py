@@ -23,6 +23,7 @@ wpe reproduces the uncached, causal function, the one their training computes.
 """
 
 import json
+import logging
 import sys
 from dataclasses import replace
 from pathlib import Path
@@ -47,6 +48,7 @@ from wpe.model.worldgym import (
     WorldGymImportError,
     import_worldgym,
     infer_config,
+    load_vae,
     read_checkpoint,
     their_key,
     to_wpe_state_dict,
@@ -67,7 +69,7 @@ def channels_first(x: torch.Tensor) -> torch.Tensor:
 
 
 def imported(spatial_rope: str = "standard") -> DiT:
-    config = infer_config(STATE, OPTIONS, latent_size=8, spatial_rope=spatial_rope)
+    config = infer_config(STATE, replace(OPTIONS, spatial_rope=spatial_rope), latent_size=8)
     model = DiT(config).eval()
     model.load_state_dict(to_wpe_state_dict(STATE, config))
     return model
@@ -139,6 +141,12 @@ def vae_dir(tmp_path_factory) -> Path:
     return root
 
 
+def test_loading_their_vae_says_nothing_about_accelerate(vae_dir, caplog):
+    with caplog.at_level(logging.INFO):
+        load_vae(vae_dir)
+    assert not [r.getMessage() for r in caplog.records if r.levelno >= logging.WARNING]
+
+
 def checkpoint(tmp_path: Path, state: dict, name: str = "tiny.pt") -> Path:
     path = tmp_path / name
     torch.save(state, path)
@@ -176,7 +184,7 @@ def test_model_info_on_the_imported_full_size_config_is_the_papers_model(tmp_pat
     with torch.device("meta"):
         paper = DiT(replace(PAPER, action_dim=10))
     state = {their_key(k): v for k, v in paper.state_dict().items()}
-    model = infer_config(state, WorldGymImport(), latent_size=32, spatial_rope="standard")
+    model = infer_config(state, WorldGymImport(heads=16, spatial_rope="standard"), latent_size=32)
     assert replace(model, null_action=None, action_dropout_scope="frame") == paper.config
     data = RunData(
         height=256, width=256, action_dim=10, frame_skip=1, action_norm=ActionNormalizer((0.0,) * 10, (1.0,) * 10)
@@ -206,7 +214,7 @@ def test_on_an_imported_run_cached_batched_rollouts_equal_uncached_single_ones(r
         torch.testing.assert_close(together[i], alone, rtol=0, atol=1e-4)
 
 
-def test_known_checkpoints_need_no_options_and_others_must_say_their_rotary(tmp_path, vae_dir):
+def test_known_checkpoints_need_no_options_and_others_must_say_their_heads_and_rotary(tmp_path, vae_dir, capsys):
     known = checkpoint(tmp_path, STATE, "bridge_v2_ckpt.pt")
     cfg = import_worldgym(known, vae_dir, tmp_path / "bridge", WorldGymImport(heads=2, size=64))
     assert cfg.model.spatial_rope == "pixel" and cfg.train["action_dropout"] == 0.0
@@ -214,6 +222,29 @@ def test_known_checkpoints_need_no_options_and_others_must_say_their_rotary(tmp_
         import_worldgym(checkpoint(tmp_path, STATE), vae_dir, tmp_path / "x", WorldGymImport(heads=2))
     with pytest.raises(WorldGymImportError, match="bridge: exists and is not empty"):
         import_worldgym(known, vae_dir, tmp_path / "bridge", WorldGymImport(heads=2, size=64))
+    # The head count is not in the weights and a wrong one gives another network without an error,
+    # so a checkpoint not known by name must say it, as it says its rotary.
+    argv = ["import-worldgym", str(checkpoint(tmp_path, STATE)), "--vae", str(vae_dir), "--size", "64"]
+    assert main([*argv, "--out", str(tmp_path / "y"), "--spatial-rope", "standard"]) == 2
+    assert "give --heads: the attention heads it was trained with (not stored" in capsys.readouterr().err
+    assert main([*argv, "--out", str(tmp_path / "y"), "--spatial-rope", "standard", "--heads", "2"]) == 0
+    printed = capsys.readouterr().out
+    assert "2 heads of width 16," in printed and "action dropout 0\n" in printed
+    assert "--action-guidance" not in printed  # nothing to guide with: it never learned to predict without actions
+    with pytest.raises(
+        ValueError, match="use 1, or if its checkpoint .* import it again with wpe import-worldgym --action-dropout P"
+    ):
+        WindowSampler.for_world_model(load_world_model(tmp_path / "y"), SamplerConfig(action_guidance=2.0))
+    # With known weights the known head count is the default: 16, which does not fit this tiny width.
+    with pytest.raises(WorldGymImportError, match="head_dim 2 must be divisible by 4"):
+        import_worldgym(known, vae_dir, tmp_path / "z", WorldGymImport(size=64))
+
+
+def test_the_hint_after_an_import_with_action_dropout_names_action_guidance(run, tmp_path, vae_dir, capsys):
+    argv = ["import-worldgym", str(checkpoint(tmp_path, STATE)), "--vae", str(vae_dir), "--size", "64", "--heads", "2"]
+    assert main([*argv, "--out", str(tmp_path / "g"), "--spatial-rope", "standard", "--action-dropout", "0.1"]) == 0
+    printed = capsys.readouterr().out
+    assert "action dropout 0.1" in printed and "--action-guidance W (W > 1) samples with action guidance" in printed
 
 
 def test_a_renamed_key_and_a_wrong_shape_are_named(tmp_path, vae_dir):

@@ -144,6 +144,31 @@ def test_yes_no_replies_to_verdicts(fake_vlm, case, replies, wpe, paper):
         assert v.error is None and sum(v.detail["votes"].values()) == 5
 
 
+@pytest.mark.parametrize(
+    ("n", "yes", "paper"),
+    [(4, 2, True), (4, 1, False), (2, 1, True), (6, 3, True), (6, 2, False), (5, 2, False), (5, 3, True)],
+)
+def test_the_paper_vote_needs_half_of_an_even_n(fake_vlm, n, yes, paper):
+    """ceil(n/2) Yes of n: with an even n, exactly half is a Yes (their `>= ceil(n / 2)`), which a
+    strict majority would not give."""
+    fake_vlm.script = [("answers", [REPLY_Y] * yes + [REPLY_N] * (n - yes))]
+    with judge(fake_vlm, "paper", n=n) as r:
+        v = r.judge(graded_video(), INSTRUCTION, TASK)
+    assert (v.success, v.score) == (paper, yes / n)
+
+
+@pytest.mark.parametrize("protocol", ["paper", "worldgym"])
+def test_the_authors_protocols_send_the_instruction_as_given(fake_vlm, protocol):
+    padded = f"  {INSTRUCTION} \n"
+    with judge(fake_vlm, protocol) as r:
+        r.judge(graded_video(), padded, TASK)
+    expected = {"paper": PAPER_PROMPT, "worldgym": WORLDGYM_PROMPT}[protocol].replace(INSTRUCTION, padded)
+    assert fake_vlm.prompt() == expected
+    with judge(fake_vlm) as r:  # wpe's own trims it, as it always has (its cache keys stay)
+        r.judge(graded_video(), padded, TASK)
+    assert fake_vlm.prompt() == WPE_PROMPT
+
+
 S1, S0, S05 = "Final Score: 1", "Final Score: 0", "Final Score: 0.5"
 
 # replies (n = 5), threshold, with a partial criterion -> (success, score) under WorldGym's rule

@@ -20,12 +20,13 @@ from wpe.reward import RewardError
 from wpe.reward.factory import make_reward
 from wpe.reward.protocols import frame_indices, parse_answer
 from wpe.reward.vlm import OPENAI_URL, VLMConfig, VLMReward
+from wpe.secrets import scrub_spec
 
 FAST = {"backoff_s": 0.01, "max_backoff_s": 0.02, "timeout_s": 5.0}
 
 
 def judge(fake: FakeVLM, **cfg) -> VLMReward:
-    return VLMReward(VLMConfig(base_url=fake.url, **{"model": "test-vlm", "n": 1, **FAST, **cfg}))
+    return VLMReward(VLMConfig(**{"base_url": fake.url, "model": "test-vlm", "n": 1, **FAST, **cfg}))
 
 
 def test_answers_follow_the_frames_sent(fake_vlm):
@@ -57,12 +58,16 @@ def test_majority_vote_and_ties(fake_vlm):
     assert tie.success is None and tie.score == 0.5 and tie.error is None  # a verdict that decides nothing
 
 
-def test_server_that_ignores_n_gets_repeated_requests(fake_vlm):
+def test_server_that_ignores_n_gets_repeated_requests(fake_vlm, caplog):
     fake_vlm.ignore_n = True
-    with judge(fake_vlm, n=3) as r:
+    with caplog.at_level(logging.WARNING), judge(fake_vlm, n=3) as r:
         v = r.judge(colour_video(GREEN), "paint it")
-    assert v.success is True and v.detail["votes"]["yes"] == 3 and len(fake_vlm.requests) == 3
-    assert [q["body"].get("n") for q in fake_vlm.requests] == [3, 2, None]
+        r.judge(colour_video(RED), "paint it")
+    assert v.success is True and v.detail["votes"]["yes"] == 3 and len(fake_vlm.requests) == 6
+    assert [q["body"].get("n") for q in fake_vlm.requests] == [3, 2, None] * 2
+    # said once per judge (a run), with what it does about it
+    (said,) = [m for m in caplog.messages if "choice(s) where n=" in m]
+    assert "returned 1 choice(s) where n=3 asked for more" in said and "topping up" in said
 
 
 def test_garbage_answers_are_counted_and_unknown(fake_vlm):
@@ -183,7 +188,7 @@ def test_api_key_is_sent_but_never_written(fake_vlm, tmp_path, monkeypatch):
     for f in written:
         assert secret.encode() not in f.read_bytes(), f
     monkeypatch.setenv("WPE_TEST_KEY", "sk-wrong-key")  # a refused key is a clear error that does not echo it
-    with pytest.raises(RewardError, match="API key was refused") as e:
+    with pytest.raises(RewardError, match=r"API key from WPE_TEST_KEY \(a Bearer token\) was refused") as e:
         judge(fake_vlm, api_key_env="WPE_TEST_KEY").judge(colour_video(GREEN), "x")
     assert "sk-wrong-key" not in str(e.value)
 
@@ -298,6 +303,30 @@ def test_a_401_says_whether_a_key_was_sent(fake_vlm, monkeypatch):
     assert all("Authorization" not in r["headers"] for r in fake_vlm.requests)
     # A key sent and refused keeps its message.
     monkeypatch.setenv("WPE_TEST_KEY", "sk-wrong-key-4567")
-    with pytest.raises(RewardError, match="the API key was refused") as e:
+    with pytest.raises(RewardError, match=r"the API key from WPE_TEST_KEY \(a Bearer token\) was refused") as e:
         judge(fake_vlm, api_key_env="WPE_TEST_KEY").judge(colour_video(GREEN), "x")
     assert "none was sent" not in str(e.value) and "sk-wrong-key-4567" not in str(e.value)
+
+
+def test_credentials_in_the_url_are_what_is_sent_and_what_a_401_names(fake_vlm, monkeypatch):
+    fake_vlm.api_key = "sk-right-key-0123"
+    user = fake_vlm.url.replace("http://", "http://wpe:pa55-word@")
+    with pytest.raises(RewardError, match=r"credentials in the URL \(HTTP Basic auth\) were refused") as e:
+        judge(fake_vlm, base_url=user).judge(colour_video(GREEN), "x")
+    assert "Bearer" not in str(e.value) and "pa55" not in str(e.value)
+    assert fake_vlm.requests[-1]["headers"]["Authorization"].startswith("Basic ")
+    # Both a key and URL credentials: httpx would send only the URL's, so the key would never go.
+    monkeypatch.setenv("WPE_TEST_KEY", "sk-right-key-0123")
+    sent = len(fake_vlm.requests)
+    with pytest.raises(RewardError, match="credentials in the URL .* and an API key from WPE_TEST_KEY .* give one"):
+        judge(fake_vlm, base_url=user, api_key_env="WPE_TEST_KEY")
+    assert len(fake_vlm.requests) == sent
+    with judge(fake_vlm, api_key_env="WPE_TEST_KEY") as r:  # the key alone is sent, as a Bearer token
+        assert r.judge(colour_video(GREEN), "x").success is True
+
+
+def test_a_scrubbed_url_keeps_the_colon_after_it():
+    assert scrub_spec("http://h/v1/chat/completions?api_key=qk-77: gave up") == (
+        "http://h/v1/chat/completions?api_key=***: gave up"
+    )
+    assert scrub_spec("token=a:b c") == "token=*** c" and scrub_spec("x?key=abc") == "x?key=***"

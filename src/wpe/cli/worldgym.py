@@ -10,7 +10,7 @@ from wpe.model.worldgym import KNOWN_CHECKPOINTS, WorldGymImport
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    d = WorldGymImport()
+    d = WorldGymImport()  # every default is the import's
     p = sub.add_parser(
         "import-worldgym",
         help="import a WorldGym checkpoint (world-gymnast/world-model-eval) and its SD3 VAE as a wpe run",
@@ -20,7 +20,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("checkpoint", help="the .pt file (a state dict, or a dict with an 'ema' state dict)")
     p.add_argument("--vae", required=True, help="local diffusers SD3 VAE directory (or a pipeline directory with vae/)")
     p.add_argument("--out", required=True, help="run directory to write (must not exist)")
-    p.add_argument("--heads", type=int, default=d.heads, help="attention heads (not stored in the weights)")
+    p.add_argument(
+        "--heads", type=int, help="attention heads (not stored in the weights; default: the known checkpoint's)"
+    )
     p.add_argument("--window", type=int, default=d.window, help="frames the model was trained on")
     p.add_argument("--size", type=int, default=d.size, help="frame height and width in pixels")
     p.add_argument(
@@ -37,12 +39,19 @@ def run(args: argparse.Namespace) -> int:
     cfg = import_worldgym(args.checkpoint, args.vae, args.out, config_from_args(WorldGymImport, args))
     m = cfg.model
     print(
-        f"imported {args.checkpoint} to {args.out}: {m.depth} layers, width {m.dim}, {m.num_heads} heads, "
-        f"{m.action_dim}-dim actions, {m.max_frames}-frame window, spatial rotary {m.spatial_rope}"
+        f"imported {args.checkpoint} to {args.out}: {m.depth} layers, width {m.dim}, {m.num_heads} heads of width "
+        f"{m.dim // m.num_heads}, {m.action_dim}-dim actions, {m.max_frames}-frame window, spatial rotary "
+        f"{m.spatial_rope}, action dropout {cfg.action_dropout:g}"
     )
     guidance = cfg.train["action_guidance"]
     print(
         f"to sample as their harness does: --context {m.max_frames - 1} --horizon 1"
         + (f" --action-guidance {guidance:g}" if guidance != 1 else "")
     )
+    if cfg.action_dropout and guidance == 1:
+        print(
+            "it learned to predict without actions, so --action-guidance W (W > 1) samples with action guidance "
+            f"(their runners use {max(k.action_guidance for k in KNOWN_CHECKPOINTS.values()):g} with the released "
+            "checkpoint trained with action dropout)"
+        )
     return 0

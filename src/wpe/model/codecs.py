@@ -261,8 +261,14 @@ class DiffusersVAE(FrameCodec):
         from diffusers import AutoencoderKL
 
         try:
+            # Explicit low_cpu_mem_usage=False: its default asks for accelerate (not a dependency) and
+            # warns on every load without it.
             vae = AutoencoderKL.from_pretrained(
-                str(directory), subfolder=subfolder, use_safetensors=True, local_files_only=True
+                str(directory),
+                subfolder=subfolder,
+                use_safetensors=True,
+                local_files_only=True,
+                low_cpu_mem_usage=False,
             )
         except (OSError, ValueError) as e:  # no config.json, no safetensors weights, a bad config
             where = Path(directory) / (subfolder or "")

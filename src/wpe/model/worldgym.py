@@ -55,6 +55,7 @@ class KnownCheckpoint:
     spatial_rope: str
     action_dropout: float  # share of training clips whose actions were withheld
     action_guidance: float  # the guidance weight the runners use
+    heads: int = 16  # their WorldModel's
 
 
 KNOWN_CHECKPOINTS = {
@@ -65,30 +66,36 @@ KNOWN_CHECKPOINTS = {
 
 @dataclass(frozen=True)
 class WorldGymImport:
-    """What a checkpoint does not say about itself. Defaults: their `WorldModel` (16 heads, a
-    20-frame window, 256x256 frames); ``spatial_rope`` and ``action_dropout`` None take the values
-    of a known checkpoint (`KNOWN_CHECKPOINTS`, by file name), and must be given for any other."""
+    """What a checkpoint does not say about itself. Defaults: their `WorldModel` (a 20-frame window,
+    256x256 frames); ``heads``, ``spatial_rope`` and ``action_dropout`` None take the values of a
+    known checkpoint (`KNOWN_CHECKPOINTS`, by file name); heads and the rotary must be given for any
+    other, since a wrong head count gives another network from the same weights with no error."""
 
-    heads: int = 16
+    heads: int | None = None
     window: int = 20  # frames the model was trained on
     size: int = 256  # frame height and width in pixels
     spatial_rope: str | None = None
     action_dropout: float | None = None
     fps: float | None = None  # the data's frames per second, for videos (their Bridge videos: 20)
 
-    def resolved(self, name: str) -> tuple[str, float, float]:
-        """(spatial rotary, action dropout, recommended guidance) for the checkpoint file ``name``."""
+    def resolved(self, name: str) -> tuple[WorldGymImport, float]:
+        """These options with every None filled in for the checkpoint file ``name``, and the guidance
+        weight their runners use with it (1 for a checkpoint this import does not know)."""
         known = KNOWN_CHECKPOINTS.get(name)
-        if known is None and self.spatial_rope is None:
+        if known is None and (missing := [f"--{f}" for f in ("heads", "spatial_rope") if getattr(self, f) is None]):
             raise WorldGymImportError(
-                f"{name}: not a checkpoint this import knows ({sorted(KNOWN_CHECKPOINTS)}): give the spatial "
-                f"rotary kind it was trained with ({'/'.join(SPATIAL_ROPES)}; their WorldModel's use_pixel_rope)"
+                f"{name}: not a checkpoint this import knows ({sorted(KNOWN_CHECKPOINTS)}): give "
+                f"{' and '.join(m.replace('_', '-') for m in missing)}: the attention heads it was trained with "
+                f"(not stored in the weights) and its spatial rotary kind ({'/'.join(SPATIAL_ROPES)}; their "
+                "WorldModel's use_pixel_rope)"
             )
         rope = self.spatial_rope or known.spatial_rope
         if rope not in SPATIAL_ROPES:
             raise WorldGymImportError(f"spatial rotary {rope!r} is not one of {list(SPATIAL_ROPES)}")
         dropout = self.action_dropout if self.action_dropout is not None else (known.action_dropout if known else 0.0)
-        return rope, dropout, known.action_guidance if known else 1.0
+        heads = self.heads if self.heads is not None else known.heads
+        options = dataclasses.replace(self, heads=heads, spatial_rope=rope, action_dropout=dropout)
+        return options, known.action_guidance if known else 1.0
 
 
 # --- reading and mapping the state dict ----------------------------------------------------------
@@ -137,9 +144,9 @@ def their_key(key: str) -> str:
     return f"blocks.{i // 2}.{'t_block' if i % 2 else 's_block'}.{rest}"
 
 
-def infer_config(state: dict[str, Tensor], options: WorldGymImport, latent_size: int, spatial_rope: str) -> DiTConfig:
+def infer_config(state: dict[str, Tensor], options: WorldGymImport, latent_size: int) -> DiTConfig:
     """wpe's `DiTConfig` of the WorldGym network whose weights are ``state``: widths, depth and patch
-    from the tensor shapes, the rest from ``options``."""
+    from the tensor shapes, the rest from ``options`` (`WorldGymImport.resolved`)."""
     for key in ("x_proj.weight", "action_embedder.weight", "blocks.0.s_block.ffwd.0.weight"):
         if key not in state:
             raise WorldGymImportError(f"missing key {key!r}: not a WorldGym DiT state dict")
@@ -157,7 +164,7 @@ def infer_config(state: dict[str, Tensor], options: WorldGymImport, latent_size:
             mlp_ratio=state["blocks.0.s_block.ffwd.0.weight"].shape[0] / dim,
             action_dim=action_dim,
             max_frames=options.window,
-            spatial_rope=spatial_rope,
+            spatial_rope=options.spatial_rope,
             null_action=(0.0,) * (action_dim - 1) + (1.0,),  # their get_null_cond
             action_dropout_scope="clip",  # their get_cond drops a clip's actions together
         )
@@ -224,14 +231,14 @@ def import_worldgym(
     checkpoint, out = Path(checkpoint), Path(out)
     if out.exists() and any(out.iterdir()):
         raise WorldGymImportError(f"{out}: exists and is not empty; choose a new run directory")
-    rope, dropout, guidance = options.resolved(checkpoint.name)
+    options, guidance = options.resolved(checkpoint.name)
     codec = load_vae(vae)
     if options.size % codec.downsample:
         raise WorldGymImportError(
             f"frame size {options.size} is not divisible by the VAE's downsampling {codec.downsample}"
         )
     state = read_checkpoint(checkpoint)
-    model = infer_config(state, options, options.size // codec.downsample, rope)
+    model = infer_config(state, options, options.size // codec.downsample)
     if model.in_channels != codec.channels:
         raise WorldGymImportError(
             f"the checkpoint takes {model.in_channels}-channel latents, the VAE at {vae} makes {codec.channels}"
@@ -252,7 +259,7 @@ def import_worldgym(
         train={
             "source": "worldgym",
             "checkpoint": checkpoint.name,
-            "action_dropout": dropout,
+            "action_dropout": options.action_dropout,
             "action_guidance": guidance,
             "options": dataclasses.asdict(options),
         },

@@ -50,10 +50,11 @@ def check_video(frames: np.ndarray, where: str = "frames") -> np.ndarray:
 
 
 def check_text(instruction: str, where: str = "instruction") -> str:
-    text = (instruction or "").strip()
-    if not text:
+    """The task text as given (a judge protocol decides what to make of surrounding whitespace:
+    the authors' send it as it is), refused when there is none."""
+    if not (instruction or "").strip():
         raise RewardError(f"{where}: missing task text (empty instruction and task)")
-    return text
+    return instruction
 
 
 def episode_text(ep: Episode) -> str:

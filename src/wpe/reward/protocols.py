@@ -24,15 +24,13 @@ import re
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from functools import partial
-from typing import TYPE_CHECKING, Any
+from typing import Any
+from typing import Protocol as Structural
 
 import numpy as np
 from PIL import Image
 
 from wpe.reward.base import RewardError
-
-if TYPE_CHECKING:
-    from wpe.reward.vlm import VLMConfig
 
 WPE, PAPER, WORLDGYM = "wpe", "paper", "worldgym"
 PROTOCOLS = (WPE, PAPER, WORLDGYM)
@@ -227,6 +225,24 @@ def decide_score(votes: list[Vote], n: int, threshold: float) -> Decision:
 
 # --- choosing a protocol ----------------------------------------------------------------------
 
+
+class JudgeSettings(Structural):
+    """The judge settings a protocol reads (`wpe.reward.vlm.VLMConfig` holds them); named here by
+    shape so that the protocols need nothing from the client that uses them."""
+
+    protocol: str
+    threshold: float | None
+    partial_criteria: dict[str, str] | None
+    num_frames: int
+    stride: int | None
+    resize: int | None
+    jpeg_quality: int
+    prompt: str
+    max_tokens: int | None
+    temperature: float | None
+    image_detail: str | None
+
+
 # The VLMConfig fields that only wpe's protocol reads; the others fix them.
 WPE_FIELDS = ("num_frames", "stride", "resize", "jpeg_quality", "prompt", "max_tokens", "temperature", "image_detail")
 
@@ -255,7 +271,7 @@ def parse_protocol(text: str, spec: str) -> tuple[str, float | None]:
     return name, threshold
 
 
-def check_protocol(c: VLMConfig, defaults: Mapping[str, Any]) -> None:
+def check_protocol(c: JudgeSettings, defaults: Mapping[str, Any]) -> None:
     """Protocol settings that do not fit the chosen protocol are errors, never silently unused."""
     if c.protocol not in PROTOCOLS:
         raise RewardError(f"VLM config: protocol must be one of {', '.join(PROTOCOLS)}, got '{c.protocol}'")
@@ -277,7 +293,7 @@ def check_protocol(c: VLMConfig, defaults: Mapping[str, Any]) -> None:
             raise RewardError(f"VLM config: partial_criteria['{task}'] must be a non-empty text, got {text!r}")
 
 
-def make_protocol(c: VLMConfig) -> Protocol:
+def make_protocol(c: JudgeSettings) -> Protocol:
     """The rules of ``c.protocol``; wpe's read the config's frame, image and prompt settings."""
     if c.protocol == WPE:
         return Protocol(
@@ -285,7 +301,7 @@ def make_protocol(c: VLMConfig) -> Protocol:
             "",
             select=lambda frames: frame_indices(len(frames), c.num_frames, c.stride),
             encode=partial(encode_jpeg, resize=c.resize, quality=c.jpeg_quality),
-            prompt=lambda instruction, task: c.prompt.format(task=instruction),
+            prompt=lambda instruction, task: c.prompt.format(task=instruction.strip()),
             parse=lambda reply, task: parse_answer(reply),
             decide=decide_majority,
             max_tokens=c.max_tokens,

@@ -149,11 +149,20 @@ class VLMReward(RewardModel):
             raise RewardError(f"refusing to send an API key over plain http to {url.hostname}; use https")
         # Kept only to scrub them from any text we log, record or cache.
         self._secrets = sorted({key, *_url_secrets(c.base_url)} - {""}, key=len, reverse=True)
+        basic = url.username is not None  # httpx sends a URL's user-info as HTTP Basic auth
+        if key and basic:  # one Authorization header: the URL's would silently replace the key's
+            raise RewardError(
+                f"{scrub_spec(c.base_url)}: credentials in the URL (sent as HTTP Basic auth) and an API key from "
+                f"{env} (sent as a Bearer token) both go in the one Authorization header; give one of them"
+            )
         headers = {"Authorization": f"Bearer {key}"} if key else {}
-        # What a 401 means: a key that was refused, or none sent (then: where to put one).
+        # What a 401 means: the credentials sent were refused (say which), or none were sent (then:
+        # where to put a key).
         self._unauthorized = (
-            "the API key was refused"
+            f"the API key from {env} (a Bearer token) was refused"
             if key
+            else "the credentials in the URL (HTTP Basic auth) were refused"
+            if basic
             else "the server requires an API key and none was sent: "
             + (
                 f"set the environment variable {env}"
@@ -162,6 +171,7 @@ class VLMReward(RewardModel):
                 "(wpe evaluate --judge-api-key-env, wpe validate-reward --api-key-env)"
             )
         )
+        self._warned_short = False  # a server that sends fewer choices than `n` asks: said once
         self._client = httpx.Client(headers=headers, timeout=httpx.Timeout(c.timeout_s))
         self._cache = VerdictCache(c.cache) if c.cache else None
         self._lock = threading.Lock()
@@ -255,6 +265,8 @@ class VLMReward(RewardModel):
             choices = data.get("choices") if isinstance(data, dict) else None
             if not isinstance(choices, list) or not choices:
                 raise _Unjudgeable(self._scrub(f"{self._url}: response has no choices: {str(data)[:200]}"))
+            if "n" in body and len(choices) < want:
+                self._warn_short(len(choices), want)
             for ch in choices[:want]:
                 msg = ch.get("message") if isinstance(ch, dict) else None
                 text = msg.get("content") if isinstance(msg, dict) else None
@@ -268,6 +280,21 @@ class VLMReward(RewardModel):
         with self._lock:
             self._server_models.update(reported)
         return answers, usage, requests, ", ".join(reported) or None
+
+    def _warn_short(self, got: int, asked: int) -> None:
+        with self._lock:
+            if self._warned_short:
+                return
+            self._warned_short = True
+        log.warning(
+            "%s: the server returned %d choice(s) where n=%d asked for more (it ignores n, as Ollama does); "
+            "topping up with further requests, so each verdict still votes over n replies (the authors' scripts "
+            "would vote over the %d it sent; docs/judge.md)",
+            self._scrub(self._url),
+            got,
+            asked,
+            got,
+        )
 
     def _post(self, body: dict[str, Any]) -> tuple[Any, int]:
         """POST with retries; returns (parsed JSON, attempts made). Config errors raise RewardError."""

@@ -85,9 +85,15 @@ class WindowSampler:
         """The sampler of a loaded run, refusing guidance for a network that never learned to
         predict without actions (action guidance would contrast it with an input it never saw)."""
         if config.action_guidance != 1.0 and not wm.config.action_dropout:
+            fix = (
+                "if its checkpoint was trained with action dropout, import it again with "
+                "wpe import-worldgym --action-dropout P"
+                if wm.config.train.get("source") == "worldgym"
+                else "train one with wpe train --action-dropout"
+            )
             raise ValueError(
                 f"action_guidance {config.action_guidance} needs a world model trained with action "
-                "dropout (wpe train --action-dropout); this one was not (use 1)"
+                f"dropout; this one was not (use 1, or {fix})"
             )
         return cls(wm.model, wm.diffusion, config)
 
