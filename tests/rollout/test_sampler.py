@@ -59,6 +59,22 @@ def test_cached_and_uncached_sampling_agree(context, horizon, lag, guidance):
     torch.testing.assert_close(out[True], out[False], rtol=0, atol=1e-4)
 
 
+@pytest.mark.parametrize(("context", "horizon", "lag"), [(4, 1, 1), (3, 4, 1), (2, 3, 0)])
+def test_the_cache_is_exact_with_a_multistep_solver_too(context, horizon, lag):
+    """DPM-Solver++(2M) keeps each frame's previous prediction; the cached sampler steps slices of
+    a block's frames, and must give what the uncached one does, in fewer steps than DDIM's."""
+    model, diffusion = _model(), Diffusion()
+    ctx, actions = torch.randn(2, 3, 4, 8, 8), torch.randn(2, 3 + 7, 3)
+    out = {}
+    for solver, cache in (("dpm2m", True), ("dpm2m", False), ("ddim", True)):
+        cfg = _cfg(context=context, horizon=horizon, lag=lag, use_cache=cache, solver=solver, ddim_steps=4)
+        out[solver, cache] = WindowSampler(model, diffusion, cfg).generate(
+            ctx, actions, generator=torch.Generator().manual_seed(1)
+        )
+    torch.testing.assert_close(out["dpm2m", True], out["dpm2m", False], rtol=0, atol=1e-4)
+    assert (out["dpm2m", True] - out["ddim", True]).abs().mean() > 1e-3  # another rule: other frames
+
+
 def test_actions_change_the_generated_frames():
     model, diffusion = _model(), Diffusion()
     sampler = WindowSampler(model, diffusion, _cfg(context=2, horizon=2))

@@ -182,9 +182,20 @@ def ddim_step(diffusion: Diffusion, x: Tensor, t: Tensor, t_next: Tensor, v: Ten
     return torch.where(hold, x, diffusion.q_sample(x0, t_next, eps))
 
 
+StepFn = Callable[[Tensor, Tensor, Tensor, Tensor], Tensor]  # (x, t, t_next, v) -> x at t_next
+
+
 @torch.no_grad()
-def ddim_sample(model: ModelFn, diffusion: Diffusion, x: Tensor, schedule: Tensor, stabilization_t: int = 14) -> Tensor:
-    """Deterministic DDIM (eta 0) with a timestep per frame and per step.
+def ddim_sample(
+    model: ModelFn,
+    diffusion: Diffusion,
+    x: Tensor,
+    schedule: Tensor,
+    stabilization_t: int = 14,
+    step: StepFn | None = None,
+) -> Tensor:
+    """Deterministic DDIM (eta 0) with a timestep per frame and per step; ``step`` another update
+    rule for the same loop (a `wpe.model.solvers` solver's, made for these frames).
 
     ``x`` (B, T, C, H, W): context frames clean, frames to generate at the noise level of the
     schedule's first row (pure noise for 999). ``schedule`` (S+1, T) or (S+1, B, T): row i holds
@@ -200,5 +211,6 @@ def ddim_sample(model: ModelFn, diffusion: Diffusion, x: Tensor, schedule: Tenso
         raise ValueError(f"schedule rows must be ({b}, {frames}), got {tuple(schedule.shape[1:])}")
     for t, t_next in zip(schedule[:-1], schedule[1:]):
         x_in, t_in = stabilize(diffusion, x, t, stabilization_t)
-        x = ddim_step(diffusion, x, t, t_next, model(x_in, t_in).to(x.dtype))
+        v = model(x_in, t_in).to(x.dtype)
+        x = ddim_step(diffusion, x, t, t_next, v) if step is None else step(x, t, t_next, v)
     return x

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
 
+from wpe.model.solvers import SOLVERS
 from wpe.torch_utils import PRECISIONS
 
 DEFAULT_CONTEXT = 4
@@ -32,7 +33,15 @@ class SamplerConfig:
             "none": "as many as the actions given at once, e.g. a policy's chunk, up to the window",
         },
     )
-    ddim_steps: int = field(default=10, metadata={"help": "DDIM denoising steps per frame"})
+    ddim_steps: int = field(default=10, metadata={"help": "denoising steps per frame (DDIM's, or the solver's)"})
+    solver: str = field(
+        default="ddim",
+        metadata={
+            "help": "update rule per denoising step: ddim (first order, the paper's) or dpm2m (DPM-Solver++ 2M, "
+            "second order at no extra pass, for fewer steps)",
+            "choices": SOLVERS,
+        },
+    )
     lag: int = field(
         default=1,
         metadata={
@@ -82,6 +91,8 @@ class SamplerConfig:
             raise ValueError(f"action_guidance must be >= 0 (1 = off), got {self.action_guidance}")
         if self.precision not in PRECISIONS:
             raise ValueError(f"precision must be one of {PRECISIONS}, got {self.precision!r}")
+        if self.solver not in SOLVERS:
+            raise ValueError(f"solver must be one of {SOLVERS}, got {self.solver!r}")
 
     def for_window(self, max_frames: int) -> SamplerConfig:
         """These settings for a model trained on ``max_frames``-frame windows: the default context

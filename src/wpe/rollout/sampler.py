@@ -52,9 +52,10 @@ from typing import TYPE_CHECKING
 import torch
 from torch import Tensor
 
-from wpe.model.diffusion import CLEAN, Diffusion, ddim_sample, ddim_step, rollout_schedule, stabilize
+from wpe.model.diffusion import CLEAN, Diffusion, ddim_sample, rollout_schedule, stabilize
 from wpe.model.dit import DiT
 from wpe.model.kv_cache import KVCache
+from wpe.model.solvers import Solver, make_solver
 from wpe.rollout.config import SamplerConfig
 from wpe.torch_utils import bf16_autocast
 
@@ -151,9 +152,11 @@ class WindowSampler:
                     return self._guided(x, t, all_actions, None, context.shape[1])[0]
 
                 x = torch.cat([context, noise], dim=1)
-                return ddim_sample(model_fn, self.diffusion, x, schedule, cfg.stabilization_t)[:, c:], None
+                solver = make_solver(cfg.solver, self.diffusion, *x.shape[:2])
+                return ddim_sample(model_fn, self.diffusion, x, schedule, cfg.stabilization_t, solver.step)[:, c:], None
+            solver = make_solver(cfg.solver, self.diffusion, b, n)
             return self._cached_block(
-                context, context_actions, actions, noise, schedule[:, context.shape[1] :], past_kv
+                context, context_actions, actions, noise, schedule[:, context.shape[1] :], past_kv, solver
             )
 
     def _guided(
@@ -186,8 +189,10 @@ class WindowSampler:
         x: Tensor,
         schedule: Tensor,
         past_kv: KVCache | None,
+        solver: Solver,
     ) -> tuple[Tensor, KVCache]:
-        """DDIM over the new frames with the context (and finished new frames) in the KV cache.
+        """The solver's steps (DDIM's by default) over the new frames with the context (and finished
+        new frames) in the KV cache.
 
         Exactly what ``ddim_sample`` computes on context + new frames (`block` without the
         cache), with less work. Temporal attention is causal, so a frame's keys/values depend
@@ -232,9 +237,8 @@ class WindowSampler:
             if first:
                 context_kv = kv.batch_range(0, b).frame_range(p, p + u)  # the conditional half
             v = out[:, -(hi - lo) :].to(x.dtype)
-            stepped = ddim_step(
-                self.diffusion, x[:, lo:hi], t_dev[:, lo:hi], schedule_dev[step + 1, lo:hi].expand(b, hi - lo), v
-            )
+            t_next_dev = schedule_dev[step + 1, lo:hi].expand(b, hi - lo)
+            stepped = solver.step(x[:, lo:hi], t_dev[:, lo:hi], t_next_dev, v, slice(lo, hi))
             x = torch.cat([x[:, :lo], stepped, x[:, hi:]], 1)
             # Cache every new frame that was already finished in this pass: the cache grows to the
             # context and new frames [0, finished).
