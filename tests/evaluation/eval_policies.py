@@ -4,6 +4,7 @@ in each way a real policy can."""
 from __future__ import annotations
 
 import os
+import sqlite3
 import time
 from pathlib import Path
 
@@ -90,3 +91,19 @@ def first_process_only(marker: str, seconds: float = 1.0):
         if path.read_text() != str(os.getpid()):
             raise RuntimeError(f"{marker}: another process holds this policy") from None
     return slow(float(seconds))
+
+
+STORE_LOCKS: dict[str, sqlite3.Connection] = {}  # the locks `locks_store` took, by store, for the test to release
+
+
+def locks_store(store: str):
+    """Zero actions; the first call in this process takes the write lock of the SQLite file ``store``
+    and holds it (in STORE_LOCKS), so the evaluation's next commit there fails as on a full disk."""
+
+    def act(frames: np.ndarray, instruction: str, state: np.ndarray | None = None) -> np.ndarray:
+        if store not in STORE_LOCKS:
+            STORE_LOCKS[store] = sqlite3.connect(store)
+            STORE_LOCKS[store].execute("BEGIN IMMEDIATE")
+        return np.zeros((1, 4), np.float32)
+
+    return act

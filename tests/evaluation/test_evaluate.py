@@ -78,6 +78,48 @@ def test_failing_policies_are_errors_and_the_run_goes_on(tmp_path):
     assert ep.states.shape == (17, 39) and np.array_equal(ep.states, np.stack(states))
 
 
+def test_a_rerun_says_how_many_stored_errors_it_left_and_how_to_run_them(tmp_path, capsys):
+    args = ["evaluate", "--env", "metaworld", "--tasks", "reach-v3", "--policy", "random:", "--policy",
+            "eval_policies:faulty?mode=raise", "--episodes", "2", "--max-steps", "8", "--no-videos",
+            "--store", str(tmp_path / "s.db")]  # fmt: skip
+    assert main(args) == 0
+    assert "earlier run" not in capsys.readouterr().out
+    assert main(args) == 0
+    out = capsys.readouterr().out
+    assert "ran 0 episodes" in out and "errors 0" in out  # today that is all it says
+    assert "; 2 episodes stored as errors by an earlier run were not run again (--retry-errors runs them)" in out
+    assert main([*args, "--retry-errors"]) == 1  # they fail again
+    out = capsys.readouterr().out
+    assert "ran 2 episodes" in out and "errors 2" in out and "earlier run" not in out
+
+
+def test_a_video_whose_row_failed_to_commit_is_not_left_behind(tmp_path):
+    """The policy takes the store's write lock, so storing its episode fails (as on a full disk): the
+    run stops with the store's error and deletes the video it wrote for no row; run again, it stores both."""
+    from eval_policies import STORE_LOCKS
+
+    from wpe.evaluation.evaluate import Evaluator
+
+    path = tmp_path / "s.db"
+    cfg = EvalConfig(policies=(f"eval_policies:locks_store?store={path}",), tasks=("reach-v3",), episodes=1,
+                     max_steps=8)  # fmt: skip
+    with ResultStore(path) as store:
+        store._db.execute("PRAGMA busy_timeout = 50")
+        evaluator = Evaluator(cfg, store, progress=False)
+        try:
+            with pytest.raises(StoreError, match=r"s\.db: database is locked$"):
+                evaluator.run()
+        finally:
+            evaluator.close(finished=False)
+            STORE_LOCKS[str(path)].close()  # kept: the policy takes no lock again
+        assert not store.results()
+    assert not list(tmp_path.rglob("*.mp4"))  # today the video stays, of no row
+    assert evaluate(cfg, path, progress=False).ran == 1
+    with ResultStore(path) as store:
+        (row,) = store.results()
+    assert row.status == "ok" and (tmp_path / row.video).is_file()
+
+
 def test_killed_run_resumes_to_the_same_results(tmp_path):
     # Outcomes that hang on the seeds, so that a resume that rolled an episode out from another scene
     # seed, or reset its policy with another seed, stores other outcomes. On handle-press-v3, seeds

@@ -150,15 +150,17 @@ def test_no_credential_reaches_any_file_or_the_output(tmp_path, monkeypatch, cap
             port = fake.url.split(":")[2].split("/")[0]
             in_url = f"vlm:test-vlm@http://wpe:{password}@127.0.0.1:{port}/v1"
             in_query = f"vlm:test-vlm@http://127.0.0.1:{port}/v1?api_key={query_key}"
-            judge = ["--judge-api-key-env", "WPE_TEST_KEY", "--judge-cache", str(cache), "--judge-attempts", "2"]
+            # URL credentials go as HTTP Basic auth, a key as a Bearer token: one or the other per judge.
+            basic_judge = ["--judge-cache", str(cache), "--judge-attempts", "2"]
+            judge = ["--judge-api-key-env", "WPE_TEST_KEY", *basic_judge]
             assert main(_evaluate(store, "sim")) == 0
             # A first answer refused (an error row that quotes the URL), then a retried 500 (a warning).
             fake.script = [("status", 400, {}), ("status", 500, {"Retry-After": "0"})]
-            assert main(_evaluate(store, in_url, *judge)) == 0
+            assert main(_evaluate(store, in_url, *basic_judge)) == 0
             with ResultStore(store) as s:
                 (refused,) = [r.error for r in s.results() if r.error]
             assert "reward_error: no verdict: http://***@127.0.0.1:" in refused and "HTTP 400" in refused
-            assert main([*_evaluate(store, in_url, *judge), "--retry-errors"]) == 0
+            assert main([*_evaluate(store, in_url, *basic_judge), "--retry-errors"]) == 0
             assert main(_evaluate(store, in_query, *judge)) == 0
             rescore = ["rescore", "--store", str(store), "--reward", in_query, "--from-reward", "sim"]
             assert main([*rescore, "--run-id", "eval", *judge]) == 0
@@ -167,7 +169,8 @@ def test_no_credential_reaches_any_file_or_the_output(tmp_path, monkeypatch, cap
                 assert main(["compare", *agree, "--out", str(work / "agreement")]) == 0
                 assert main(["report", *agree, "--out", str(work / "report")]) == 0
             wrong = f"vlm:gpt-nope@http://wpe:{password}@127.0.0.1:{port}/v1?api_key={query_key}"
-            assert main([*_evaluate(work / "wrong" / "s.db", wrong, *judge)]) == 1  # every episode: reward_error
+            assert main([*_evaluate(work / "wrong" / "s.db", wrong, *basic_judge)]) == 1  # every episode: reward_error
+            assert main([*_evaluate(work / "both" / "s.db", in_url, *judge)]) == 2  # a key and URL credentials
     finally:
         root.removeHandler(handler)
         root.setLevel(old_level)

@@ -284,3 +284,76 @@ def test_sqlite_failures_name_the_store(tmp_path):
             store.record(outcome(key, index))
         holder._db.rollback()
         assert store.record(outcome(key, index))
+
+
+# Claims the first three planned episodes of run1, stores the first two, says so and waits to be killed.
+CLAIMER = """
+import sys, time
+from crash_worker import outcome
+from wpe.evaluation.store import ResultStore
+
+with ResultStore(sys.argv[1]) as store:
+    mine, _ = store.claim(store.planned("run1")[:3])
+    for key, index in mine[:2]:
+        store.record(outcome(key, index))
+    print("claimed", flush=True)
+    time.sleep(600)
+"""
+
+
+def _killed_claimer(path: Path) -> subprocess.Popen:
+    """A process that claimed episodes of the store at ``path``, killed by SIGKILL and not reaped: a
+    zombie, as a killed evaluation stays under a parent (or a container's init) that reaps nothing."""
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(WORKER.parent), *sys.path])}
+    proc = subprocess.Popen([sys.executable, "-c", CLAIMER, str(path)], stdout=subprocess.PIPE, text=True, env=env)
+    assert proc.stdout.readline() == "claimed\n"
+    proc.kill()
+    os.waitid(os.P_PID, proc.pid, os.WEXITED | os.WNOWAIT)  # it has exited; left unreaped
+    return proc
+
+
+@pytest.mark.skipif(not hasattr(os, "waitid") or not Path("/proc/self/stat").exists(), reason="Linux only")
+def test_a_killed_holder_that_is_not_reaped_yet_blocks_nothing(tmp_path):
+    path = tmp_path / "s.db"
+    plan = plan_grid("run1", POLICIES, TASKS, SEEDS, "metaworld", "sim")
+    with ResultStore(path) as store:
+        store.plan(plan)
+        plan = store.planned("run1")  # in the order the claimer took its three
+    proc = _killed_claimer(path)
+    try:
+        with ResultStore(path) as store:
+            # Today its pid answers os.kill, and its one unstored claim is left to it "as it finishes".
+            assert store.claim(plan) == (plan[2:], {})
+    finally:
+        proc.wait()
+        proc.stdout.close()
+
+
+def test_claims_of_a_gone_holder_do_not_outlive_the_run(tmp_path):
+    path = tmp_path / "s.db"
+    plan = plan_grid("run1", POLICIES, TASKS, SEEDS, "metaworld", "sim")
+    with ResultStore(path) as a, ResultStore(path) as live:
+        a.plan(plan)
+        assert live.claim(plan[-1:]) == (plan[-1:], {})
+        live._db.execute("UPDATE claims SET pid = ?", (os.getppid(),))  # as of another live process
+        live._db.commit()
+        # A gone process (killed on this host) claimed three episodes and stored two of them.
+        dead = _dead_pid()
+        a._db.executemany(
+            "INSERT INTO claims VALUES (?, ?, ?, ?, ?, ?, 'x', ?, ?, ?)",
+            [(*(getattr(k, f) for f in ("run_id", "policy", "task", "seed", "env", "reward")), dead, a._host,
+              time.time()) for k, _ in plan[:3]],
+        )  # fmt: skip
+        a._db.commit()
+        for key, index in plan[:2]:
+            a.record(outcome(key, index))
+        claimed, _ = a.claim(plan)
+        assert claimed == plan[2:-1]
+        for key, index in claimed:
+            a.record(outcome(key, index))
+        a.release_claims()
+        # The run is complete: no claim of the gone process is left; the live one's stays its own.
+        rows = a._db.execute("SELECT owner, pid FROM claims").fetchall()
+        assert [tuple(r) for r in rows] == [(live._owner, os.getppid())]
+    with ResultStore(path) as store:
+        assert store._db.execute("SELECT count(*) FROM claims").fetchone()[0] == 0

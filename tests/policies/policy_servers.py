@@ -127,7 +127,8 @@ class OpenPIServer:
     sleep_s: float = 1.0
     action_dim: int = ACTION_DIM
     reply_dim: int | None = None
-    metadata: dict = field(default_factory=lambda: {"action_dim": ACTION_DIM, "name": "test"})
+    metadata: dict | None = field(default_factory=lambda: {"action_dim": ACTION_DIM, "name": "test"})  # None: none sent
+    reply_bytes: bytes | None = None  # answer every observation with these bytes instead
     received: list = field(default_factory=list)
     paths: list = field(default_factory=list)  # the path each received observation came by
     replies: list = field(default_factory=list)  # the actions sent
@@ -140,12 +141,16 @@ class OpenPIServer:
 
     def handler(self, ws) -> None:
         self.connections += 1
-        ws.send(msgpack.packb(self.metadata, default=openpi_pack))
+        if self.metadata is not None:
+            ws.send(msgpack.packb(self.metadata, default=openpi_pack))
         try:
             while True:
                 obs = msgpack.unpackb(ws.recv(), object_hook=openpi_unpack)
                 self.received.append(obs)
                 self.paths.append(ws.request.path)
+                if self.reply_bytes is not None:
+                    ws.send(self.reply_bytes)
+                    continue
                 b = ws.request.path.strip("/") or self.behaviour
                 if b in EXAMPLE_ACTION_DIMS:
                     try:

@@ -363,6 +363,55 @@ def test_openpi_missing_actions_key(openpi_server):
     assert err.value.reason == BAD_REPLY
 
 
+GOOD_REPLY = {"actions": {b"__ndarray__": True, b"data": b"\0" * 4 * HORIZON * ACTION_DIM, b"dtype": "<f4",
+                          b"shape": (HORIZON, ACTION_DIM)}}  # fmt: skip
+
+
+@pytest.mark.parametrize(
+    "reply, metadata, message",
+    [
+        (msgpack.packb({b"\xff\xfe": 1, **GOOD_REPLY}), None, r"actions map key b'\\xff\\xfe' is not UTF-8"),
+        (None, {b"\xff": 1}, r"metadata map key b'\\xff' is not UTF-8"),
+        (b"\xc1 no msgpack", None, r"undecodable actions \(not msgpack\): b'\\xc1 no msgpack'"),
+        (b"\x91" * 5000 + b"\x01", None, r"undecodable actions \(maps or arrays nested deeper than msgpack's limit\)"),
+        (msgpack.packb(GOOD_REPLY) + b"\x01", None, r"undecodable actions \(ExtraData: unpack\(b\) received extra"),
+    ],
+    ids=["non-utf8-key", "non-utf8-metadata-key", "garbage", "deeply-nested", "trailing-bytes"],
+)
+def test_openpi_undecodable_replies_are_bad_replies_with_the_reason(openpi_server, reply, metadata, message):
+    openpi_server.reply_bytes = reply
+    if metadata is not None:
+        openpi_server.metadata = metadata
+    spec = f"openpi:{openpi_server.url}?timeout=5"
+    with make_policy(spec, action_dim=ACTION_DIM) as policy, pytest.raises(PolicyError) as err:
+        policy.act(FRAMES, "x", STATE)
+    assert err.value.reason == BAD_REPLY
+    assert re.search(rf"^policy {re.escape(spec)}: bad_reply: {message}", str(err.value)), str(err.value)
+
+
+def test_openpi_server_that_sends_no_metadata_times_out_after_connect_timeout(openpi_server):
+    openpi_server.metadata = None  # accepts the connection, then says nothing
+    spec = f"openpi:{openpi_server.url}?connect_timeout=0.3&timeout=30"
+    with make_policy(spec) as policy, pytest.raises(PolicyError) as err:
+        start = time.perf_counter()
+        policy.act(FRAMES, "x", STATE)
+    assert err.value.reason == TIMEOUT and time.perf_counter() - start < 5
+    assert f"{openpi_server.url} did not send its metadata after the handshake in 0.3 s (connect_timeout)" in str(
+        err.value
+    )
+
+
+def test_openpi_server_that_never_answers_the_handshake_times_out_after_connect_timeout():
+    with socket.socket() as listener:  # accepts TCP connections (the kernel does), answers nothing
+        listener.bind(("127.0.0.1", 0))
+        listener.listen()
+        url = f"ws://127.0.0.1:{listener.getsockname()[1]}"
+        with make_policy(f"openpi:{url}?connect_timeout=0.3&timeout=30") as policy, pytest.raises(PolicyError) as err:
+            policy.act(FRAMES, "x", STATE)
+    assert err.value.reason == TIMEOUT
+    assert f"{url} did not complete the websocket handshake in 0.3 s (connect_timeout)" in str(err.value)
+
+
 # --- HTTP /act --------------------------------------------------------------------------
 
 
@@ -587,6 +636,34 @@ def test_evaluation_passes_the_simulator_state_to_openpi(openpi_server, tmp_path
             assert got.shape == (size,) and got.dtype == np.float32
             np.testing.assert_array_equal(got, state[:size])
         assert len(np.unique([openpi_server.received[j]["observation/state"][0] for j in calls])) > 1  # it moved
+
+
+def test_a_hung_server_costs_a_few_timeouts_not_one_per_episode(openpi_server, tmp_path, capsys):
+    """A server that stops answering is asked until it timed out on HUNG_AFTER episodes in a row; its
+    other episodes are stored as timeout errors at once (not each after the timeout), and the run says
+    so. The other policy's episodes run as ever."""
+    from wpe.evaluation.evaluate import HUNG_AFTER, EvalConfig, evaluate
+    from wpe.evaluation.store import ResultStore
+
+    openpi_server.behaviour, openpi_server.sleep_s = "sleep", 2.0
+    hung = f"openpi:{openpi_server.url}?timeout=0.3"
+    cfg = EvalConfig(
+        policies=(hung, "random:"), tasks=("reach-v3",), episodes=8, max_steps=8, batch_size=4, save_videos=False
+    )
+    summary = evaluate(cfg, tmp_path / "s.db", progress=False)
+    key = hung.removesuffix("?timeout=0.3")  # stored by identity
+    assert len(openpi_server.received) == HUNG_AFTER == 3  # today: 8, one timeout per episode
+    assert summary.ran == 16 and summary.error_reasons == {"timeout": 8} and summary.hung == {key: 5}
+    with ResultStore(tmp_path / "s.db") as store:
+        errors = [r.error for r in store.results(policy=key)]
+        assert {r.status for r in store.results(policy="random:")} == {"ok"}
+    assert sum("no reply from" in e for e in errors) == 3
+    not_asked = [e for e in errors if "not asked" in e]
+    assert len(not_asked) == 5 and all(e.startswith(f"timeout: PolicyError: policy {hung}: timeout: ") for e in errors)
+    assert "timed out on 3 episodes in a row" in not_asked[0] and "--retry-errors" in not_asked[0]
+    err = capsys.readouterr().err
+    assert f"policy {key} timed out on 3 episodes in a row; 5 more of its episodes were stored" in err
+    assert "--retry-errors runs them" in err
 
 
 def test_world_model_env_has_no_state():

@@ -204,6 +204,12 @@ def run_evaluate(args: argparse.Namespace) -> int:
         + (f" ({summary.rejudged} re-judged from their stored videos)" if summary.rejudged else "")
         + f"; errors {summary.errors}"
         + (f" ({summary.error_reasons})" if summary.error_reasons else "")
+        + (
+            f"; {summary.errors_left} episodes stored as errors by an earlier run were not run again "
+            "(--retry-errors runs them)"
+            if summary.errors_left
+            else ""
+        )
     )
     if summary.ran and summary.errors == summary.ran:
         print(

@@ -44,15 +44,27 @@ from wpe.data.video import read_video, write_video
 from wpe.errors import WpeError
 from wpe.evaluation.starts import StartImages
 from wpe.evaluation.stats import SuccessEstimate, success_rate
-from wpe.evaluation.store import REWARD_ERROR, EpisodeKey, EpisodeResult, ResultStore, plan_grid, select_shard
+from wpe.evaluation.store import (
+    REWARD_ERROR,
+    EpisodeKey,
+    EpisodeResult,
+    ResultStore,
+    StoreError,
+    plan_grid,
+    select_shard,
+)
 from wpe.io import atomic_path
-from wpe.policies.base import RAISED, WRONG_SHAPE, Policy, PolicyError, validate_actions
+from wpe.policies.base import RAISED, TIMEOUT, WRONG_SHAPE, Policy, PolicyError, validate_actions
 from wpe.policies.factory import make_policy
 from wpe.rollout.config import SamplerConfig
 from wpe.secrets import scrub_spec
 
 SIM_REWARD = "sim"  # the simulator's own success flag (success at any step)
 WORLD_MODEL = "worldmodel:"
+# A policy that timed out this many times in a row (each time ending its episode) counts as hung: its
+# other episodes in this run are stored as timeout errors at once instead of each waiting out the
+# timeout (a hung server would cost hours), and --retry-errors runs them once it answers again.
+HUNG_AFTER = 3
 
 
 class EvaluationError(WpeError, ValueError):
@@ -163,6 +175,10 @@ class Summary:
     # Episodes left to another live evaluation of the store that claimed them, by holder.
     elsewhere: dict[str, int] = field(default_factory=dict)
     workers: int = 1  # processes that ran episodes
+    # Of ``errors``, episodes stored without asking their policy, which counted as hung (HUNG_AFTER), by policy.
+    hung: dict[str, int] = field(default_factory=dict)
+    # Planned episodes and samples stored as errors before this call and left as they are (no retry_errors).
+    errors_left: int = 0
 
     def table(self) -> str:
         lines = [
@@ -241,6 +257,16 @@ def pending_episodes(
     ]
 
 
+def errors_left(
+    cfg: EvalConfig, store: ResultStore, plan: list[tuple[EpisodeKey, int]], pending: list[tuple[EpisodeKey, int, int]]
+) -> int:
+    """How many of ``plan``'s episodes and samples are stored as errors that ``pending`` (`pending_episodes`
+    of ``cfg``) leaves as they are: all of them without ``retry_errors``, none with it."""
+    if cfg.retry_errors:
+        return 0
+    return len(pending_episodes(replace(cfg, retry_errors=True), store, plan)) - len(pending)
+
+
 def batches(
     pending: list[tuple[EpisodeKey, int, int]], batch_size: int
 ) -> Iterator[tuple[str, int, list[tuple[EpisodeKey, int]]]]:
@@ -276,6 +302,8 @@ class Evaluator:
         self._sims: dict[tuple[str, int], Any] = {}
         self._reward = None
         self._writer = None
+        self._timeouts: dict[str, int] = {}  # policy -> time-outs in a row (`HUNG_AFTER`)
+        self.hung: dict[str, int] = {}  # policy -> episodes stored without asking it, as it counted as hung
         from wpe.torch_utils import resolve_device
 
         self.device = resolve_device(cfg.device)
@@ -319,6 +347,16 @@ class Evaluator:
 
     def _make_policy(self, spec: str, seed: int) -> Policy:
         return make_policy(spec, action_dim=self.action_dim, seed=seed, device=str(self.device))
+
+    def _is_hung(self, policy: str) -> bool:
+        return self._timeouts.get(policy, 0) >= HUNG_AFTER
+
+    def _not_asked(self, policy: str) -> str:
+        """The error of an episode of ``policy`` (hung: `HUNG_AFTER`) stored without asking it."""
+        self.hung[policy] = self.hung.get(policy, 0) + 1
+        why = f"not asked: it timed out on {HUNG_AFTER} episodes in a row, so it counts as hung in this run"
+        name = scrub_spec(self._specs[policy])  # as the policy names itself in its own errors
+        return _reason(PolicyError(name, TIMEOUT, f"{why} (--retry-errors runs this episode again)"))
 
     # --- environments ----------------------------------------------------------------------
 
@@ -385,6 +423,10 @@ class Evaluator:
     def run_batch(self, task: str, entries: list[tuple[EpisodeKey, int]], sample: int = 0) -> Iterator[EpisodeResult]:
         """Roll out one batch of episodes of ``task`` together (they end together; with ``sample``
         k >= 1, their extra sample k) and yield each one's result as soon as it is judged."""
+        if all(self._is_hung(key.policy) for key, _ in entries):  # nothing to roll out
+            for key, index in entries:
+                yield EpisodeResult(key, index, "error", error=self._not_asked(key.policy), sample=sample)
+            return
         seeds = [k.seed for k, _ in entries]
         t0 = time.perf_counter()
         env, obs, info = self._start(task, seeds, sample)
@@ -408,13 +450,21 @@ class Evaluator:
             while not env.done.all():
                 chunks: list[np.ndarray] = [np.zeros((k, self.action_dim), np.float32)] * n
                 for i in np.flatnonzero(~env.done):
+                    policy = entries[i][0].policy
+                    if self._is_hung(policy):  # since this batch started
+                        errors[i] = self._not_asked(policy)
+                        env.stop([i])
+                        continue
                     start = time.perf_counter()
                     try:
                         frames = np.stack(history[i][-self.cfg.history :])
                         chunks[i] = self._chunk(policies[i], frames, instructions[i], k, env.state(i))
+                        self._timeouts[policy] = 0
                     except Exception as exc:
                         errors[i] = _reason(exc)
                         env.stop([i])
+                        if isinstance(exc, PolicyError) and exc.reason == TIMEOUT:
+                            self._timeouts[policy] = self._timeouts.get(policy, 0) + 1
                     policy_s[i] += time.perf_counter() - start
                 if env.done.all():
                     break
@@ -551,6 +601,15 @@ class Evaluator:
             return EpisodeResult(key, index, "error", video=path, timings=timings, error=error, sample=sample)
         return EpisodeResult(key, index, "ok", verdict.success, verdict.score, path, timings, sample=sample)
 
+    def _discard(self, result: EpisodeResult) -> None:
+        """Delete the files a rollout wrote for ``result``, whose row the store failed to commit: the
+        episode is still pending, and nothing must point a later reader at files of no row."""
+        files = [result.video] if result.video else []
+        if self._wm is not None and (result.status == "ok" or result.reward_error):
+            files.append(str(rollout_file(result.key, result.sample, ACTIONS)))
+        for rel in files:
+            (self.root / rel).unlink(missing_ok=True)
+
     def _rejudgeable(self, row: EpisodeResult | None) -> bool:
         """A reward error whose rollout's video is stored: judged again, not rolled out again."""
         return (
@@ -604,6 +663,7 @@ class Evaluator:
         plan = planned_episodes(self.cfg)
         self.store.plan(plan)
         pending = pending_episodes(self.cfg, self.store, plan)
+        left = errors_left(self.cfg, self.store, plan, pending)
         run_id = self.cfg.run_id
         # Retried reward errors with a stored video are judged again from it: the rollout finished.
         stored: dict[tuple[EpisodeKey, int], EpisodeResult] = {}
@@ -623,7 +683,12 @@ class Evaluator:
         try:
             with tqdm(total=total, desc=f"evaluate {self.cfg.env}", unit="ep", disable=not self.progress) as bar:
                 for result in self._claimed(rejudge, pending, bar, elsewhere):
-                    self.store.record(result)
+                    try:
+                        self.store.record(result)
+                    except StoreError:  # e.g. disk full; a re-judged row's video is its stored row's
+                        if (result.key, result.sample) not in again:
+                            self._discard(result)
+                        raise
                     ran += 1
                     samples += result.sample > 0
                     if result.status == "error":
@@ -645,6 +710,8 @@ class Evaluator:
             samples=samples,
             elsewhere=elsewhere,
             workers=int(ran > 0),
+            hung=dict(self.hung),
+            errors_left=left,
         )
 
     def _claimed(
@@ -700,12 +767,25 @@ def _note_elsewhere(store: Path, run_id: str, elsewhere: dict[str, int]) -> None
     )
 
 
+def _note_hung(hung: dict[str, int]) -> None:
+    import sys
+
+    for policy, n in sorted(hung.items()):
+        print(
+            f"wpe: note: policy {policy} timed out on {HUNG_AFTER} episodes in a row; {n} more of its episodes "
+            "were stored as timeout errors without asking it (once its server answers, --retry-errors runs them)",
+            file=sys.stderr,
+        )
+
+
 def evaluate(cfg: EvalConfig, store_path: str | Path, progress: bool = True) -> Summary:
     """Run (or finish) an evaluation into the store at ``store_path``; returns its summary. With
     ``cfg.workers`` N > 1, spawned processes run it together (`_in_workers`)."""
     summary = _in_workers(cfg, store_path, progress) if cfg.workers > 1 else _in_process(cfg, store_path, progress)[0]
     if summary.elsewhere:
         _note_elsewhere(Path(store_path), cfg.run_id, summary.elsewhere)
+    if summary.hung:
+        _note_hung(summary.hung)
     return summary
 
 
@@ -748,7 +828,7 @@ def _in_workers(cfg: EvalConfig, store_path: str | Path, progress: bool) -> Summ
         if workers < 2:
             return _in_process(one, store_path, progress)[0]
         threads = max(1, torch.get_num_threads() // workers)
-        total = len(pending)
+        total, left = len(pending), errors_left(one, store, plan, pending)
         with (
             tqdm(total=total, desc=f"evaluate {cfg.env}", unit="ep", disable=not progress) as bar,
             worker_pool(workers) as pool,
@@ -765,12 +845,14 @@ def _in_workers(cfg: EvalConfig, store_path: str | Path, progress: bool) -> Summ
         holders = {holder for _, holder in parts}
         elsewhere: dict[str, int] = {}
         reasons: dict[str, int] = {}
+        hung: dict[str, int] = {}
         for s, _ in parts:
             for holder, n in s.elsewhere.items():
                 if holder not in holders:
                     elsewhere[holder] = max(elsewhere.get(holder, 0), n)
-            for reason, n in s.error_reasons.items():
-                reasons[reason] = reasons.get(reason, 0) + n
+            for counts, part in ((reasons, s.error_reasons), (hung, s.hung)):
+                for name, n in part.items():
+                    counts[name] = counts.get(name, 0) + n
         return Summary(
             cfg.env,
             scrub_spec(cfg.reward),
@@ -783,6 +865,8 @@ def _in_workers(cfg: EvalConfig, store_path: str | Path, progress: bool) -> Summ
             samples=sum(s.samples for s, _ in parts),
             elsewhere=elsewhere,
             workers=sum(s.workers for s, _ in parts),
+            hung=hung,
+            errors_left=left,
         )
 
 

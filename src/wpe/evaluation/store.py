@@ -365,12 +365,15 @@ class ResultStore:
         run_ids = sorted({k.run_id for k, _ in entries})
         _, claims, pick, params = _tables(sample)
         with self._tx(immediate=True):
+            self._purge_stale(now)
             held: dict[EpisodeKey, str] = {}
             done: set[EpisodeKey] = set()
             for run_id in run_ids:
-                for r in self._db.execute(f"SELECT * FROM {claims} WHERE run_id = ?{pick}", (run_id, *params)):
-                    if r["owner"] != self._owner and not self._stale(r, now, pid):
-                        held[EpisodeKey(*(r[c] for c in _KEY))] = _holder(r["pid"], r["host"])
+                rows = self._db.execute(
+                    f"SELECT * FROM {claims} WHERE run_id = ? AND owner != ?{pick}", (run_id, self._owner, *params)
+                )
+                for r in rows:
+                    held[EpisodeKey(*(r[c] for c in _KEY))] = _holder(r["pid"], r["host"])
                 done |= self.done(run_id, include_errors=not retry_errors, sample=sample)
             mine = [(k, i) for k, i in entries if k not in done and k not in held]
             self._db.executemany(
@@ -395,7 +398,8 @@ class ResultStore:
         return _holder(os.getpid(), self._host)
 
     def release_claims(self) -> None:
-        """Give up this store object's claims (stored or not): a later run takes what is left."""
+        """Give up this store object's claims (stored or not): a later run takes what is left. The
+        claims of holders that are gone go too (`_purge_stale`)."""
         if self._beat is not None:
             self._stop.set()
             self._beat.join()
@@ -406,8 +410,22 @@ class ResultStore:
             with self._db:
                 for table in ("claims", "sample_claims"):
                     self._db.execute(f"DELETE FROM {table} WHERE owner = ?", (self._owner,))
+            with self._db:
+                self._purge_stale(time.time())
         except sqlite3.Error:  # e.g. disk full: the claims of a gone process are taken over anyway
             pass
+
+    def _purge_stale(self, now: float) -> None:
+        """Delete the claims of other holders that are gone (`_stale`): a killed process never
+        releases its own, and its rows of episodes it stored would otherwise stay for good."""
+        pid = os.getpid()
+        for table in ("claims", "sample_claims"):
+            holders = self._db.execute(
+                f"SELECT owner, pid, host, MAX(heartbeat) AS heartbeat FROM {table} WHERE owner != ? GROUP BY owner",
+                (self._owner,),
+            ).fetchall()
+            stale = [(r["owner"],) for r in holders if self._stale(r, now, pid)]
+            self._db.executemany(f"DELETE FROM {table} WHERE owner = ?", stale)
 
     def _stale(self, row: sqlite3.Row, now: float, pid: int) -> bool:
         if now - row["heartbeat"] > CLAIM_TTL_S:
@@ -574,15 +592,21 @@ def _holder(pid: int, host: str) -> str:
 
 
 def _alive(pid: int) -> bool:
+    """Whether process ``pid`` of this host runs. A zombie does not: it has exited, and only waits
+    for its parent to reap it (which a container's init that reaps nothing never does)."""
     try:
         os.kill(pid, 0)
     except ProcessLookupError:
         return False
-    except PermissionError:  # another user's live process
-        return True
+    except PermissionError:  # another user's process
+        pass
     except OSError:
         return False
-    return True
+    try:  # Linux: the state follows the command name in parentheses, which may hold any character
+        state = Path(f"/proc/{pid}/stat").read_text().rpartition(")")[2].split()[0]
+    except (OSError, IndexError):  # no /proc (macOS): no way to tell
+        return True
+    return state not in ("Z", "X")
 
 
 def _uri(path: Path) -> str:

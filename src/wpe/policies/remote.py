@@ -155,6 +155,13 @@ def _unpack_numpy(obj: dict) -> Any:
     return obj
 
 
+# msgpack's errors that carry no message of their own.
+_MSGPACK_ERRORS = {
+    msgpack.exceptions.FormatError: "not msgpack",
+    msgpack.exceptions.StackError: "maps or arrays nested deeper than msgpack's limit",
+}
+
+
 def msgpack_dumps(obj: Any) -> bytes:
     return msgpack.packb(obj, default=_pack_numpy)
 
@@ -440,22 +447,33 @@ class OpenPIPolicy(Policy):
             headers = {"Authorization": f"Api-Key {key}"}
         # proxy=None: policy servers sit on the LAN or an ssh tunnel, never behind the
         # registry proxy a machine's environment may name.
-        ws = connect(
-            self.url,
-            compression=None,
-            max_size=MAX_MESSAGE_BYTES,  # a bigger message closes the connection: a disconnect error row
-            open_timeout=c.connect_timeout,
-            additional_headers=headers,
-            proxy=None,
-            legacy=True,  # we own the connection's lifetime (reconnects, close())
-        )
+        try:
+            ws = connect(
+                self.url,
+                compression=None,
+                max_size=MAX_MESSAGE_BYTES,  # a bigger message closes the connection: a disconnect error row
+                open_timeout=c.connect_timeout,
+                additional_headers=headers,
+                proxy=None,
+                legacy=True,  # we own the connection's lifetime (reconnects, close())
+            )
+        except TimeoutError:
+            raise self._connect_timeout("complete the websocket handshake") from None
         try:
             first = ws.recv(timeout=c.connect_timeout)
+        except TimeoutError:
+            ws.close()
+            raise self._connect_timeout("send its metadata after the handshake") from None
         except BaseException:
             ws.close()
             raise
         self._ws = ws
         self.metadata = self._decode(first, "metadata")
+
+    def _connect_timeout(self, what: str) -> PolicyError:
+        # Connecting has its own limit: a reply's (timeout) would misname how long we waited.
+        seconds = self.config.connect_timeout
+        return PolicyError(self.name, TIMEOUT, f"{self.url} did not {what} in {seconds} s (connect_timeout)")
 
     def _drop(self) -> None:
         if self._ws is not None:
@@ -472,10 +490,19 @@ class OpenPIPolicy(Policy):
         except ArrayDecodeError as exc:
             raise PolicyError(self.name, BAD_REPLY, f"refused an array in the {what}: {exc}") from None
         except Exception as exc:
-            raise PolicyError(self.name, BAD_REPLY, f"undecodable {what} ({exc})") from None
+            why = _MSGPACK_ERRORS.get(type(exc)) or f"{type(exc).__name__}: {exc}"
+            raise PolicyError(self.name, BAD_REPLY, f"undecodable {what} ({why}): {_short(reply)}") from None
         if not isinstance(out, dict):
             raise PolicyError(self.name, BAD_REPLY, f"expected a map as {what}, got {type(out).__name__}")
-        return {k.decode() if isinstance(k, bytes) else k: v for k, v in out.items()}
+        decoded = {}
+        for key, value in out.items():
+            if isinstance(key, bytes):
+                try:
+                    key = key.decode()
+                except UnicodeDecodeError:
+                    raise PolicyError(self.name, BAD_REPLY, f"{what} map key {_short(key)} is not UTF-8") from None
+            decoded[key] = value
+        return decoded
 
     def _refused(self, status: int) -> PolicyError:
         """A server that answers the handshake with an HTTP error is up and has said no: retrying
