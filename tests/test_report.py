@@ -96,6 +96,12 @@ def test_report_shows_values_metrics_and_videos(store, tmp_path):
     assert result.wpe["random:", "reach-v3"] == 0.5
     for e in (result.pooled["mae"], result.pooled["bias"], result.bias_per_policy["random:"]):
         assert f"{e.value:.3f}" in text and f"[{e.low:.3f}, {e.high:.3f}]" in text
+    # Per policy and per cell, the values' binomial intervals (two episodes per cell here).
+    for p in POLICIES:
+        e = result.true_policy[p]
+        assert f'{e.value:.3f}<span class="ci">[{e.low:.3f}, {e.high:.3f}]</span>' in text
+    c = result.true_interval["random:", "reach-v3"]
+    assert f"true {c.value:.3f} ± {result.true_se['random:', 'reach-v3']:.3f} [{c.low:.3f}, {c.high:.3f}]" in text
     assert f"<code>{store.name}</code>" in text and "1000–1002 (3)" in text  # the store, and the WPE seeds
     assert str(store.parent) not in text  # its name only: no directory of the machine
     # Both ceilings under every scope, and the calibrated values of the paired rollouts.

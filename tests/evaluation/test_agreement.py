@@ -84,6 +84,39 @@ def test_pooled_over_tasks():
     assert r.bias_per_policy["a"].value == pytest.approx((-0.4 + 0) / 2)
 
 
+def test_values_carry_clopper_pearson_intervals_per_cell_and_policy():
+    # Two true episodes per cell, both successes on reach and one of two on push: per cell the exact
+    # binomial intervals, which two agreeing outcomes do not shrink to a point; per policy (the mean
+    # over the tasks) the exact interval of the 3 successes in 4.
+    wpe = {("a", "reach"): [1.0, 0.0, 1.0, 1.0], ("a", "push"): [0.0, 0.0, 1.0, 0.0]}
+    true = {("a", "reach"): [1.0, 1.0], ("a", "push"): [1.0, 0.0]}
+    r = agreement(wpe, true, n_boot=20)
+
+    def ci(k: int, n: int) -> tuple[float, float]:
+        c = scipy.stats.binomtest(k, n).proportion_ci(method="exact")
+        return c.low, c.high
+
+    cells = [
+        (r.true_interval["a", "reach"], 2, 2),
+        (r.true_interval["a", "push"], 1, 2),
+        (r.wpe_interval["a", "reach"], 3, 4),
+    ]
+    for e, k, n in cells:
+        assert (e.value, e.low, e.high) == pytest.approx((k / n, *ci(k, n))), (k, n)
+    assert r.true_se["a", "reach"] == 0 and r.true_interval["a", "reach"].low > 0.15
+    e = r.true_policy["a"]
+    assert (e.value, e.low, e.high) == pytest.approx((0.75, *ci(3, 4)))
+    assert r.wpe_policy["a"].value == pytest.approx(0.5)
+    row = r.to_dict()["cells"][1]  # (a, reach)
+    assert (row["true_low"], row["true_high"]) == pytest.approx(ci(2, 2))
+    assert r.to_dict()["per_policy"]["a"]["true"]["low"] == pytest.approx(ci(3, 4)[0])
+    text = format_table(r)
+    assert (
+        f"| a | reach | 0.750 ± 0.250 [{ci(3, 4)[0]:.3f}, {ci(3, 4)[1]:.3f}] | 1.000 ± 0.000 [0.158, 1.000] |" in text
+    )
+    assert f"| a | 0.500 [{r.wpe_policy['a'].low:.3f}, {r.wpe_policy['a'].high:.3f}] | 0.750 [0.194, 0.994] |" in text
+
+
 def test_constant_true_values_give_nan_not_errors():
     r = agreement(_outcomes({"a": 0.5, "b": 0.5}), _outcomes({"a": 0.3, "b": 0.3}), n_boot=20)
     m = r.per_task["reach"]

@@ -8,9 +8,11 @@ import math
 
 import numpy as np
 import pytest
+import scipy.stats
 
 from wpe.cli.main import main
 from wpe.evaluation.calibrate import CalibrationError, PairedCell, calibrate, cross_policy, paired_cells, ppi, true_only
+from wpe.evaluation.stats import binomial_interval
 from wpe.evaluation.store import EpisodeKey, EpisodeResult, ResultStore
 
 WM, CLS = "worldmodel:runs/wm", "classifier:reward.safetensors"
@@ -97,6 +99,70 @@ def test_pooled_cells_share_one_lambda_and_add_variances():
     assert (pooled.n_true, pooled.n_wpe) == (60, 600)
 
 
+def test_the_true_rollouts_alone_get_the_clopper_pearson_interval():
+    # Two agreeing outcomes show no variance (SE 0), yet the rate may be anywhere above sqrt(0.025).
+    both = true_only([_cell([1, 1], [0, 1])])
+    assert both.se == 0 and (both.low, both.high) == pytest.approx((math.sqrt(0.025), 1.0))
+    # Pooled over cells of one size: the interval of the summed successes, 3 of 6.
+    cells = [_cell([1, 1], [0, 1]), _cell([0, 1], [1, 1]), _cell([0, 0], [0, 0])]
+    want = scipy.stats.binomtest(3, 6).proportion_ci(method="exact")
+    pooled = true_only(cells)
+    assert (pooled.value, pooled.low, pooled.high) == pytest.approx((0.5, want.low, want.high))
+    zero = ppi(cells, lam=0.0)  # the same estimate, and the same interval
+    assert (zero.value, zero.low, zero.high) == pytest.approx((0.5, want.low, want.high))
+
+
+def test_a_corrected_estimate_gets_the_interval_of_its_effective_true_rollouts():
+    # The hand-computed cell at lambda 1: variance 0.10556 against Var(y)/n = 1/9 of its true rollouts
+    # alone, so it is worth n_eff = 3 * (1/9) / 0.10556 of them; its correction's own variance,
+    # c Var(f) - 2 c Cov = 0.05 - 0.0556, is below 0 and widens nothing.
+    p = ppi([_cell([1, 0, 1], [1, 0, 0], [1, 1, 0])], lam=1.0)
+    n_eff = 3 * (1 / 9) / p.se**2
+    x = p.value * n_eff
+    beta = scipy.stats.beta
+    assert (p.low, p.high) == pytest.approx((beta.ppf(0.025, x, n_eff - x + 1), beta.ppf(0.975, x + 1, n_eff - x)))
+
+
+def test_a_cell_whose_true_rollouts_agree_takes_the_design_effect_of_all_cells():
+    # Cell b's three failures show no variance. Its PPI interval is the binomial one at the effective
+    # count from both cells' moments, widened to the normal interval of its world-model correction
+    # (c Var(f) = 0.05: all the noise of a cell whose rate is 0), which reaches 0 where the binomial
+    # interval of an estimate above 0 would not.
+    a, b = _cell([1, 0, 1], [1, 0, 0], [1, 1, 0]), _cell([0, 0, 0], [1, 0, 0], [1, 1, 0])
+    est = calibrate({("p", "a"): a, ("p", "b"): b}).per_cell["p", "b"]["ppi"]
+    assert est.value == pytest.approx(1 / 6) and est.se**2 == pytest.approx(0.05)
+    binomial = binomial_interval(est.value, 3 * (1 / 9) / (ppi([a], 1.0).se ** 2 + 0.05))
+    assert binomial[0] > 0 and est.low == 0
+    assert est.high == pytest.approx(max(binomial[1], 1 / 6 + 1.96 * math.sqrt(0.05)), abs=1e-3)
+
+
+def test_calibrated_intervals_cover_at_two_to_eight_true_rollouts():
+    # 7 policies x 5 tasks at rates from 0 to 1; n true rollouts per cell beside 16 world-model ones
+    # of the same seeds whose verdicts match the truth with probability 0.8 (else a coin). Every
+    # method's intervals cover each cell's rate and each policy's mean at least 93% of the time; the
+    # normal intervals of the same estimates (value ± 1.96 SE) do not.
+    rng = np.random.default_rng(4)
+    rates = rng.permutation(np.linspace(0, 1, 35)).reshape(7, 5)
+    for n in (2, 4, 8):
+        cell, policy, normal = [], [], []
+        for _ in range(30):
+            y = rng.random((7, 5, 16)) < rates[..., None]
+            f = np.where(rng.random(y.shape) < 0.8, y, rng.random(y.shape) < 0.5).astype(float)
+            cal = calibrate({(p, t): PairedCell(dict(enumerate(f[p, t])), dict(enumerate(y[p, t, :n].astype(float))))
+                             for p in range(7) for t in range(5)})  # fmt: skip
+            for (p, t), methods in cal.per_cell.items():
+                cell += [(m, e.low <= rates[p, t] <= e.high) for m, e in methods.items()]
+                e = methods["true"]
+                normal.append(abs(e.value - rates[p, t]) <= 1.96 * e.se)
+            policy += [
+                (m, e.low <= rates[p].mean() <= e.high) for p, ms in cal.per_policy.items() for m, e in ms.items()
+            ]
+        for m in ("true", "ppi", "ppi++"):
+            assert np.mean([ok for k, ok in cell if k == m]) >= 0.93, (n, m)
+            assert np.mean([ok for k, ok in policy if k == m]) >= 0.93, (n, m)
+        assert np.mean(normal) < 0.9, n
+
+
 def test_bad_arguments_are_named():
     cell = _cell([1, 0], [1, 1])
     with pytest.raises(CalibrationError, match="lambda must be in"):
@@ -105,6 +171,8 @@ def test_bad_arguments_are_named():
         ppi([cell], confidence=1.0)
     with pytest.raises(CalibrationError, match="no seed has both"):
         ppi([PairedCell({0: 1.0}, {5: 1.0})])
+    with pytest.raises(CalibrationError, match="confidence"):
+        calibrate({("a", "push"): cell}, confidence=0.0)
 
 
 def test_cross_policy_recovers_a_linear_bias_and_says_how_sure_it_is():

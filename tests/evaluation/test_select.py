@@ -131,6 +131,31 @@ def test_paired_difference_uses_common_rounds():
     assert common.paired.high - common.paired.low < 0.7 * (independent.paired.high - independent.paired.low)
 
 
+def _four_arms() -> tuple[Selector, tuple[str, ...]]:
+    """Four arms of fixed rounds, means 0.8, 0.2, 0.6, 0.4: arm 0 is best, arm 2 the runner-up."""
+    sel = Selector(4, SelectConfig(budget=1, confidence=0.9))
+    rounds = [[1, 1, 1, 0, 1] * 8, [0, 0, 1, 0, 0] * 8, [1, 0, 1, 0, 1] * 8, [0, 1, 0, 1, 0] * 8]
+    for i, values in enumerate(rounds):
+        sel.add(i, [float(v) for v in values])
+    return sel, ("best", "worst", "second", "third")
+
+
+def test_paired_difference_is_against_the_runner_up_not_any_other_arm():
+    sel, names = _four_arms()
+    p = sel.paired(0, names)
+    assert (p.best, p.other, p.pairs) == ("best", "second", 40) and p.mean == pytest.approx(0.2)
+
+
+def test_paired_bounds_share_delta_over_every_pair():
+    # Differences best - second, mapped to [0, 1], bounded at delta / (K (K - 1) / 2) = 0.1 / 6.
+    sel, names = _four_arms()
+    d = (np.array(sel.values[0]) - np.array(sel.values[2]) + 1) / 2
+    low, high = arm_bounds(d.mean(), d.var(ddof=1), len(d), 0.1 / 6)
+    p = sel.paired(0, names)
+    assert (p.low, p.high) == pytest.approx((2 * low - 1, 2 * high - 1), abs=1e-9)
+    assert p.low < 0.2 < p.high
+
+
 def test_stored_rounds_count_and_are_never_drawn_again():
     draws: list[tuple[int, int]] = []
     arms = bernoulli_arms(GAPS, 5)

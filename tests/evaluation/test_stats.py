@@ -1,4 +1,5 @@
-"""Success-rate estimates: grouped standard error (Appendix C.2) and bootstrap intervals."""
+"""Success-rate estimates: grouped standard error (Appendix C.2), bootstrap intervals, and the
+binomial (Clopper-Pearson) intervals of a few outcomes per cell."""
 
 from __future__ import annotations
 
@@ -8,7 +9,7 @@ import numpy as np
 import pytest
 import scipy.stats
 
-from wpe.evaluation.stats import bootstrap_interval, success_rate
+from wpe.evaluation.stats import binomial_interval, bootstrap_interval, effective_count, mean_interval, success_rate
 
 
 def test_sixteen_episodes_hand_computed():
@@ -115,3 +116,58 @@ def test_bootstrap_interval_is_the_percentiles_of_its_resamples():
         want = np.percentile(means, [50 * (1 - confidence), 100 - 50 * (1 - confidence)])
         got = bootstrap_interval(x, n_boot=4000, confidence=confidence, seed=7)
         assert got == pytest.approx(tuple(want), rel=1e-12)
+
+
+@pytest.mark.parametrize("k, n", [(0, 2), (1, 2), (2, 2), (0, 4), (3, 4), (5, 8), (0, 10), (7, 10), (12, 37)])
+@pytest.mark.parametrize("confidence", [0.95, 0.8])
+def test_binomial_interval_is_clopper_pearson(k, n, confidence):
+    want = scipy.stats.binomtest(k, n).proportion_ci(confidence, method="exact")
+    assert binomial_interval(k / n, n, confidence) == pytest.approx((want.low, want.high), abs=1e-9)
+
+
+def test_binomial_interval_known_answers():
+    # No successes in n: [0, 1 - (a/2)^(1/n)]; all n: [(a/2)^(1/n), 1]. 0 of 2: 1 - sqrt(0.025) = 0.8419.
+    # 1 of 2 (symmetric): the lower bound solves 1 - (1 - p)^2 = 0.025, p = 1 - sqrt(0.975) = 0.01258.
+    assert binomial_interval(0.0, 2) == pytest.approx((0.0, 1 - math.sqrt(0.025)))
+    assert binomial_interval(1.0, 2) == pytest.approx((math.sqrt(0.025), 1.0))
+    assert binomial_interval(0.5, 2) == pytest.approx((1 - math.sqrt(0.975), math.sqrt(0.975)))
+    assert binomial_interval(0.0, 10)[1] == pytest.approx(0.3084971)  # the rule of three's exact value
+    # Not whole (an effective count): the beta quantiles at x = mean * n; none; out of [0, 1]: clipped.
+    assert binomial_interval(0.3, 2.5) == pytest.approx(
+        (scipy.stats.beta.ppf(0.025, 0.75, 2.75), scipy.stats.beta.ppf(0.975, 1.75, 1.75))
+    )
+    assert binomial_interval(0.4, 0) == (0.0, 1.0) and binomial_interval(-0.1, 3) == binomial_interval(0.0, 3)
+    assert all(math.isnan(b) for b in binomial_interval(float("nan"), 3))
+
+
+def test_cells_pool_at_their_effective_count():
+    assert effective_count([4, 4, 4]) == 12 and effective_count([2, 4]) == pytest.approx(4 / (1 / 2 + 1 / 4))
+    # Cells of one size: the exact interval of the summed successes (1 + 2 + 0 of 3 * 4).
+    cells = [[1, 0, 0, 0], [1, 1, 0, 0], [0, 0, 0, 0]]
+    want = scipy.stats.binomtest(3, 12).proportion_ci(method="exact")
+    assert mean_interval(cells) == pytest.approx((0.25, want.low, want.high))
+    # Of unequal sizes: the mean of the cells' rates, at their effective count.
+    value, low, high = mean_interval([[1, 0], [1, 1, 1, 0]])
+    assert value == pytest.approx((0.5 + 0.75) / 2) and (low, high) == binomial_interval(value, 16 / 3)
+
+
+def test_binomial_intervals_cover_at_two_to_eight_outcomes():
+    # Seeded draws over rates from 0 to 1: each cell's interval, and a policy's (the mean over 5
+    # cells of neighbouring rates), cover the rate at least as often as stated. The normal interval
+    # of the same draws, which two agreeing outcomes shrink to a point, does not.
+    rng = np.random.default_rng(0)
+    rates = np.linspace(0, 1, 11)
+    z = scipy.stats.norm.ppf(0.975)
+    for n in (2, 4, 8):
+        cell, normal, policy = [], [], []
+        for draw in (rng.random((200, len(rates), n)) < rates[:, None]).astype(float):
+            for rate, x in zip(rates, draw):
+                mean, low, high = mean_interval([x])
+                cell.append(low <= rate <= high)
+                se = x.std(ddof=1) / math.sqrt(n)
+                normal.append(mean - z * se <= rate <= mean + z * se)
+            for i in range(len(rates) - 4):
+                _, low, high = mean_interval(draw[i : i + 5])
+                policy.append(low <= rates[i : i + 5].mean() <= high)
+        assert np.mean(cell) >= 0.95 and np.mean(policy) >= 0.95, n
+        assert np.mean(normal) < 0.9, n

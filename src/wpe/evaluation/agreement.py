@@ -8,6 +8,10 @@ replacement, the episodes of every (policy, task) cell of both sources independe
 recomputes everything. Seeded, so reports are reproducible. Beside each metric stand two
 ceilings (`wpe.evaluation.ceiling`): what a perfect world model would score with as many
 rollouts per cell as the truth, and with as many as the world model ran.
+
+The values themselves, per cell and per policy (the mean over tasks), carry binomial intervals
+(`wpe.evaluation.stats.mean_interval`, Clopper-Pearson), which hold at the few episodes a cell
+may have, where a bootstrap or normal interval of two agreeing outcomes is a single point.
 """
 
 from __future__ import annotations
@@ -24,7 +28,7 @@ import numpy as np
 from wpe.errors import WpeError
 from wpe.evaluation.ceiling import UNCORRECTED, noise_ceiling, rollout_ceiling
 from wpe.evaluation.metrics import METRICS, Estimate, all_metrics, interval
-from wpe.evaluation.stats import GROUP_SIZE, success_rate
+from wpe.evaluation.stats import GROUP_SIZE, mean_interval, success_rate
 from wpe.io import atomic_path, write_bytes
 from wpe.secrets import scrub_spec
 
@@ -44,9 +48,13 @@ class Agreement:
     tasks: list[str]
     wpe: dict[tuple[str, str], float]  # (policy, task) -> mean success
     true: dict[tuple[str, str], float]
-    wpe_se: dict[tuple[str, str], float]  # Appendix C.2 grouped SE, for error bars
+    wpe_se: dict[tuple[str, str], float]  # Appendix C.2 grouped SE
     wpe_n: dict[tuple[str, str], int]  # valid WPE episodes per cell
     true_se: dict[tuple[str, str], float]
+    wpe_interval: dict[tuple[str, str], Estimate]  # each cell's success rate, binomial interval
+    true_interval: dict[tuple[str, str], Estimate]
+    wpe_policy: dict[str, Estimate]  # each policy's mean over tasks, binomial interval
+    true_policy: dict[str, Estimate]
     per_task: dict[str, dict[str, Estimate]]
     pooled: dict[str, Estimate]
     bias_per_policy: dict[str, Estimate]
@@ -72,10 +80,14 @@ class Agreement:
             return {"value": num(e.value), "low": num(e.low), "high": num(e.high)}
 
         cells = [{"policy": p, "task": t, "wpe": self.wpe[p, t], "wpe_se": num(self.wpe_se[p, t]),
-                  "true": self.true[p, t], "true_se": num(self.true_se[p, t])}
+                  "wpe_low": self.wpe_interval[p, t].low, "wpe_high": self.wpe_interval[p, t].high,
+                  "true": self.true[p, t], "true_se": num(self.true_se[p, t]),
+                  "true_low": self.true_interval[p, t].low, "true_high": self.true_interval[p, t].high}
                  for p in self.policies for t in self.tasks]  # fmt: skip
         return {
             "policies": self.policies, "tasks": self.tasks, "cells": cells,
+            "per_policy": {p: {"wpe": est(self.wpe_policy[p]), "true": est(self.true_policy[p])}
+                           for p in self.policies},
             "per_task": {t: {m: est(e) for m, e in ms.items()} for t, ms in self.per_task.items()},
             "pooled": {m: est(e) for m, e in self.pooled.items()},
             "bias_per_policy": {p: est(e) for p, e in self.bias_per_policy.items()},
@@ -148,6 +160,13 @@ def agreement(
             for j, p in enumerate(policies)
         }
 
+    def cell_intervals(cells: list[list[np.ndarray]]) -> dict[tuple[str, str], Estimate]:
+        return {(p, t): Estimate(*mean_interval([cells[i][j]], confidence)) for i, t in enumerate(tasks)
+                for j, p in enumerate(policies)}  # fmt: skip
+
+    def policy_intervals(cells: list[list[np.ndarray]]) -> dict[str, Estimate]:
+        return {p: Estimate(*mean_interval([row[j] for row in cells], confidence)) for j, p in enumerate(policies)}
+
     ceiling_per_task, ceiling = noise_ceiling(ct, n_boot=n_boot, confidence=confidence, seed=seed)
     counts = [[len(c) for c in row] for row in cw]
     rollout_per_task, rollout = rollout_ceiling(ct, counts, confidence=confidence, seed=seed)
@@ -159,6 +178,10 @@ def agreement(
         wpe_se=se(cw),
         wpe_n={(p, t): counts[i][j] for i, t in enumerate(tasks) for j, p in enumerate(policies)},
         true_se=se(ct),
+        wpe_interval=cell_intervals(cw),
+        true_interval=cell_intervals(ct),
+        wpe_policy=policy_intervals(cw),
+        true_policy=policy_intervals(ct),
         per_task={t: {m: estimate(value[0][i][m], boot[0][i][m]) for m in METRICS} for i, t in enumerate(tasks)},
         pooled={m: estimate(value[1][m], boot[1][m]) for m in METRICS},
         bias_per_policy={p: estimate(value[2][:, j], boot[2][:, j]) for j, p in enumerate(policies)},
@@ -172,8 +195,12 @@ def agreement(
     )
 
 
+def _ci(e: Estimate) -> str:
+    return f"[{e.low:.3f}, {e.high:.3f}]"
+
+
 def _fmt(e: Estimate) -> str:
-    return "n/a" if np.isnan(e.value) else f"{e.value:.3f} [{e.low:.3f}, {e.high:.3f}]"
+    return "n/a" if np.isnan(e.value) else f"{e.value:.3f} {_ci(e)}"
 
 
 def metric_scopes(result: Agreement) -> list[tuple[str, dict[str, Estimate], dict[str, Estimate], dict[str, Estimate]]]:
@@ -208,14 +235,22 @@ def format_table(result: Agreement, reward_notes: Sequence[str] = ()) -> str:
         f"central {pct}% of the draws; n/a where a cell has fewer than twice as many true episodes). On the "
         "truth's own scenes the bar can be higher or lower: which scenes a world model starts from matters.",
     ]
-    lines += ["", "| policy | task | WPE ± SE | true ± SE |", "|---|---|---|---|"]
+    lines += [
+        "",
+        f"Success rates ± grouped SE [{pct}% Clopper-Pearson interval]; per policy the mean over tasks, its "
+        "interval at the cells' effective number of episodes; bias [bootstrap interval].",
+        "",
+        "| policy | task | WPE ± SE | true ± SE |",
+        "|---|---|---|---|",
+    ]
     for p in result.policies:
         for t in result.tasks:
-            k = (p, t)
-            lines.append(f"| {p} | {t} | {result.wpe[k]:.3f} ± {result.wpe_se[k]:.3f} | "
-                         f"{result.true[k]:.3f} ± {result.true_se[k]:.3f} |")  # fmt: skip
-    lines += ["", "| policy | bias (WPE - true) |", "|---|---|"]
-    lines += [f"| {p} | {_fmt(e)} |" for p, e in result.bias_per_policy.items()]
+            w, tr = result.wpe_interval[p, t], result.true_interval[p, t]
+            lines.append(f"| {p} | {t} | {w.value:.3f} ± {result.wpe_se[p, t]:.3f} {_ci(w)} | "
+                         f"{tr.value:.3f} ± {result.true_se[p, t]:.3f} {_ci(tr)} |")  # fmt: skip
+    lines += ["", "| policy | WPE | true | bias (WPE - true) |", "|---|---|---|---|"]
+    lines += [f"| {p} | {_fmt(result.wpe_policy[p])} | {_fmt(result.true_policy[p])} | {_fmt(e)} |"
+              for p, e in result.bias_per_policy.items()]  # fmt: skip
     if reward_notes:
         lines += ["", "Tasks the reward cannot judge (its own validation):", "", *(f"- {n}" for n in reward_notes)]
     return "\n".join(lines) + "\n"
@@ -243,8 +278,8 @@ def display_spec(text: str) -> str:
 
 def scatter_plot(result: Agreement, path: str | Path, title: str = "WPE vs true success") -> Figure:
     """PNG of WPE (y) against true (x) values, one panel per task: a marker and colour per policy
-    (named once, in the figure's legend), grouped-SE error bars, and the y = x line that perfect
-    agreement would sit on. Returns the figure, for callers that inspect it."""
+    (named once, in the figure's legend), the cells' binomial intervals as error bars, and the y = x
+    line that perfect agreement would sit on. Returns the figure, for callers that inspect it."""
     from matplotlib.figure import Figure  # no pyplot: no global state, no display needed
 
     n, size, top = len(result.tasks), 2.4, 0.4  # panel side and title strip, inches
@@ -258,10 +293,10 @@ def scatter_plot(result: Agreement, path: str | Path, title: str = "WPE vs true 
     for i, (ax, task) in enumerate(zip(grid, result.tasks)):
         ax.plot([0, 1], [0, 1], "k--", lw=0.8)
         for j, p in enumerate(result.policies):
-            k = (p, task)
-            ax.errorbar(result.true[k], result.wpe[k], xerr=np.nan_to_num(result.true_se[k]),
-                        yerr=np.nan_to_num(result.wpe_se[k]), fmt=_MARKERS[j % len(_MARKERS)], color=f"C{j % 10}",
-                        ms=5, capsize=2, elinewidth=0.8, label=display_spec(p))  # fmt: skip
+            t, w = result.true_interval[p, task], result.wpe_interval[p, task]
+            ax.errorbar(t.value, w.value, xerr=[[t.value - t.low], [t.high - t.value]],
+                        yerr=[[w.value - w.low], [w.high - w.value]], fmt=_MARKERS[j % len(_MARKERS)],
+                        color=f"C{j % 10}", ms=5, capsize=2, elinewidth=0.8, label=display_spec(p))  # fmt: skip
         ax.set(xlim=(-0.05, 1.05), ylim=(-0.05, 1.05), aspect="equal")
         ax.set_title(display_spec(task), fontsize="medium")
         # Tick labels on the left column, and under panels with none below them.

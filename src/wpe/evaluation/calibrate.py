@@ -19,14 +19,23 @@ lambda = 1 is classical PPI, lambda = 0 the true rollouts alone. With N = n it i
 whatever lambda; with N >> n and a world model whose verdicts track the truth it approaches
 Var(y)(1 - rho^2)/n. What it is worth is the effective sample size, the number of true
 rollouts alone that would give the same interval width, Var(y) / Var(theta), driven by rho,
-the per-episode correlation of paired outcomes. Intervals are normal (CLT) intervals from the
-sample moments, as in the PPI papers; they need n >= 2 per cell, and with a handful of
-success/failure outcomes (two failures in a row show no variance at all) they undercover per
-cell, which benchmarks/calibration_study.py measures.
+the per-episode correlation of paired outcomes.
+
+Intervals are binomial ones (`wpe.evaluation.stats.binomial_interval`, Clopper-Pearson), not the
+normal intervals of the PPI papers: with a handful of success/failure outcomes (two failures in a
+row show no variance at all) those undercovered (0.75 per cell, 0.86 per policy at n = 2,
+benchmarks/calibration_study.py). The true rollouts alone get the interval of their successes.
+An estimate at lambda > 0 gets it at its effective number of true rollouts, n / deff with the
+design effect deff = Var(theta) / (Var(y)/n) pooled over the reference cells (those lambda is
+tuned on), since a cell's own few outcomes often show no variance to take a ratio of (at most
+the N world-model rollouts, and none, the interval [0, 1], where no true outcome varies); and
+the interval holds at least the normal one of the world-model correction's own variance,
+lambda^2 c Var(f) - 2 lambda c Cov, all the noise there is at a rate of 0 or 1.
+benchmarks/small_sample_coverage.py measures their coverage.
 
 Pooling cells (a policy over its tasks, or everything) averages the cells' estimates, and the
 variances add; PPI++ tunes one lambda for a group, sum_c c_c Cov_c / sum_c c_c Var_c(f), and
-`calibrate` uses the one of all paired cells for every cell and group.
+`calibrate` tunes it and the design effect over all paired cells for every cell and group.
 Variances come from the paired seeds (y, and its covariance with f) and from all N seeds (f).
 True rollouts of seeds the world model did not run are not used by PPI (run the world model on
 them); they are counted, and the true-only estimate uses them.
@@ -50,6 +59,7 @@ from statistics import NormalDist
 import numpy as np
 
 from wpe.errors import WpeError
+from wpe.evaluation.stats import binomial_interval, effective_count, mean_interval
 from wpe.evaluation.store import EpisodeResult, ResultStore, StoreError
 from wpe.secrets import scrub_spec
 
@@ -145,38 +155,74 @@ def _rho(ms: list[_Moments]) -> float:
     return cov / math.sqrt(var_y * var_f) if var_y > 0 and var_f > 0 else float("nan")
 
 
-def _interval(value: float, variance: float, confidence: float) -> tuple[float, float, float]:
-    se = math.sqrt(max(variance, 0.0)) if math.isfinite(variance) else float("nan")
-    z = NormalDist().inv_cdf(0.5 + confidence / 2)
-    return se, value - z * se, value + z * se
+def _se(variance: float) -> float:
+    return math.sqrt(max(variance, 0.0)) if math.isfinite(variance) else float("nan")
 
 
-def _estimate(ms: list[_Moments], lam: float | None, confidence: float) -> Calibrated:
-    """The mean over cells of their estimates at one lambda (None: tuned, PPI++)."""
+def _tuned(ref: list[_Moments]) -> float:
+    """PPI++'s lambda from the cells whose covariance can be estimated (n >= 2), clipped to [0, 1]."""
+    known = [m for m in ref if math.isfinite(m.cov) and math.isfinite(m.var_f)]
+    den = sum(m.c * m.var_f for m in known)
+    return float(np.clip(sum(m.c * m.cov for m in known) / den, 0, 1)) if den > 0 else 0.0
+
+
+def _effective_true(ms: list[_Moments], lam: float, ref: list[_Moments]) -> float:
+    """True rollouts alone of the estimate's variance: the cells' own at lambda 0, else divided by
+    the design effect pooled over ``ref``, at most the world model's rollouts."""
+    n, most = effective_count([m.n for m in ms]), effective_count([m.N for m in ms])
+    if lam == 0:
+        return n
+    known = [m for m in ref if math.isfinite(m.variance(lam))]
+    var_true, var = sum(m.var_y / m.n for m in known), sum(m.variance(lam) for m in known)
+    if var_true <= 0:
+        return 0.0  # no true outcome varies: no measure of the world model's noise against theirs
+    return min(n * var_true / var, most) if var > 0 else most
+
+
+def _interval(
+    ms: list[_Moments], lam: float, value: float, variance: float, confidence: float, ref: list[_Moments]
+) -> tuple[float, float]:
+    """The binomial interval at the effective number of true rollouts, widened to the normal interval
+    of the world-model correction alone: where the true outcomes cannot vary (rates 0 and 1) that
+    is all of the estimate's noise, and it moves the estimate off the rate by more than the binomial
+    interval of a few effective rollouts allows for. At lambda 0 it is the binomial interval."""
+    low, high = binomial_interval(value, _effective_true(ms, lam, ref), confidence)
+    correction = _se(variance - sum(m.var_y / m.n for m in ms) / len(ms) ** 2)
+    if math.isfinite(correction):
+        z = NormalDist().inv_cdf(0.5 + confidence / 2)
+        low, high = max(0.0, min(low, value - z * correction)), min(1.0, max(high, value + z * correction))
+    return low, high
+
+
+def _estimate(ms: list[_Moments], lam: float | None, confidence: float, ref: list[_Moments]) -> Calibrated:
+    """The mean over cells of their estimates at one lambda (None: tuned on ``ref``, PPI++)."""
     k = len(ms)
-    if lam is None:  # from the cells whose covariance can be estimated (n >= 2)
-        known = [m for m in ms if math.isfinite(m.cov) and math.isfinite(m.var_f)]
-        den = sum(m.c * m.var_f for m in known)
-        lam = float(np.clip(sum(m.c * m.cov for m in known) / den, 0, 1)) if den > 0 else 0.0
+    lam = _tuned(ref) if lam is None else lam
     value = sum(m.value(lam) for m in ms) / k
     variance = sum(m.variance(lam) for m in ms) / k**2
-    se, low, high = _interval(value, variance, confidence)
+    low, high = _interval(ms, lam, value, variance, confidence, ref)
     var_true_only = sum(m.var_y for m in ms) / k**2
     ess = var_true_only / variance if variance > 0 else float("nan")
-    return Calibrated(value, se, low, high, lam, sum(m.n for m in ms), sum(m.N for m in ms), _rho(ms), ess, k)
+    return Calibrated(
+        value, _se(variance), low, high, lam, sum(m.n for m in ms), sum(m.N for m in ms), _rho(ms), ess, k
+    )
+
+
+def _check(confidence: float) -> None:
+    if not 0 < confidence < 1:
+        raise CalibrationError(f"confidence must be in (0, 1), got {confidence}")
 
 
 def ppi(cells: Iterable[PairedCell], lam: float | None = None, confidence: float = 0.95) -> Calibrated:
     """PPI (``lam=1``), PPI++ (``lam=None``: tuned from the paired covariance) or any fixed lambda,
-    of one cell or pooled over several (their mean)."""
+    of one cell or pooled over several (their mean); lambda and the design effect from these cells."""
     if lam is not None and not 0 <= lam <= 1:
         raise CalibrationError(f"lambda must be in [0, 1], got {lam}")
-    if not 0 < confidence < 1:
-        raise CalibrationError(f"confidence must be in (0, 1), got {confidence}")
+    _check(confidence)
     ms = [_moments(c) for c in cells]
     if not ms:
         raise CalibrationError("no cells to calibrate")
-    return _estimate(ms, lam, confidence)
+    return _estimate(ms, lam, confidence, ms)
 
 
 def true_only(cells: Iterable[PairedCell], confidence: float = 0.95) -> Calibrated:
@@ -185,9 +231,8 @@ def true_only(cells: Iterable[PairedCell], confidence: float = 0.95) -> Calibrat
     if not ys or any(len(y) == 0 for y in ys):
         raise CalibrationError("a cell has no true outcomes")
     k = len(ys)
-    value = sum(float(y.mean()) for y in ys) / k
-    variance = sum(_var(y) / len(y) for y in ys) / k**2
-    se, low, high = _interval(value, variance, confidence)
+    value, low, high = mean_interval(ys, confidence)
+    se = _se(sum(_var(y) / len(y) for y in ys) / k**2)
     return Calibrated(value, se, low, high, 0.0, sum(map(len, ys)), 0, float("nan"), float("nan"), k)
 
 
@@ -323,26 +368,29 @@ class Calibration:
         }  # fmt: skip
 
 
-def _all_methods(cells: list[PairedCell], lam: float, confidence: float) -> dict[str, Calibrated]:
+def _all_methods(cells: list[PairedCell], ref: list[_Moments], confidence: float) -> dict[str, Calibrated]:
+    ms = [_moments(c) for c in cells]
     return {
         "true": true_only(cells, confidence),
-        "ppi": ppi(cells, 1.0, confidence),
-        "ppi++": ppi(cells, lam, confidence),
+        "ppi": _estimate(ms, 1.0, confidence, ref),
+        "ppi++": _estimate(ms, None, confidence, ref),
     }
 
 
 def calibrate(cells: Mapping[Cell, PairedCell], confidence: float = 0.95) -> Calibration:
     """Every estimate of every cell, of every policy over its tasks, and pooled. PPI++ uses one
-    lambda, tuned over all paired cells: a cell's few true rollouts (two failures, say) often
-    show no covariance at all, while the world model's relation to the truth is one property."""
+    lambda, and every interval one design effect, from all paired cells: a cell's few true rollouts
+    (two failures, say) often show no covariance or variance at all, while the world model's
+    relation to the truth is one property."""
+    _check(confidence)
     wpe = {c: float(np.mean(list(x.wpe.values()))) for c, x in cells.items() if x.wpe}
     paired = {c: x for c, x in cells.items() if x.paired}
-    lam = ppi(paired.values(), None, confidence).lam if paired else 0.0
-    per_cell = {c: _all_methods([x], lam, confidence) for c, x in paired.items()}
+    ref = [_moments(x) for x in paired.values()]
+    per_cell = {c: _all_methods([x], ref, confidence) for c, x in paired.items()}
     tasks = sorted({t for _, t in cells})
     policies = sorted(p for p in {p for p, _ in cells} if all((p, t) in paired for t in tasks))
-    per_policy = {p: _all_methods([paired[p, t] for t in tasks], lam, confidence) for p in policies}
-    pooled = _all_methods([paired[p, t] for p in policies for t in tasks], lam, confidence) if policies else {}
+    per_policy = {p: _all_methods([paired[p, t] for t in tasks], ref, confidence) for p in policies}
+    pooled = _all_methods([paired[p, t] for p in policies for t in tasks], ref, confidence) if policies else {}
     true_values = {c: float(np.mean(list(x.true.values()))) for c, x in cells.items() if x.true}
     cross = cross_policy(wpe, true_values, confidence) if len(true_values) < len(wpe) else None
     unpaired = sum(len(set(x.true) - set(x.wpe)) for x in cells.values())
@@ -352,15 +400,16 @@ def calibrate(cells: Mapping[Cell, PairedCell], confidence: float = 0.95) -> Cal
 def _fmt(c: Calibrated | None) -> str:
     if c is None or not math.isfinite(c.value):
         return "n/a"
-    return f"{c.value:.3f} ± {c.se:.3f}" if math.isfinite(c.se) else f"{c.value:.3f}"
+    return f"{c.value:.3f} [{c.low:.3f}, {c.high:.3f}]"
 
 
 def format_calibration(cal: Calibration) -> str:
     """Markdown: per policy (mean over tasks) and pooled, then the cross-policy values."""
     pct = round(100 * cal.confidence)
     lines = [
-        f"Calibrated values (value ± SE; {pct}% intervals in the JSON): the world model alone, the true rollouts "
-        "alone, PPI and PPI++ (both: the world model's rollouts corrected by the paired true ones)",
+        f"Calibrated values [{pct}% Clopper-Pearson interval, at the effective number of true rollouts for PPI "
+        "and PPI++; SEs in the JSON]: the world model alone, the true rollouts alone, PPI and PPI++ (both: the "
+        "world model's rollouts corrected by the paired true ones)",
         "",
         "| policy | true rollouts | WPE | true only | PPI | PPI++ | lambda | rho | true rollouts worth (x) |",
         "|---|---|---|---|---|---|---|---|---|",

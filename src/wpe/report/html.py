@@ -147,26 +147,18 @@ def _ranks(values: dict[str, float]) -> dict[str, int]:
 
 
 def _summary(result: Agreement) -> str:
-    T = len(result.tasks)
-
-    def pooled(values: dict, se: dict, p: str) -> tuple[float, float]:
-        # Equal weight per task, as the agreement metrics pool; cells are independent samples.
-        mean = float(np.mean([values[p, t] for t in result.tasks]))
-        return mean, float(np.sqrt(sum(se[p, t] ** 2 for t in result.tasks)) / T)
-
-    true = {p: pooled(result.true, result.true_se, p) for p in result.policies}
-    wpe = {p: pooled(result.wpe, result.wpe_se, p) for p in result.policies}
-    rank_t, rank_w = _ranks({p: v for p, (v, _) in true.items()}), _ranks({p: v for p, (v, _) in wpe.items()})
+    true, wpe = result.true_policy, result.wpe_policy
+    rank_t, rank_w = _ranks({p: e.value for p, e in true.items()}), _ranks({p: e.value for p, e in wpe.items()})
     order = sorted(result.policies, key=lambda p: (rank_t[p], p))
-    rows = [[f"<code>{_d(p)}</code>", f"{true[p][0]:.3f} ± {_num(true[p][1])}",
-             f"{wpe[p][0]:.3f} ± {_num(wpe[p][1])}", str(rank_t[p]),
+    rows = [[f"<code>{_d(p)}</code>", _est(true[p]), _est(wpe[p]), str(rank_t[p]),
              f'<span class="{"good" if rank_t[p] == rank_w[p] else "bad"}">{rank_w[p]}</span>',
              _est(result.bias_per_policy[p])] for p in order]  # fmt: skip
     attrs = [f' data-policy="{_d(p)}"' for p in order]
-    head = ["policy", "true ± SE", "WPE ± SE", "true rank", "WPE rank", "bias (WPE − true)"]
+    head = ["policy", "true", "WPE", "true rank", "WPE rank", "bias (WPE − true)"]
     note = (
-        f"Per policy, the mean over the {T} task(s) of its success rates; SE combines the cells' "
-        "grouped SEs. Rank 1 is the best; tied values share a rank."
+        f"Per policy, the mean over the {len(result.tasks)} task(s) of its success rates "
+        f"[{round(100 * result.confidence)}% Clopper-Pearson interval at the cells' effective number of episodes; "
+        "bias: bootstrap]. Rank 1 is the best; tied values share a rank."
     )
     return "<h2>Policies</h2>" + _table(head, rows, note, attrs)
 
@@ -213,7 +205,8 @@ def _calibration(cal: Calibration | str) -> str:
         )
     pct = round(100 * cal.confidence)
     note = (
-        f"Per policy (mean over its tasks) [{pct}% normal interval]. PPI and PPI++ correct the world model's "
+        f"Per policy (mean over its tasks) [{pct}% Clopper-Pearson interval, for PPI and PPI++ at their "
+        "effective number of true rollouts]. PPI and PPI++ correct the world model's "
         "rollouts with the true rollouts of the same seeds; PPI++ weighs the world model by a lambda tuned on "
         f"the paired outcomes (here {cal.pooled['ppi++'].lam:.2f}; 0: the true rollouts alone). ρ: per-episode "
         "correlation of paired world-model and true verdicts; gain: the true rollouts PPI++ is worth per one "
@@ -250,15 +243,17 @@ def _breakdown(result: Agreement, wpe: Source, true: Source) -> str:
         k = (p, t)
         (nw, ew), (nt, et) = wpe.counts(k), true.counts(k)
         missing = f' <span class="bad">({ew} / {et} no verdict)</span>' if ew or et else ""
+        w, tr = result.wpe_interval[k], result.true_interval[k]
         return (
-            f"WPE {result.wpe[k]:.3f} ± {_num(result.wpe_se[k])}<br>true {result.true[k]:.3f} ± "
-            f'{_num(result.true_se[k])}<span class="ci">n = {nw} / {nt}{missing}</span>'
+            f"WPE {w.value:.3f} ± {_num(result.wpe_se[k])} [{w.low:.3f}, {w.high:.3f}]<br>true {tr.value:.3f} ± "
+            f'{_num(result.true_se[k])} [{tr.low:.3f}, {tr.high:.3f}]<span class="ci">n = {nw} / {nt}{missing}</span>'
         )
 
     rows = [[f"<code>{_d(p)}</code>", *(cell(p, t) for t in result.tasks)] for p in result.policies]
     note = (
         f"Success rate ± grouped SE (groups of {GROUP_SIZE} episodes in episode order; with fewer "
-        "than two groups, the episode-level SE) per cell; n = WPE / true episodes with a verdict."
+        f"than two groups, the episode-level SE) [{round(100 * result.confidence)}% Clopper-Pearson interval] "
+        "per cell; n = WPE / true episodes with a verdict."
     )
     return "<h2>Per task</h2>" + _table(["policy", *(f"<code>{_d(t)}</code>" for t in result.tasks)], rows, note)
 
@@ -425,7 +420,7 @@ def write_report(
         _metrics(result, blind_tasks(wpe_reward, result.tasks)),
         "<h2>WPE against true values</h2>",
         f'<img id="scatter" src="{_e(scatter.relative_to(out).as_posix())}" alt="WPE against true success rate, '
-        'one panel per task, a marker per policy, grouped-SE error bars, y = x dashed">',
+        'one panel per task, a marker per policy, binomial-interval error bars, y = x dashed">',
         _breakdown(result, wpe, true),
         _calibration(cal),
         _trust(flags),
