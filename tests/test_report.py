@@ -169,7 +169,7 @@ def test_no_machine_paths_in_the_report(store, tmp_path, monkeypatch):
     ]
     assert [x for x in shown if x not in text] == []
     (fig,) = figures
-    assert [ax.get_title() for ax in fig.axes] == list(tasks)  # one panel per task
+    assert [ax.get_title().split("\n")[0] for ax in fig.axes] == list(tasks)  # one panel per task
     (legend,) = fig.legends  # one legend, of the policies' display forms
     assert sorted(t.get_text() for t in legend.get_texts()) == sorted(display_spec(p) for p in policies)
     assert fig.get_suptitle().startswith("worldmodel:world_model vs metaworld")
@@ -305,3 +305,21 @@ def test_read_only_store_is_read_and_left_as_it_was(store, tmp_path, capsys):
     with pytest.raises(StoreError, match="no such results store"):
         ResultStore(media / "missing.db", readonly=True)
     assert not (media / "missing.db").exists()
+
+
+def test_the_report_says_which_tasks_carry_the_pooled_figure():
+    """Two tasks at different levels, each ranked backwards: the section says the pooled figure is
+    telling tasks apart, and marks the task the reward cannot judge."""
+    rates = {("a", "easy"): (1.0, 0.75), ("b", "easy"): (0.875, 0.875), ("c", "easy"): (0.75, 1.0),
+             ("a", "hard"): (0.25, 0.0), ("b", "hard"): (0.125, 0.125), ("c", "hard"): (0.0, 0.25)}  # fmt: skip
+    eighths = {k: ([1.0] * round(8 * w) + [0.0] * (8 - round(8 * w)), [1.0] * round(8 * t) + [0.0] * (8 - round(8 * t)))
+               for k, (t, w) in rates.items()}  # fmt: skip
+    result = agreement({k: w for k, (w, _) in eighths.items()}, {k: t for k, (_, t) in eighths.items()}, n_boot=20)
+    section = report_html._shares(result, blind=["hard"])
+    tags = _Tags(section)
+    assert "<h2>Which tasks carry the pooled figure</h2>" in section
+    assert "<b>0.543</b> over every (policy, task) cell; <b>-1.000</b> within tasks" in section
+    assert "Most of the pooled figure is telling tasks apart" in section
+    assert [r.get("class") for r in tags("tr")[1:]] == [None, "ceiling"]  # the blind task's row is greyed
+    assert "<code>hard</code></td><td>0.25</td>" in section and '<span class="bad">blind</span>' in section
+    assert report_html._shares(agreement({("a", "x"): [1.0]}, {("a", "x"): [0.0]}, n_boot=5), blind=[]) == ""

@@ -6,7 +6,15 @@ import numpy as np
 import pytest
 import scipy.stats
 
-from wpe.evaluation.agreement import AgreementError, agreement, display_spec, format_table, scatter_plot, write_table
+from wpe.evaluation.agreement import (
+    AgreementError,
+    agreement,
+    display_spec,
+    format_table,
+    pooled_shares,
+    scatter_plot,
+    write_table,
+)
 from wpe.evaluation.metrics import mmrv, regret_at_1
 
 
@@ -141,7 +149,8 @@ def test_table_and_scatter_written(tmp_path):
     fig = scatter_plot(r, tmp_path / "scatter.png")
     data = (tmp_path / "scatter.png").read_bytes()
     assert data.startswith(b"\x89PNG") and len(data) > 5000
-    assert [ax.get_title() for ax in fig.axes] == ["reach"] and len(fig.legends) == 1
+    rho = r.per_task["reach"]["spearman"].value
+    assert [ax.get_title() for ax in fig.axes] == [f"reach\nSpearman {rho:.2f}"] and len(fig.legends) == 1
 
 
 def test_scatter_has_a_panel_per_task_and_a_style_per_policy(tmp_path):
@@ -150,8 +159,13 @@ def test_scatter_has_a_panel_per_task_and_a_style_per_policy(tmp_path):
     rng = np.random.default_rng(0)
     wpe, true = ({(p, t): _episodes(rng.random()) for p in policies for t in tasks} for _ in range(2))
     r = agreement(wpe, true, n_boot=10)
-    fig = scatter_plot(r, tmp_path / "scatter.png", title="worldmodel:/srv/runs/wm vs metaworld")
-    assert [ax.get_title() for ax in fig.axes] == tasks
+    fig = scatter_plot(r, tmp_path / "scatter.png", title="worldmodel:/srv/runs/wm vs metaworld", blind=["task-03"])
+    assert [ax.get_title().split("\n")[0] for ax in fig.axes] == tasks
+    # each panel says how well its task is ranked, and a task the reward cannot judge says so in red
+    assert fig.axes[3].get_title().endswith(", reward blind") and fig.axes[3].title.get_color() == "#b00020"
+    assert all(
+        "Spearman" in ax.get_title() and "blind" not in ax.get_title() for i, ax in enumerate(fig.axes) if i != 3
+    )
     corners = [ax.get_position() for ax in fig.axes]
     assert len({round(b.x0, 3) for b in corners}) == 4 and len({round(b.y0, 3) for b in corners}) == 3  # 4, 4, 2
     # Every panel draws each policy in its own (colour, marker), and one legend names them, without directories.
@@ -236,3 +250,27 @@ def test_bootstrap_intervals_are_at_the_confidence_asked(confidence, low, high):
     mae = r.per_task["reach"]["mae"]  # |bias|: the interval mirrored
     assert (mae.value, mae.low, mae.high) == pytest.approx((0.5, -high, -low))
     assert f"{round(100 * confidence)}% bootstrap interval" in format_table(r)
+
+
+def test_pooled_shares_tell_a_ranking_of_tasks_from_one_of_policies():
+    """Two tasks at different levels, each ranked backwards within: the pooled Spearman is positive
+    only because easy cells score high and hard cells low; within tasks it is -1."""
+    easy_true, easy_wpe = {"a": 1.0, "b": 0.875, "c": 0.75}, {"a": 0.75, "b": 0.875, "c": 1.0}
+    hard_true, hard_wpe = {"a": 0.25, "b": 0.125, "c": 0.0}, {"a": 0.0, "b": 0.125, "c": 0.25}
+
+    def outcomes(values: dict[str, float], task: str) -> dict[tuple[str, str], list[float]]:
+        return {(p, task): _episodes(v, 8) for p, v in values.items()}  # eighths: exact in binary
+
+    wpe, true = (
+        outcomes(easy_wpe, "easy") | outcomes(hard_wpe, "hard"),
+        outcomes(easy_true, "easy") | outcomes(hard_true, "hard"),
+    )
+    result = agreement(wpe, true, n_boot=50)
+    shares = pooled_shares(result)
+    pooled = scipy.stats.spearmanr([*easy_wpe.values(), *hard_wpe.values()], [*easy_true.values(), *hard_true.values()])
+    assert shares.pooled == pytest.approx(pooled.statistic) and shares.pooled > 0.5
+    assert shares.within == pytest.approx(-1.0)
+    assert shares.true_range == {"easy": 0.25, "hard": 0.25}
+    assert shares.pooled_without == pytest.approx({"easy": -1.0, "hard": -1.0})  # one task left: its own rho
+    expected = f"Pooled Spearman {shares.pooled:.3f}; within tasks (each task's values centred on its own means) -1.000"
+    assert expected in format_table(result)

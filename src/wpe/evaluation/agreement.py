@@ -27,7 +27,7 @@ import numpy as np
 
 from wpe.errors import WpeError
 from wpe.evaluation.ceiling import UNCORRECTED, noise_ceiling, rollout_ceiling
-from wpe.evaluation.metrics import METRICS, Estimate, all_metrics, interval
+from wpe.evaluation.metrics import METRICS, Estimate, all_metrics, correlations, interval
 from wpe.evaluation.stats import GROUP_SIZE, mean_interval, success_rate
 from wpe.io import atomic_path, write_bytes
 from wpe.secrets import scrub_spec
@@ -195,6 +195,34 @@ def agreement(
     )
 
 
+@dataclass(frozen=True)
+class PooledShares:
+    """What the pooled Spearman rests on. ``within``: the Spearman of every cell's values centred on
+    its task's means (WPE on the WPE mean, true on the true mean), so that tasks' different levels
+    count for nothing; far below the pooled figure, the pooled figure is mostly telling tasks apart.
+    Per task: the range of its true values (max - min over the policies: a task whose policies all
+    score alike has nothing to rank) and the pooled Spearman of the other tasks' cells."""
+
+    pooled: float
+    within: float
+    true_range: dict[str, float]
+    pooled_without: dict[str, float]
+
+
+def pooled_shares(result: Agreement) -> PooledShares:
+    def spearman(tasks: Sequence[str], centred: bool = False) -> float:
+        w = np.array([[result.wpe[p, t] for p in result.policies] for t in tasks])
+        tr = np.array([[result.true[p, t] for p in result.policies] for t in tasks])
+        if centred:
+            w, tr = w - w.mean(1, keepdims=True), tr - tr.mean(1, keepdims=True)
+        return float(correlations(w.reshape(1, -1), tr.reshape(1, -1))["spearman"][0])
+
+    ranges = {t: max(result.true[p, t] for p in result.policies) - min(result.true[p, t] for p in result.policies)
+              for t in result.tasks}  # fmt: skip
+    without = {t: spearman([u for u in result.tasks if u != t]) for t in result.tasks} if len(result.tasks) > 1 else {}
+    return PooledShares(spearman(result.tasks), spearman(result.tasks, centred=True), ranges, without)
+
+
 def _ci(e: Estimate) -> str:
     return f"[{e.low:.3f}, {e.high:.3f}]"
 
@@ -235,6 +263,14 @@ def format_table(result: Agreement, reward_notes: Sequence[str] = ()) -> str:
         f"central {pct}% of the draws; n/a where a cell has fewer than twice as many true episodes). On the "
         "truth's own scenes the bar can be higher or lower: which scenes a world model starts from matters.",
     ]
+    shares = pooled_shares(result)
+    lines += [
+        "",
+        f"Pooled Spearman {shares.pooled:.3f}; within tasks (each task's values centred on its own means) "
+        f"{shares.within:.3f}. Per task, the range of its true values and the pooled Spearman without it: "
+        + "; ".join(f"{t} {shares.true_range[t]:.2f}" + _without(shares, t) for t in result.tasks)
+        + ".",
+    ]
     lines += [
         "",
         f"Success rates ± grouped SE [{pct}% Clopper-Pearson interval]; per policy the mean over tasks, its "
@@ -254,6 +290,10 @@ def format_table(result: Agreement, reward_notes: Sequence[str] = ()) -> str:
     if reward_notes:
         lines += ["", "Tasks the reward cannot judge (its own validation):", "", *(f"- {n}" for n in reward_notes)]
     return "\n".join(lines) + "\n"
+
+
+def _without(shares: PooledShares, task: str) -> str:
+    return f", {shares.pooled_without[task]:.3f}" if task in shares.pooled_without else ""
 
 
 def write_table(result: Agreement, path: str | Path, reward_notes: Sequence[str] = ()) -> None:
@@ -276,10 +316,13 @@ def display_spec(text: str) -> str:
     return _MACHINE_PATH.sub(lambda m: PurePosixPath(m.group()).name or m.group(), scrub_spec(text))
 
 
-def scatter_plot(result: Agreement, path: str | Path, title: str = "WPE vs true success") -> Figure:
-    """PNG of WPE (y) against true (x) values, one panel per task: a marker and colour per policy
-    (named once, in the figure's legend), the cells' binomial intervals as error bars, and the y = x
-    line that perfect agreement would sit on. Returns the figure, for callers that inspect it."""
+def scatter_plot(
+    result: Agreement, path: str | Path, title: str = "WPE vs true success", blind: Sequence[str] = ()
+) -> Figure:
+    """PNG of WPE (y) against true (x) values, one panel per task titled with its Spearman (and, in
+    red, "reward blind" for the tasks in ``blind``): a marker and colour per policy (named once, in
+    the figure's legend), the cells' binomial intervals as error bars, and the y = x line that
+    perfect agreement would sit on. Returns the figure, for callers that inspect it."""
     from matplotlib.figure import Figure  # no pyplot: no global state, no display needed
 
     n, size, top = len(result.tasks), 2.4, 0.4  # panel side and title strip, inches
@@ -298,7 +341,10 @@ def scatter_plot(result: Agreement, path: str | Path, title: str = "WPE vs true 
                         yerr=[[w.value - w.low], [w.high - w.value]], fmt=_MARKERS[j % len(_MARKERS)],
                         color=f"C{j % 10}", ms=5, capsize=2, elinewidth=0.8, label=display_spec(p))  # fmt: skip
         ax.set(xlim=(-0.05, 1.05), ylim=(-0.05, 1.05), aspect="equal")
-        ax.set_title(display_spec(task), fontsize="medium")
+        rho = result.per_task[task]["spearman"].value
+        label = f"{display_spec(task)}\nSpearman {'n/a' if math.isnan(rho) else f'{rho:.2f}'}"
+        ax.set_title(label + (", reward blind" if task in blind else ""), fontsize="medium",
+                     color="#b00020" if task in blind else "black")  # fmt: skip
         # Tick labels on the left column, and under panels with none below them.
         ax.tick_params(labelleft=i % cols == 0, labelbottom=i + cols >= n, labelsize="small")
     fig.supxlabel("true success rate", fontsize="medium")

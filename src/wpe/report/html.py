@@ -18,7 +18,16 @@ import numpy as np
 import scipy.stats
 
 from wpe import __version__
-from wpe.evaluation.agreement import METRICS, Agreement, Estimate, agreement, display_spec, metric_scopes, scatter_plot
+from wpe.evaluation.agreement import (
+    METRICS,
+    Agreement,
+    Estimate,
+    agreement,
+    display_spec,
+    metric_scopes,
+    pooled_shares,
+    scatter_plot,
+)
 from wpe.evaluation.calibrate import Calibrated, Calibration, CalibrationError, Cell, calibrate, paired_cells
 from wpe.evaluation.evaluate import SIM_REWARD
 from wpe.evaluation.flags import FLAGS, FlagConfig, Flags, FlagsError, blind_tasks, compute_flags
@@ -189,6 +198,40 @@ def _metrics(result: Agreement, reward_notes: Sequence[str]) -> str:
     blind = "".join(f"<li>{_d(n)}</li>" for n in reward_notes)
     blind = f'<p class="bad">Tasks the reward cannot judge (its own validation):</p><ul>{blind}</ul>' if blind else ""
     return "<h2>Agreement</h2>" + _table(head, rows, note, attrs) + blind
+
+
+def _shares(result: Agreement, blind: Sequence[str]) -> str:
+    """Which tasks carry the pooled figure: its value within tasks, and per task what it has to
+    rank, how well it is ranked, whether the reward can see it and what the pooled figure is without it."""
+    if len(result.tasks) < 2:
+        return ""
+    sh = pooled_shares(result)
+    rows, attrs = [], []
+    for t in result.tasks:
+        rho = result.per_task[t]["spearman"]
+        reward = '<span class="bad">blind</span>' if t in blind else "judges it"
+        without = sh.pooled_without.get(t, float("nan"))
+        rows.append([f"<code>{_d(t)}</code>", f"{sh.true_range[t]:.2f}", _est(rho), reward, _num(without)])
+        attrs.append(' class="ceiling"' if t in blind or sh.true_range[t] < 0.2 else "")
+    lead = (
+        f"<p>Pooled Spearman <b>{_num(sh.pooled)}</b> over every (policy, task) cell; <b>{_num(sh.within)}</b> "
+        "within tasks (each task's WPE and true values centred on their own means, so that how tasks differ in "
+        "level counts for nothing)."
+        + (
+            ' <span class="bad">Most of the pooled figure is telling tasks apart, not ranking policies within a '
+            "task.</span>"
+            if sh.pooled - sh.within > 0.1
+            else ""
+        )
+        + "</p>"
+    )
+    note = (
+        "True range: the spread of the policies' true values on the task (under 0.2 there is little to rank). "
+        "Reward: blind where its own validation found under half of the task's successes (its WPE values are "
+        "the judge's, not the world model's). Greyed rows rank little or cannot be judged."
+    )
+    head = ["task", "true range", "Spearman within the task", "reward", "pooled Spearman without it"]
+    return "<h2>Which tasks carry the pooled figure</h2>" + lead + _table(head, rows, note, attrs)
 
 
 def _calibration(cal: Calibration | str) -> str:
@@ -408,8 +451,10 @@ def write_report(
         cal: Calibration | str = calibrate(paired)
     except CalibrationError as exc:
         cal = str(exc)
+    notes = blind_tasks(wpe_reward, result.tasks)
+    blind = [t for t in result.tasks if any(n.startswith(f"{t}:") for n in notes)]  # its notes name the task first
     scatter = out / "assets" / "scatter.png"
-    scatter_plot(result, scatter, title=f"{wpe_env} vs {true_env}")
+    scatter_plot(result, scatter, title=f"{wpe_env} vs {true_env}", blind=blind)
     body = "".join([
         f"<h1>{_e(title)}</h1>",
         f"<p>WPE: <code>{_d(wpe_env)}</code> judged by <code>{_d(wpe_reward)}</code>; true: <code>{_d(true_env)}"
@@ -417,7 +462,8 @@ def write_report(
         f"{len(result.tasks)} task(s). Written {datetime.now(UTC):%Y-%m-%d %H:%M} UTC by wpe {_e(__version__)}.</p>",
         _sources(result, [wpe, true]),
         _summary(result),
-        _metrics(result, blind_tasks(wpe_reward, result.tasks)),
+        _metrics(result, notes),
+        _shares(result, blind),
         "<h2>WPE against true values</h2>",
         f'<img id="scatter" src="{_e(scatter.relative_to(out).as_posix())}" alt="WPE against true success rate, '
         'one panel per task, a marker per policy, binomial-interval error bars, y = x dashed">',
