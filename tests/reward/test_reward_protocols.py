@@ -331,3 +331,24 @@ def test_protocol_specs_and_their_errors():
     for spec, options, match in bad:
         with pytest.raises(RewardError, match=match):
             make_reward(spec, **options)
+
+
+def test_a_criterion_given_with_the_video_sets_the_rubric_the_record_and_the_cache_key(fake_vlm, tmp_path):
+    # One code path for a trial's criterion (given to judge) and a task's (VLMConfig.partial_criteria).
+    cache, video = str(tmp_path / "verdicts.sqlite"), graded_video()
+    fake_vlm.script = [("answers", [S05] * 5)] * 2
+    with judge(fake_vlm, "worldgym", threshold=0.5, cache=cache) as r:
+        binary = r.judge(video, INSTRUCTION, TASK)
+        partial = r.judge(video, INSTRUCTION, TASK, partial_criterion=CRITERION)
+    assert [fake_vlm.prompt(i) for i in (0, 1)] == [WORLDGYM_PROMPT, WORLDGYM_PARTIAL_PROMPT]
+    assert (binary.success, binary.score, partial.success, partial.score) == (False, 0.0, True, 0.5)
+    assert "partial_criterion" not in binary.detail and partial.detail["partial_criterion"] == CRITERION
+    # The same video under the same rubric is a cache hit whichever way the criterion came, its record
+    # kept; the binary verdict stays the binary one.
+    with judge(fake_vlm, "worldgym", threshold=0.5, cache=cache, partial_criteria={TASK: CRITERION}) as r:
+        assert r.judge(video, INSTRUCTION, TASK).detail == {**partial.detail, "cached": True, "requests": 0}
+        assert r.judge(video, INSTRUCTION, "another-task").detail == {**binary.detail, "cached": True, "requests": 0}
+    # A protocol without a partial score ignores it.
+    with judge(fake_vlm, "paper") as r:
+        assert "partial_criterion" not in r.judge(video, INSTRUCTION, TASK, partial_criterion=CRITERION).detail
+    assert fake_vlm.prompt() == PAPER_PROMPT and len(fake_vlm.requests) == 3

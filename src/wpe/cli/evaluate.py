@@ -125,7 +125,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     r.add_argument("--env", help="only episodes of this env")
     r.add_argument("--run-id", help="only this evaluation run")
-    add_judge_args(r)
+    add_judge_args(r).add_argument("--n", type=int, help="sampled answers per video, voted (default 5)")
     add_device_arg(r)  # a classifier's
     r.set_defaults(func=run_rescore)
 
@@ -135,9 +135,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     m.set_defaults(func=run_merge)
 
 
-def add_judge_args(p: argparse.ArgumentParser) -> None:
+def add_judge_args(p: argparse.ArgumentParser) -> argparse._ArgumentGroup:
     """How a VLM judge (``--reward vlm:...``) is reached: client settings, not part of the reward's
-    identity in the store, so changing them resumes the same run. Unset: the VLMConfig defaults."""
+    identity in the store, so changing them resumes the same run. Unset: the VLMConfig defaults.
+    Returns the group, for a command's own judge flags."""
     g = p.add_argument_group("VLM judge (vlm:... rewards)")
     g.add_argument("--judge-attempts", type=int, metavar="N", help="tries per request (default 4)")
     g.add_argument("--judge-timeout", type=float, metavar="S", help="seconds per request (default 60)")
@@ -147,6 +148,7 @@ def add_judge_args(p: argparse.ArgumentParser) -> None:
         help="environment variable holding the judge's API key (default OPENAI_API_KEY, sent only to OpenAI)",
     )
     g.add_argument("--judge-cache", metavar="PATH", help="verdict cache (SQLite), so judging a video again is free")
+    return g
 
 
 def judge_options(args: argparse.Namespace) -> dict[str, Any]:
@@ -275,7 +277,7 @@ def run_flags(args: argparse.Namespace) -> int:
 def run_rescore(args: argparse.Namespace) -> int:
     from wpe.evaluation.evaluate import rescore
 
-    options = judge_options(args)
+    options = judge_options(args) | ({} if args.n is None else {"n": args.n})
     added = rescore(
         args.store, args.reward, args.from_reward, env=args.env, run_id=args.run_id, options=options, device=args.device
     )

@@ -1,4 +1,5 @@
-"""Video files through PyAV: H.264 (or AV1) mp4 in, uint8 (T, H, W, 3) arrays out."""
+"""Video files through PyAV: H.264 (or AV1) mp4, or lossless RGB H.264 (Matroska), in; uint8 (T, H, W, 3)
+arrays out."""
 
 from __future__ import annotations
 
@@ -14,19 +15,34 @@ from wpe.io import atomic_path
 
 def write_video(path: str | Path, frames: np.ndarray, fps: float, codec: str = "libx264", crf: int = 18) -> None:
     """Write frames atomically as an mp4. Sizes must be even for yuv420p (64, 128, 256 are)."""
+    # Frequent keyframes are cheap at these sizes and make time-range reads fast.
+    options = {
+        "libx264": {"crf": str(crf), "preset": "fast", "g": "1"},
+        "libsvtav1": {"crf": str(crf), "preset": "12", "g": "2"},
+    }.get(codec, {})
+    _write(path, frames, fps, "mp4", codec, "yuv420p", options)
+
+
+def write_lossless(path: str | Path, frames: np.ndarray, fps: float) -> None:
+    """Write frames atomically as lossless H.264 in RGB (libx264rgb at QP 0) in Matroska: `read_video`
+    gives back exactly these frames. 1.2x the size of `write_video`'s mp4 on Meta-World renders, as
+    its static background costs nothing between frames; browsers do not play it. Keyframes are
+    left to the encoder: such a file is read whole, never by time range."""
+    _write(path, frames, fps, "matroska", "libx264rgb", "rgb24", {"qp": "0", "preset": "fast"})
+
+
+def _write(
+    path: str | Path, frames: np.ndarray, fps: float, fmt: str, codec: str, pix_fmt: str, options: dict[str, str]
+) -> None:
     frames = np.asarray(frames)
     if frames.ndim != 4 or frames.shape[-1] != 3 or frames.dtype != np.uint8:
         raise DatasetError(path, f"expected uint8 frames (T, H, W, 3), got {frames.dtype} {frames.shape}", "frames")
     t, h, w, _ = frames.shape
-    with atomic_path(path, suffix=".mp4") as tmp:
-        with av.open(str(tmp), mode="w", format="mp4") as container:
+    with atomic_path(path) as tmp:
+        with av.open(str(tmp), mode="w", format=fmt) as container:
             stream = container.add_stream(codec, rate=Fraction(fps).limit_denominator(1000))
-            stream.width, stream.height, stream.pix_fmt = w, h, "yuv420p"
-            # Frequent keyframes are cheap at these sizes and make time-range reads fast.
-            if codec == "libx264":
-                stream.options = {"crf": str(crf), "preset": "fast", "g": "1"}
-            elif codec == "libsvtav1":
-                stream.options = {"crf": str(crf), "preset": "12", "g": "2"}
+            stream.width, stream.height, stream.pix_fmt = w, h, pix_fmt
+            stream.options = options
             for frame in frames:
                 for packet in stream.encode(av.VideoFrame.from_ndarray(frame, format="rgb24")):
                     container.mux(packet)

@@ -40,7 +40,7 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from wpe.data.video import read_video, write_video
+from wpe.data.video import read_video, write_lossless, write_video
 from wpe.errors import WpeError
 from wpe.evaluation.starts import StartImages
 from wpe.evaluation.stats import SuccessEstimate, success_rate
@@ -65,6 +65,7 @@ WORLD_MODEL = "worldmodel:"
 # other episodes in this run are stored as timeout errors at once instead of each waiting out the
 # timeout (a hung server would cost hours), and --retry-errors runs them once it answers again.
 HUNG_AFTER = 3
+PARTIAL_CRITERIA = "partial_criteria"  # the run setting of its trials' criteria (`criteria_setting`)
 
 
 class EvaluationError(WpeError, ValueError):
@@ -206,16 +207,41 @@ def _reason(exc: BaseException) -> str:
     return f"{reason}: {type(exc).__name__}: {exc}"
 
 
-VIDEOS, ACTIONS = "videos", "actions"
+VIDEOS, FRAMES, ACTIONS = "videos", "frames", "actions"
 
 
 def rollout_file(key: EpisodeKey, sample: int, kind: str) -> Path:
-    """Where a rollout's file lies, relative to its store's directory: ``kind`` VIDEOS (its video)
-    or ACTIONS (the raw actions a world-model rollout executed: ``actions`` float32 (n*k, A), n
-    generated frames of frame skip k, and ``frame_skip``). Sample k >= 1 of a start adds its index."""
+    """Where a rollout's file lies, relative to its store's directory: ``kind`` VIDEOS (its video, an
+    H.264 mp4 that players and the report read), FRAMES (the same frames, lossless: what a judge is
+    given, `judged_video`) or ACTIONS (the raw actions a world-model rollout executed: ``actions``
+    float32 (n*k, A), n generated frames of frame skip k, and ``frame_skip``). Sample k >= 1 of a
+    start adds its index."""
     suffix = f"-sample{sample}" if sample else ""
-    ext = ".mp4" if kind == VIDEOS else ".npz"
+    ext = {VIDEOS: ".mp4", FRAMES: ".mkv", ACTIONS: ".npz"}[kind]
     return Path(kind, _slug(key.run_id), _slug(key.env), _slug(key.policy), key.task, f"seed{key.seed}{suffix}{ext}")
+
+
+def _protocol(reward: str) -> str:
+    """The judge protocol of a VLM reward spec; "" for other rewards."""
+    from wpe.reward.factory import vlm_protocol
+
+    return (vlm_protocol(reward) or ("",))[0]
+
+
+def judges_mp4(reward: str) -> bool:
+    """Whether ``reward`` judges a rollout's mp4 rather than its frames: the paper's judge does, as
+    the authors judged their saved H.264 videos."""
+    from wpe.reward.protocols import PAPER
+
+    return _protocol(reward) == PAPER
+
+
+def judged_video(root: Path, row: EpisodeResult, mp4: bool) -> np.ndarray:
+    """What a judge is given of ``row``'s stored rollout (``root``: its store's directory), as a
+    live judge was: the mp4's frames where ``mp4`` (`judges_mp4`), else the rollout's own frames
+    from their lossless copy (the mp4's in a store from before those were kept)."""
+    frames = root / rollout_file(row.key, row.sample, FRAMES)
+    return read_video(root / row.video if mp4 or not frames.is_file() else frames)
 
 
 def sample_seed(seed: int, sample: int) -> int:
@@ -332,13 +358,11 @@ class Evaluator:
                 "goal_marker": cfg.goal_marker,
             }
         )
-        self._judges_mp4 = False
+        self._judges_mp4 = judges_mp4(cfg.reward)
         if cfg.reward != SIM_REWARD:
-            from wpe.reward.factory import make_reward, vlm_protocol
-            from wpe.reward.protocols import PAPER
+            from wpe.reward.factory import make_reward
 
             self._reward = make_reward(cfg.reward, str(self.device), **cfg.reward_options)
-            self._judges_mp4 = (vlm_protocol(cfg.reward) or ("",))[0] == PAPER
         # Policies are built from the raw specs, their weights on the evaluation's device unless a
         # spec names one.
         self._specs = policy_keys(cfg.policies)
@@ -567,8 +591,10 @@ class Evaluator:
         video = env.video(i) if self.cfg.save_videos or self._reward is not None else None
         path = None
         if self.cfg.save_videos:
-            rel = rollout_file(key, sample, VIDEOS)
-            write_video(self.root / rel, video, fps=env.metadata["render_fps"])
+            rel, fps = rollout_file(key, sample, VIDEOS), env.metadata["render_fps"]
+            write_video(self.root / rel, video, fps=fps)
+            # The mp4 is lossy: a rescore judges these, the frames this run's judge sees.
+            write_lossless(self.root / rollout_file(key, sample, FRAMES), video, fps)
             path = str(rel)
             if self._judges_mp4:  # the authors' judge saw their saved, H.264-compressed video
                 video = read_video(self.root / rel)
@@ -592,7 +618,7 @@ class Evaluator:
         keeps the video, not a failure."""
         start = time.perf_counter()
         try:
-            verdict = self._reward.judge(video, instruction, key.task)
+            verdict = self._reward.judge(video, instruction, key.task, _criterion(key.task, index, self._starts))
             error = None if verdict.error is None else f"{REWARD_ERROR}: no verdict: {verdict.error}"
         except Exception as exc:  # the reward model failed on this video: no verdict, not a failure
             error = f"{REWARD_ERROR}: {type(exc).__name__}: {exc}"
@@ -604,7 +630,7 @@ class Evaluator:
     def _discard(self, result: EpisodeResult) -> None:
         """Delete the files a rollout wrote for ``result``, whose row the store failed to commit: the
         episode is still pending, and nothing must point a later reader at files of no row."""
-        files = [result.video] if result.video else []
+        files = [result.video, str(rollout_file(result.key, result.sample, FRAMES))] if result.video else []
         if self._wm is not None and (result.status == "ok" or result.reward_error):
             files.append(str(rollout_file(result.key, result.sample, ACTIONS)))
         for rel in files:
@@ -625,7 +651,7 @@ class Evaluator:
         timings = {k: v for k, v in row.timings.items() if k != "reward_s"}
         key, index, sample = row.key, row.episode_index, row.sample
         try:
-            video = read_video(self.root / row.video)
+            video = judged_video(self.root, row, self._judges_mp4)
         except Exception as exc:  # an unreadable video stays a reward error
             error = f"{REWARD_ERROR}: reading the stored video failed: {type(exc).__name__}: {exc}"
             return EpisodeResult(key, index, "error", video=row.video, timings=timings, error=error, sample=sample)
@@ -647,6 +673,7 @@ class Evaluator:
             out.update(resolution=c.resolution, camera=c.camera, frame_skip=c.frame_skip)
         else:
             out.update(asdict(c.sampler), weights=c.weights, world_model_step=self._wm.step, starts=c.starts)
+            out.update(criteria_setting(c.reward, self._starts))
         return out
 
     def run(self) -> Summary:
@@ -882,26 +909,34 @@ def rescore(
     """Judge the stored videos of ``from_reward`` episodes with the reward model ``reward`` and
     store the verdicts under it (resumable: judged episodes are skipped, reward errors are judged
     again; with ``reward`` equal to ``from_reward`` only those are), against the instruction each
-    episode was run with. ``options``: the reward model's client options, as
-    `EvalConfig.reward_options`; a classifier runs on ``device``. Returns rows added or turned ok."""
+    episode was run with and its start image's partial-credit criterion. The judge is given what a
+    live one is (`judged_video`), so a rescore agrees with ``wpe evaluate`` under the same reward;
+    stored verdicts judged under other criteria are refused (`_check_criteria`). ``options``: the
+    reward model's client options, as `EvalConfig.reward_options`; a classifier runs on ``device``.
+    Returns rows added or turned ok."""
     from wpe.reward.factory import make_reward
 
     path = Path(store_path)
     if not path.is_file():
         raise EvaluationError(f"{path}: no such results store")
     where = {k: v for k, v in (("env", env), ("run_id", run_id)) if v}
+    mp4 = judges_mp4(reward)
     with ResultStore(path) as store, make_reward(reward, device, **(options or {})) as model:
+        for run in sorted({(r.key.run_id, r.key.env) for r in store.results(**where, reward=from_reward)}):
+            _check_criteria(store, *run, from_reward, reward)
         starts: dict[tuple[str, str, str], StartImages | None] = {}  # per source run: its start images, if any
 
-        def instruction(src: EpisodeResult) -> str:
+        def trials(src: EpisodeResult) -> StartImages | None:
             k = src.key
             if (run := (k.run_id, k.env, k.reward)) not in starts:
                 root = (store.run_settings(*run) or {}).get("starts")
                 starts[run] = StartImages(root) if root else None
-            return _instruction(k.task, src.episode_index, starts[run])
+            return starts[run]
 
         def score(src: EpisodeResult) -> tuple[bool | None, float | None]:
-            verdict = model.judge(read_video(path.parent / src.video), instruction(src), src.key.task)
+            task, index, images = src.key.task, src.episode_index, trials(src)
+            text, criterion = _instruction(task, index, images), _criterion(task, index, images)
+            verdict = model.judge(judged_video(path.parent, src, mp4), text, task, criterion)
             if verdict.error is not None:  # no judgement: a reward error, judged again next time
                 raise RewardNoVerdict(verdict.error)
             return verdict.success, verdict.score
@@ -911,6 +946,43 @@ def rescore(
 
 class RewardNoVerdict(WpeError, RuntimeError):
     """The reward model gave no judgement of a video (e.g. a VLM judge past its retries)."""
+
+
+def _check_criteria(store: ResultStore, run_id: str, env: str, source: str, reward: str) -> None:
+    """Before ``reward`` judges the videos of run ``run_id`` (``env``) of ``source``: refuse where its
+    stored verdicts of the run were judged under other partial-credit criteria than its trials give
+    now (`criteria_setting`), as they would be kept, not judged again; else record the criteria, as
+    a setting of the run under ``reward`` (the source run's others with them: the same rollouts)."""
+    settings = store.run_settings(run_id, env, source) or {}
+    root = settings.get("starts")
+    want = criteria_setting(reward, StartImages(root) if root else None).get(PARTIAL_CRITERIA, {})
+    have = store.run_settings(run_id, env, reward)
+    judged = (have or {}).get(PARTIAL_CRITERIA, {})
+    if (have is not None or store.results(run_id=run_id, env=env, reward=reward)) and judged != want:
+        trials = sorted(t for t in {*judged, *want} if judged.get(t) != want.get(t))
+        raise EvaluationError(
+            f"{store.path}: run {run_id!r} ({env}) has verdicts of {scrub_spec(reward)} judged under other "
+            f"partial-credit criteria than the start images under {root} give now, for {trials}; a stored verdict "
+            "is never reused under another rubric: use another --run-id or store"
+        )
+    if want and have is None:
+        others = {k: v for k, v in settings.items() if k != PARTIAL_CRITERIA}
+        store.check_settings(run_id, env, reward, {**others, PARTIAL_CRITERIA: want})
+
+
+def criteria_setting(reward: str, starts: StartImages | None) -> dict[str, Any]:
+    """The partial-credit criteria of a run's trials (`StartImages.criteria`) as a setting of the run,
+    where its judge's rubric reads them (worldgym) and a trial has one: a verdict is never reused
+    under another rubric. Nothing otherwise, so runs from before criteria were read resume."""
+    from wpe.reward.protocols import WORLDGYM
+
+    criteria = starts.criteria() if starts is not None and _protocol(reward) == WORLDGYM else {}
+    return {PARTIAL_CRITERIA: criteria} if criteria else {}
+
+
+def _criterion(task: str, episode: int, starts: StartImages | None) -> str | None:
+    """The partial-credit criterion of episode ``episode`` of ``task``: its start image's, if any."""
+    return None if starts is None else starts.trial(task, episode).partial_criterion
 
 
 def _instruction(task: str, episode: int, starts: StartImages | None) -> str:

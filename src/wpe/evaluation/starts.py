@@ -2,10 +2,11 @@
 
 Under a root, every folder that holds trials is a task, named by its path under the root
 ('/'-separated; the root itself is "."). A trial is an image ``NAME.png`` with ``NAME.json`` beside
-it whose ``"instruction"`` is the task's language instruction (other keys, such as the harness's
-``"partial_credit_criteria"``, are allowed and unused). Episode i of a task starts from its trial
-i mod n, in name order, so more episodes than trials roll the same starts out again under other
-world-model noise.
+it whose ``"instruction"`` is the task's language instruction and whose optional
+``"partial_credit_criteria"`` says what counts as partly done, which a WorldGym judge
+(``vlm[worldgym]``) scores 0.5 (absent, null or empty: no partial credit, as the harness reads it;
+other keys are allowed and unused). Episode i of a task starts from its trial i mod n, in name
+order, so more episodes than trials roll the same starts out again under other world-model noise.
 """
 
 from __future__ import annotations
@@ -28,6 +29,7 @@ class StartsError(WpeError, ValueError):
 class Trial:
     image: Path
     instruction: str
+    partial_criterion: str | None = None
 
 
 class StartImages:
@@ -40,7 +42,7 @@ class StartImages:
         self.tasks: dict[str, list[Trial]] = {}
         for png in sorted(self.root.rglob("*.png")):
             task = png.parent.relative_to(self.root).as_posix()
-            self.tasks.setdefault(task, []).append(Trial(png, _instruction(png.with_suffix(".json"))))
+            self.tasks.setdefault(task, []).append(Trial(png, *_meta(png.with_suffix(".json"))))
         if not self.tasks:
             raise StartsError(f"{self.root}: no start images (NAME.png with NAME.json beside it) in any folder")
 
@@ -49,6 +51,15 @@ class StartImages:
         if trials is None:
             raise StartsError(f"{self.root}: no task {task!r}; its tasks are {sorted(self.tasks)}")
         return trials[episode % len(trials)]
+
+    def criteria(self) -> dict[str, str]:
+        """Each trial's partial-credit criterion, by its image's path under the root, where it has one."""
+        return {
+            t.image.relative_to(self.root).as_posix(): t.partial_criterion
+            for trials in self.tasks.values()
+            for t in trials
+            if t.partial_criterion is not None
+        }
 
     def frame(self, task: str, episode: int, height: int, width: int) -> np.ndarray:
         """Episode ``episode``'s start frame of ``task``, uint8 (height, width, 3)."""
@@ -63,7 +74,8 @@ class StartImages:
         return resize_image(rgb, (height, width))
 
 
-def _instruction(path: Path) -> str:
+def _meta(path: Path) -> tuple[str, str | None]:
+    """A trial's instruction and partial-credit criterion (None where it has none)."""
     if not path.is_file():
         raise StartsError(f"{path}: missing; every start image needs its JSON with an 'instruction' beside it")
     try:
@@ -73,4 +85,10 @@ def _instruction(path: Path) -> str:
     text = meta.get("instruction") if isinstance(meta, dict) else None
     if not isinstance(text, str) or not text.strip():
         raise StartsError(f"{path}: expected an object with a non-empty string 'instruction', got {meta!r:.80}")
-    return text
+    criterion = meta.get("partial_credit_criteria") or None
+    if criterion is not None and not (isinstance(criterion, str) and criterion.strip()):
+        raise StartsError(
+            f"{path}: 'partial_credit_criteria' must be a text saying what counts as partly done (or absent), "
+            f"got {criterion!r:.80}"
+        )
+    return text, criterion

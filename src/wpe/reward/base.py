@@ -69,8 +69,12 @@ class RewardModel(abc.ABC):
     spec: str = ""
 
     @abc.abstractmethod
-    def judge(self, frames: np.ndarray, instruction: str, task: str = "") -> Verdict:
-        """Judge one video, uint8 (T, H, W, 3), against its task text (``task``: the task id, if known)."""
+    def judge(
+        self, frames: np.ndarray, instruction: str, task: str = "", partial_criterion: str | None = None
+    ) -> Verdict:
+        """Judge one video, uint8 (T, H, W, 3), against its task text (``task``: the task id, if known).
+        ``partial_criterion``: what counts as partly done for this video (a WorldGym trial's
+        ``partial_credit_criteria``), for a judge whose rubric has a partial score; others ignore it."""
 
     def judge_many(
         self, videos: Sequence[np.ndarray], instructions: Sequence[str], tasks: Sequence[str] | None = None
@@ -103,7 +107,9 @@ class OracleReward(RewardModel):
 
     spec = "oracle"
 
-    def judge(self, frames: np.ndarray, instruction: str, task: str = "") -> Verdict:
+    def judge(
+        self, frames: np.ndarray, instruction: str, task: str = "", partial_criterion: str | None = None
+    ) -> Verdict:
         raise RewardError("the oracle reward reads an episode's success label; call judge_episodes, not judge")
 
     def judge_episodes(self, episodes: Sequence[Episode]) -> list[Verdict]:

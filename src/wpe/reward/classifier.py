@@ -403,8 +403,10 @@ class ClassifierReward(RewardModel):
         check_text(task or instruction)
         raise RewardError(f"unknown task '{task or instruction}': this classifier was trained on {sorted(self.vocab)}")
 
-    def judge(self, frames: np.ndarray, instruction: str, task: str = "") -> Verdict:
-        return self.judge_many([frames], [instruction], [task])[0]
+    def judge(
+        self, frames: np.ndarray, instruction: str, task: str = "", partial_criterion: str | None = None
+    ) -> Verdict:
+        return self.judge_many([frames], [instruction], [task])[0]  # a success or not: no partial score
 
     def judge_many(
         self, videos: Sequence[np.ndarray], instructions: Sequence[str], tasks: Sequence[str] | None = None

@@ -122,13 +122,14 @@ class Protocol:
     tag: str  # the spec's bracket ("" for wpe, "[paper]", "[worldgym,threshold=0.5]"): part of the identity
     select: Callable[[np.ndarray], list[int]]  # video -> indices of the frames sent
     encode: Callable[[np.ndarray], bytes]  # frame -> JPEG
-    prompt: Callable[[str, str], str]  # (instruction, task id) -> prompt text
-    parse: Callable[[str | None, str], Vote]  # (reply, task id) -> vote
+    prompt: Callable[[str, str | None], str]  # (instruction, partial-credit criterion) -> prompt text
+    parse: Callable[[str | None, str | None], Vote]  # (reply, partial-credit criterion) -> vote
     decide: Callable[[list[Vote], int], Decision]  # (votes, n asked for) -> verdict
     max_tokens: int | None  # request fields; None leaves them out
     temperature: float | None
     image_detail: str | None
     threshold: float | None = None  # worldgym: the score that counts as a success
+    partial: bool = False  # worldgym: a video's partial-credit criterion makes its rubric 0 / 0.5 / 1
 
     def record(self) -> dict[str, Any]:
         """What every verdict records of its protocol."""
@@ -301,8 +302,8 @@ def make_protocol(c: JudgeSettings) -> Protocol:
             "",
             select=lambda frames: frame_indices(len(frames), c.num_frames, c.stride),
             encode=partial(encode_jpeg, resize=c.resize, quality=c.jpeg_quality),
-            prompt=lambda instruction, task: c.prompt.format(task=instruction.strip()),
-            parse=lambda reply, task: parse_answer(reply),
+            prompt=lambda instruction, criterion: c.prompt.format(task=instruction.strip()),
+            parse=lambda reply, criterion: parse_answer(reply),
             decide=decide_majority,
             max_tokens=c.max_tokens,
             temperature=c.temperature,
@@ -315,32 +316,32 @@ def make_protocol(c: JudgeSettings) -> Protocol:
             "[paper]",
             select=partial(every_stride_until_black, stride=PAPER_STRIDE),
             encode=native,
-            prompt=lambda instruction, task: PAPER_PROMPT.format(task=instruction),
-            parse=lambda reply, task: parse_paper(reply),
+            prompt=lambda instruction, criterion: PAPER_PROMPT.format(task=instruction),
+            parse=lambda reply, criterion: parse_paper(reply),
             decide=decide_paper,
             max_tokens=None,
             temperature=None,
             image_detail=None,
         )
-    criteria = dict(c.partial_criteria or {})
     threshold = 1.0 if c.threshold is None else c.threshold
     return Protocol(
         WORLDGYM,
         "[worldgym]" if threshold == 1.0 else f"[worldgym,threshold={threshold:g}]",
         select=partial(every_stride_until_black, stride=WORLDGYM_STRIDE),
         encode=native,
-        prompt=lambda instruction, task: worldgym_prompt(instruction, criteria.get(task)),
-        parse=lambda reply, task: parse_score(reply, task in criteria),
+        prompt=worldgym_prompt,
+        parse=lambda reply, criterion: parse_score(reply, criterion is not None),
         decide=partial(decide_score, threshold=threshold),
         max_tokens=None,
         temperature=None,
         image_detail=None,
         threshold=threshold,
+        partial=True,
     )
 
 
 def worldgym_prompt(instruction: str, partial_criterion: str | None) -> str:
-    """WorldGym's prompt: the binary rubric, or the 0 / 0.5 / 1 one where the task has a criterion."""
+    """WorldGym's prompt: the binary rubric, or the 0 / 0.5 / 1 one where there is a criterion."""
     if partial_criterion is None:
         rubric, values = WORLDGYM_RUBRIC.format(instruction=instruction), "0 or 1"
     else:

@@ -85,7 +85,8 @@ class VLMConfig:
     # own protocol's; the other two fix them.
     protocol: str = WPE
     threshold: float | None = None  # worldgym: the score that is a success (None: 1, full completion)
-    # worldgym: task id -> partial-credit criterion, which makes that task's rubric 0 / 0.5 / 1
+    # worldgym: task id -> partial-credit criterion, which makes that task's rubric 0 / 0.5 / 1 (a
+    # criterion given to `judge` for one video, e.g. its start image's, takes its place)
     partial_criteria: dict[str, str] | None = None
     n: int = 5  # sampled answers per video, voted (the reference code's 5)
     use_n_param: bool = True  # False for servers that reject `n`: then one request per sample
@@ -202,20 +203,27 @@ class VLMReward(RewardModel):
         with ThreadPoolExecutor(max_workers=self.config.concurrency) as pool:
             return list(pool.map(self.judge, videos, instructions, tasks))
 
-    def judge(self, frames: np.ndarray, instruction: str, task: str = "") -> Verdict:
+    def judge(
+        self, frames: np.ndarray, instruction: str, task: str = "", partial_criterion: str | None = None
+    ) -> Verdict:
         c, p = self.config, self.protocol
         frames = check_video(frames)
-        prompt = p.prompt(check_text(instruction), task)
+        # The video's own criterion (its start image's) over its task's; only worldgym's rubric reads one.
+        criterion = (partial_criterion or (c.partial_criteria or {}).get(task)) if p.partial else None
+        prompt = p.prompt(check_text(instruction), criterion)
         idx = p.select(frames)
         jpegs = [p.encode(frames[i]) for i in idx]
         sampling = f"{p.temperature}|{p.max_tokens}|{p.image_detail}"
-        # wpe's keys are those of the versions before protocols, so existing caches still hit.
+        # wpe's keys are those of the versions before protocols, so existing caches still hit. The
+        # criterion is in the prompt, so in the key; without one the prompt, and the key, are as before.
         key = cache_key("wpe-vlm-v1" + p.tag, c.base_url, c.model, str(c.n), sampling, prompt, *jpegs)
         self._count(judgements=1)
         if self._cache is not None and (hit := self._cache.get(key)) is not None:
             self._count(cache_hits=1, unknown=int(hit["success"] is None))
             return Verdict(hit["success"], hit["score"], {**hit["detail"], "cached": True, "requests": 0})
         head = {**p.record(), "model": c.model, "n": c.n, "frames": idx}
+        if criterion:  # the rubric judged under (worldgym's 0 / 0.5 / 1); a verdict without one reads as before
+            head["partial_criterion"] = criterion
         try:
             if not idx:  # the authors' rule stops at an all-black frame: here the first one
                 raise _Unjudgeable("no frame to send: the first frame is all black")
@@ -223,7 +231,7 @@ class VLMReward(RewardModel):
         except _Unjudgeable as e:
             self._count(errors=1, unknown=1)
             return Verdict(None, None, {**head, "error": str(e), "cached": False}, error=str(e))
-        votes = [p.parse(a, task) for a in answers]
+        votes = [p.parse(a, criterion) for a in answers]
         answers = [self._scrub(a) for a in answers]  # a server may echo the key or URL it was sent
         d = p.decide(votes, c.n)
         detail = {**head, "server_model": server_model, "votes": d.votes, "answers": answers, "usage": usage}
