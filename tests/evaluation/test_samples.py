@@ -64,11 +64,12 @@ def test_k_samples_are_stored_apart_and_leave_the_episodes_as_they_were(wm, tmp_
     assert first.ran == 4 and first.samples == 0 and _samples(one) == []
     with sqlite3.connect(one) as db:
         assert [r[1] for r in db.execute("PRAGMA table_info(episodes)")] == V1_EPISODES
-        # samples is no setting; the device and the start images are (a store without them ran on the CPU
-        # from the simulator's frames)
+        # samples is no setting; the device, the start images and the solver are (a store without them
+        # ran on the CPU from the simulator's frames, with DDIM)
         assert set(json.loads(db.execute("SELECT value FROM settings").fetchone()[0])) == V1_SETTINGS | {
             "device",
             "starts",
+            "solver",
         }
     # Every world-model episode recorded the raw actions it executed: 20 steps = 5 frames of 4, as
     # clipped to the training data's range; the ramp's third chunk of 8 ran past the end after 4.
