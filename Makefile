@@ -7,10 +7,11 @@ DEMO_OUT ?= demo_out
 
 .PHONY: demo test format setup bench clean
 
-$(STAMP): pyproject.toml
+# pyproject.toml declares the supported ranges; constraints.txt pins the tested versions installed here.
+$(STAMP): pyproject.toml constraints.txt
 	test -x $(PY) || python3 -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
-	$(PY) -m pip install -q -e '.[dev]'
+	$(PY) -m pip install -q -c constraints.txt -e '.[dev]'
 	touch $@
 
 setup: $(STAMP)

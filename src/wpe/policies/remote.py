@@ -124,6 +124,9 @@ def _decode_scalar(item: Any, dtype: Any) -> np.generic:
     dt = _allowed_dtype(dtype)
     if type(item) not in (bool, int, float):
         raise ArrayDecodeError(f"scalar data must be a number, got {type(item).__name__} {_short(item)}")
+    # NumPy 1.x wraps an out-of-range Python int (np.uint8(-1) == 255, with a DeprecationWarning); 2.x raises
+    if dt.kind in "iu" and type(item) is int and not np.iinfo(dt).min <= item <= np.iinfo(dt).max:
+        raise ArrayDecodeError(f"scalar {_short(item)} does not fit dtype {dt.str}")
     try:
         return dt.type(item)
     except (OverflowError, ValueError, TypeError):
