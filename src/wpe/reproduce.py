@@ -42,9 +42,10 @@ on a CPU without native bf16). The world model carries its render to whatever sa
 
 from __future__ import annotations
 
+import contextlib
 import json
 import shutil
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 from wpe.evaluation.evaluate import SIM_REWARD, EvalConfig, evaluate
@@ -160,6 +161,19 @@ def _collect(work: Path, name: str, **settings) -> None:
     collect(cfg, work / name)
 
 
+@contextlib.contextmanager
+def _whole(dst: Path) -> Iterator[Path]:
+    """A path beside ``dst`` to build it at (not created), renamed to ``dst`` once built: a product,
+    which may be its stage's marker, appears whole or not at all."""
+    partial = dst.with_name(dst.name + ".partial")
+    shutil.rmtree(partial, ignore_errors=True)
+    partial.parent.mkdir(parents=True, exist_ok=True)
+    yield partial
+    if dst.is_dir():
+        shutil.rmtree(dst)
+    partial.replace(dst)
+
+
 # Warm-started from a world model of another render, the codec and the world model need fewer steps
 # (measured in docs/evaluation.md, "Rebuilding on the goal render").
 CODEC_STEPS, WARM_CODEC_STEPS = 1500, 500
@@ -183,10 +197,8 @@ def _codec(work: Path) -> None:
         precision=_recipe(work)["precision"],
         init_from=str(warm / read_config(warm).codec) if warm else None,
     )
-    partial = work / "codec.partial"  # the stage's product appears whole or not at all
-    shutil.rmtree(partial, ignore_errors=True)
-    train_codec(work / "data", partial, cfg)
-    partial.rename(work / "codec")
+    with _whole(work / "codec") as partial:
+        train_codec(work / "data", partial, cfg)
 
 
 def _train_world_model(work: Path, name: str, data: tuple[str, ...], **settings) -> None:
@@ -236,14 +248,12 @@ def _policies(work: Path) -> None:
 
     train = work / "policies_train"
     train_bc(work / "data", train, BCConfig(steps=BC_STEPS[-1], save_at=BC_STEPS[:-1], max_noise=0.1))
-    partial = work / "policies.partial"
-    shutil.rmtree(partial, ignore_errors=True)
-    partial.mkdir()
-    for step in BC_STEPS:
-        src = train / ("final" if step == BC_STEPS[-1] else f"step-{step:06d}")
-        for ext in (".safetensors", ".json"):
-            shutil.copyfile(src.with_suffix(ext), partial / f"bc-{step:04d}{ext}")
-    partial.rename(work / "policies")
+    with _whole(work / "policies") as partial:
+        partial.mkdir()
+        for step in BC_STEPS:
+            src = train / ("final" if step == BC_STEPS[-1] else f"step-{step:06d}")
+            for ext in (".safetensors", ".json"):
+                shutil.copyfile(src.with_suffix(ext), partial / f"bc-{step:04d}{ext}")
 
 
 def _rollouts(work: Path, name: str, seed: int, episodes: int, record: str | None) -> None:
@@ -299,17 +309,14 @@ def write_truth(store_path: Path, out: Path, names: dict[str, str], truth_run: s
     every cell (the report shows them). ``names`` maps the store's policy specs to suite names."""
     with ResultStore(store_path) as store:
         rows = store.results(run_id=truth_run, env="metaworld", reward=SIM_REWARD, status="ok")
-    partial = out.with_name(out.name + ".partial")
-    shutil.rmtree(partial, ignore_errors=True)
-    episodes = []
+    episodes, videos = [], {}  # videos: suite path -> the store's file
     for r in rows:
         if r.key.policy not in names:
             continue
         video = None
         if r.key.seed == TRUE_SEED and r.video:
             video = f"{names[r.key.policy]}/{r.key.task}.mp4"
-            (partial / "videos" / video).parent.mkdir(parents=True, exist_ok=True)
-            shutil.copyfile(store_path.parent / r.video, partial / "videos" / video)
+            videos[video] = store_path.parent / r.video
         episodes.append(
             {
                 "policy": names[r.key.policy],
@@ -330,12 +337,13 @@ def write_truth(store_path: Path, out: Path, names: dict[str, str], truth_run: s
             f"{store_path}: run {truth_run!r} lacks ok episodes of scenes {min(want)}-{max(want)} "
             f"for {short[:5]}{' ...' if len(short) > 5 else ''}"
         )
-    partial.mkdir(parents=True, exist_ok=True)
-    write_json(
-        partial / "truth.json", {"source": "Meta-World (metaworld 3.1.1), success at any step", "episodes": episodes}
-    )
-    shutil.rmtree(out, ignore_errors=True)
-    partial.rename(out)
+    with _whole(out) as partial:
+        for video, src in videos.items():
+            (partial / "videos" / video).parent.mkdir(parents=True, exist_ok=True)
+            shutil.copyfile(src, partial / "videos" / video)
+        partial.mkdir(exist_ok=True)
+        source = "Meta-World (metaworld 3.1.1), success at any step"
+        write_json(partial / "truth.json", {"source": source, "episodes": episodes})
     return out
 
 
@@ -408,14 +416,11 @@ PACKED = ("world_model_failures", "reward", "policies", "truth")  # what `pack` 
 
 def _copy(src: Path, dst: Path) -> None:
     """Copy a product file or directory so that it appears whole at ``dst``."""
-    partial = dst.with_name(dst.name + ".partial")
-    shutil.rmtree(partial, ignore_errors=True)
-    partial.parent.mkdir(parents=True, exist_ok=True)
-    if src.is_dir():
-        shutil.copytree(src, partial)
-    else:
-        shutil.copyfile(src, partial)
-    partial.rename(dst)
+    with _whole(dst) as partial:
+        if src.is_dir():
+            shutil.copytree(src, partial)
+        else:
+            shutil.copyfile(src, partial)
 
 
 def _to_run(work: Path, goal: list[str]) -> list[str]:
