@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import shutil
 from dataclasses import replace
 
@@ -58,6 +59,21 @@ def test_demo_on_a_subset_writes_the_report(tmp_path, capsys, four_gpus):
     blind = "Tasks the reward cannot judge (its own validation):\n\n- reach-v3: the classifier found 0 of its 12"
     assert blind in printed and blind in (out / "agreement.md").read_text() and "- button-press-v3" not in printed
     assert "<li>reach-v3: the classifier found 0 of its 12" in html
+    # A user's own evaluation of another checkpoint in the shipped world model, named by the path
+    # typed from the checkout where the demo recorded its absolute path, calibrates with the demo's.
+    wm, cls = (
+        f"{kind}:{os.path.relpath(SUITE_DIR / name)}"
+        for kind, name in (("worldmodel", "world_model"), ("classifier", "reward.safetensors"))
+    )
+    mine = tmp_path / "mine" / "results.db"
+    hand = ["evaluate", "--env", wm, "--reward", cls, "--policy", "suite:bc-1000", "--tasks", "reach-v3",
+            "--episodes", "1", "--seed", "1000", "--store", str(mine), "--device", "cpu", "--no-videos"]  # fmt: skip
+    assert main(hand) == 0
+    capsys.readouterr()
+    both = ["calibrate", "--store", str(out / "results.db"), "--store", str(mine), "--wpe-env", wm, "--wpe-reward", cls]
+    assert main(both) == 0
+    printed = capsys.readouterr().out
+    assert "suite:bc-3000" in printed and "suite:bc-1000" in printed, printed
     # Resumable: a second run rolls nothing out again. Its report shows its own cells even where the
     # store holds true episodes of a cell it has no world-model episodes of (copied in from elsewhere).
     with ResultStore(out / "results.db") as store:

@@ -20,6 +20,7 @@ from wpe.data import open_dataset
 from wpe.data.video import read_video
 from wpe.evaluation.evaluate import EvalConfig, EvaluationError, evaluate, rescore
 from wpe.evaluation.store import ResultStore, StoreError
+from wpe.identity import canonical, relative_to
 from wpe.rollout.config import SamplerConfig
 
 HERE = Path(__file__).parent
@@ -212,7 +213,8 @@ def test_world_model_rollouts_start_from_the_simulator_frames(mw_run, tmp_path):
     # A store written before every sampler setting was recorded resumes (missing ones are at their
     # defaults); one started with other sampler settings is refused.
     with sqlite3.connect(store) as db:
-        (value,) = db.execute("SELECT value FROM settings WHERE env = ?", (wm_env,)).fetchone()
+        stored_env = relative_to(canonical(wm_env), store.parent)  # as the store writes it
+        (value,) = db.execute("SELECT value FROM settings WHERE env = ?", (stored_env,)).fetchone()
         recorded = json.loads(value)
         assert recorded["device"] == "cpu"  # auto, on this CPU-only machine
         old = {
@@ -230,7 +232,7 @@ def test_world_model_rollouts_start_from_the_simulator_frames(mw_run, tmp_path):
                 "world_model_step",
             )
         }
-        db.execute("UPDATE settings SET value = ? WHERE env = ?", (json.dumps(old), wm_env))
+        db.execute("UPDATE settings SET value = ? WHERE env = ?", (json.dumps(old), stored_env))
     assert evaluate(EvalConfig(**common, env=wm_env, reward=reward), store, progress=False).ran == 0
     other = {**common, "sampler": SamplerConfig(precision="fp32", ddim_steps=3)}
     with pytest.raises(StoreError, match="ddim_steps"):

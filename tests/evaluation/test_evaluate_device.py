@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import sqlite3
+from pathlib import Path
 
 import pytest
 import torch
@@ -13,6 +14,7 @@ import torch
 from wpe.cli.main import build_parser, main
 from wpe.evaluation.evaluate import EvalConfig, Evaluator, evaluate
 from wpe.evaluation.store import ResultStore, StoreError
+from wpe.identity import canonical, relative_to
 from wpe.policies.suite import SUITE_DIR
 from wpe.rollout.config import SamplerConfig
 
@@ -22,7 +24,8 @@ QUICK = dict(policies=("random:",), tasks=("reach-v3",), episodes=2, max_steps=8
 
 def _settings(store, env: str = "metaworld") -> dict:
     with sqlite3.connect(store) as db:
-        return json.loads(db.execute("SELECT value FROM settings WHERE env = ?", (env,)).fetchone()[0])
+        stored = relative_to(canonical(env), Path(store).parent)  # as the store writes it
+        return json.loads(db.execute("SELECT value FROM settings WHERE env = ?", (stored,)).fetchone()[0])
 
 
 def _set_settings(store, value: dict, env: str = "metaworld") -> None:

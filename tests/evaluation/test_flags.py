@@ -56,21 +56,29 @@ def test_auroc_known_answers():
     assert estimate.low < 0.5 < estimate.high and p > 0.05
 
 
-def _classifier(path: Path, threshold: float, per_task: dict | None = None) -> None:
+def _classifier(
+    path: Path, threshold: float, per_task: dict | None = None, task_thresholds: dict | None = None
+) -> None:
     """A classifier checkpoint (untrained weights) whose metadata holds ``threshold`` and, if given,
-    validation rates ``per_task``."""
+    validation rates ``per_task`` and thresholds of its own for some tasks."""
     net = VideoClassifier(n_tasks=1, frames=2, resolution=16, width=8)
     meta = {"format": FORMAT, "tasks": [TASK], "instructions": {}, "frames": 2, "resolution": 16, "width": 8,
             "temperature": 1.0, "threshold": threshold, "bf16": False,
             "validation": {} if per_task is None else {"per_task": per_task}}  # fmt: skip
+    if task_thresholds is not None:
+        meta["task_thresholds"] = task_thresholds
     save_file({k: v.contiguous() for k, v in net.state_dict().items()}, str(path), {META_KEY: json.dumps(meta)})
 
 
 def test_judge_threshold(tmp_path):
     _classifier(tmp_path / "c.safetensors", 0.3)
     threshold, how = judge_threshold(f"classifier:{tmp_path / 'c.safetensors'}")
-    assert threshold == pytest.approx(0.3) and "0.300" in how
-    assert judge_threshold("vlm:gpt-4o@http://h:1/v1")[0] == 0.5 and judge_threshold("vlm[paper]:m")[0] == 0.5
+    assert threshold.at(TASK) == pytest.approx(0.3) and "0.300" in how
+    _classifier(tmp_path / "own.safetensors", 0.3, task_thresholds={TASK: 0.6})
+    threshold, how = judge_threshold(f"classifier:{tmp_path / 'own.safetensors'}")
+    assert threshold.at(TASK) == 0.6 and threshold.at("other-v3") == 0.3 and f"{TASK} 0.600" in how
+    assert judge_threshold("vlm:gpt-4o@http://h:1/v1")[0].default == 0.5
+    assert judge_threshold("vlm[paper]:m")[0].default == 0.5
     assert judge_threshold("vlm[worldgym,threshold=0.5]:m")[0] is None
     assert judge_threshold("sim")[0] is None
     threshold, why = judge_threshold(f"classifier:{tmp_path / 'missing.safetensors'}")
@@ -124,7 +132,7 @@ def _actions(run: Path, z: float | list[float], frames: int = 3) -> np.ndarray:
 
 
 def _save_actions(store: Path, key: EpisodeKey, actions: np.ndarray) -> None:
-    with atomic_path(store.parent / rollout_file(key, 0, ACTIONS)) as tmp:
+    with atomic_path(store.parent / rollout_file(key, 0, ACTIONS, store.parent)) as tmp:
         np.savez(tmp, actions=actions, frame_skip=np.int64(4))
 
 

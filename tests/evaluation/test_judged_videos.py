@@ -57,7 +57,7 @@ def test_a_rescore_judges_exactly_the_frames_the_live_judge_saw(tmp_path, monkey
         with ResultStore(store) as s:
             rows = s.results(reward=f"vlm:live@{fake.url}")
         # Those are the rendered frames, exactly, from their lossless copy; the mp4 (H.264 4:2:0) is not.
-        lossless = [read_video(store.parent / rollout_file(r.key, 0, FRAMES)) for r in rows]
+        lossless = [read_video(store.parent / rollout_file(r.key, 0, FRAMES, store.parent)) for r in rows]
         mp4s = [read_video(store.parent / r.video) for r in rows]
         assert _same(lossless, live) and not any(np.array_equal(m, x) for m, x in zip(mp4s, live, strict=True))
 

@@ -15,6 +15,7 @@ from wpe.data.video import read_video
 from wpe.evaluation.evaluate import ACTIONS, EvalConfig, EvaluationError, evaluate, rollout_file, sample_seed
 from wpe.evaluation.flags import FlagConfig, compute_flags
 from wpe.evaluation.store import SCHEMA_VERSION, EpisodeKey, EpisodeResult, ResultStore, pooled_outcomes
+from wpe.identity import absolute_from
 from wpe.model.run import read_config
 from wpe.rollout.config import SamplerConfig
 
@@ -79,7 +80,7 @@ def test_k_samples_are_stored_apart_and_leave_the_episodes_as_they_were(wm, tmp_
     with ResultStore(one) as s:
         keys = [r.key for r in s.results()]
     for key in keys:
-        with np.load(one.parent / rollout_file(key, 0, ACTIONS)) as z:
+        with np.load(one.parent / rollout_file(key, 0, ACTIONS, one.parent)) as z:
             assert z["actions"].shape == (20, 4) and int(z["frame_skip"]) == 4 and z["actions"].dtype == np.float32
             if key.policy == RAMP:
                 np.testing.assert_array_equal(z["actions"], expected(20, low, high))
@@ -99,7 +100,7 @@ def test_k_samples_are_stored_apart_and_leave_the_episodes_as_they_were(wm, tmp_
         clips = [read_video(three.parent / videos[key, s]) for s in range(3)]
         assert all(np.array_equal(clips[0][0], c[0]) for c in clips)
         assert not np.array_equal(clips[0], clips[1]) and not np.array_equal(clips[1], clips[2])
-        assert (three.parent / rollout_file(key, 2, ACTIONS)).is_file()
+        assert (three.parent / rollout_file(key, 2, ACTIONS, three.parent)).is_file()
     # Values never see the samples: one outcome per start, as with K = 1.
     assert pooled_outcomes([three], wm["env"], wm["reward"]) == pooled_outcomes([one], wm["env"], wm["reward"])
     assert {len(x) for x in pooled_outcomes([three], wm["env"], wm["reward"]).values()} == {EPISODES}
@@ -129,8 +130,14 @@ def test_only_world_models_take_samples(wm):
 
 
 def _version_1(path: Path) -> None:
-    """Make a store what wpe wrote before extra samples: no sample tables, user_version 1."""
+    """Make a store what wpe wrote before extra samples: no sample tables, user_version 1, and
+    specs as typed (here: absolute), not relative to the store."""
     with sqlite3.connect(path) as db:
+        for table, cols in (("plan", ("policy", "env", "reward")), ("episodes", ("policy", "env", "reward")),
+                            ("settings", ("env", "reward"))):  # fmt: skip
+            for rowid, *specs in db.execute(f"SELECT rowid, {', '.join(cols)} FROM {table}").fetchall():
+                typed = [absolute_from(v, path.parent) for v in specs]
+                db.execute(f"UPDATE {table} SET {', '.join(f'{c} = ?' for c in cols)} WHERE rowid = ?", (*typed, rowid))
         db.execute("DROP TABLE samples")
         db.execute("DROP TABLE sample_claims")
         db.execute("PRAGMA user_version = 1")
@@ -149,11 +156,11 @@ def test_a_version_1_store_opens_resumes_and_merges(wm, tmp_path):
     # Read-only readers (flags, merges) take it as it is.
     with ResultStore(tmp_path / "merged.db") as merged:
         assert merged.merge([old]) == 2
-    # Opened to write, it becomes version 2 and its runs resume: only the new samples run.
+    # Opened to write, it becomes today's version and its runs resume: only the new samples run.
     summary = evaluate(_cfg(wm, episodes=1, samples=2), old, progress=False)
     assert (summary.ran, summary.samples) == (2, 2) and _episodes(old) == before
     with sqlite3.connect(old) as db:
-        assert db.execute("PRAGMA user_version").fetchone()[0] == SCHEMA_VERSION == 2
+        assert db.execute("PRAGMA user_version").fetchone()[0] == SCHEMA_VERSION == 3
     assert len(_samples(old)) == 2
     # A merge carries the samples along.
     with ResultStore(tmp_path / "merged.db") as merged:

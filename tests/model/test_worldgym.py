@@ -326,7 +326,7 @@ def test_a_bridge_policy_is_evaluated_in_the_imported_model_from_start_images(ru
     assert len(prompts) == 12  # 6 episodes, each judged twice
     assert sum("put the carrot on the plate" in p for p in prompts) == 6
     assert sum("put the eggplant in the pot" in p for p in prompts) == 6
-    actions = np.load(store.parent / rollout_file(rows[0].key, 0, ACTIONS))["actions"]
+    actions = np.load(store.parent / rollout_file(rows[0].key, 0, ACTIONS, store.parent))["actions"]
     assert actions.shape == (3, 10) and (actions[:, 7:] == 0).all() and set(actions[:, 6]) == {1.0}  # bridge() ran
 
 

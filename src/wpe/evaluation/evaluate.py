@@ -28,8 +28,6 @@ Policy and reward specs are scrubbed of credentials wherever they are stored or 
 
 from __future__ import annotations
 
-import hashlib
-import re
 import time
 from collections.abc import Iterable, Iterator
 from concurrent.futures import FIRST_EXCEPTION, wait
@@ -44,13 +42,18 @@ from wpe.data.video import read_video, write_lossless, write_video
 from wpe.errors import WpeError
 from wpe.evaluation.starts import StartImages
 from wpe.evaluation.stats import SuccessEstimate, success_rate
-from wpe.evaluation.store import (
+from wpe.evaluation.store import (  # the rollout files' layout is the store's; re-exported for readers
+    ACTIONS,
+    FRAMES,
     REWARD_ERROR,
+    VIDEOS,
     EpisodeKey,
     EpisodeResult,
     ResultStore,
     StoreError,
+    file_slug,
     plan_grid,
+    rollout_file,
     select_shard,
 )
 from wpe.io import atomic_path
@@ -196,29 +199,9 @@ class Summary:
         return "\n".join(lines) + "\n"
 
 
-def _slug(text: str) -> str:
-    """A readable, collision-free file name for a spec string."""
-    digest = hashlib.sha256(text.encode()).hexdigest()[:8]
-    return f"{re.sub(r'[^A-Za-z0-9.-]+', '_', text)[-48:].strip('_')}-{digest}"
-
-
 def _reason(exc: BaseException) -> str:
     reason = exc.reason if isinstance(exc, PolicyError) else RAISED
     return f"{reason}: {type(exc).__name__}: {exc}"
-
-
-VIDEOS, FRAMES, ACTIONS = "videos", "frames", "actions"
-
-
-def rollout_file(key: EpisodeKey, sample: int, kind: str) -> Path:
-    """Where a rollout's file lies, relative to its store's directory: ``kind`` VIDEOS (its video, an
-    H.264 mp4 that players and the report read), FRAMES (the same frames, lossless: what a judge is
-    given, `judged_video`) or ACTIONS (the raw actions a world-model rollout executed: ``actions``
-    float32 (n*k, A), n generated frames of frame skip k, and ``frame_skip``). Sample k >= 1 of a
-    start adds its index."""
-    suffix = f"-sample{sample}" if sample else ""
-    ext = {VIDEOS: ".mp4", FRAMES: ".mkv", ACTIONS: ".npz"}[kind]
-    return Path(kind, _slug(key.run_id), _slug(key.env), _slug(key.policy), key.task, f"seed{key.seed}{suffix}{ext}")
 
 
 def _protocol(reward: str) -> str:
@@ -240,7 +223,7 @@ def judged_video(root: Path, row: EpisodeResult, mp4: bool) -> np.ndarray:
     """What a judge is given of ``row``'s stored rollout (``root``: its store's directory), as a
     live judge was: the mp4's frames where ``mp4`` (`judges_mp4`), else the rollout's own frames
     from their lossless copy (the mp4's in a store from before those were kept)."""
-    frames = root / rollout_file(row.key, row.sample, FRAMES)
+    frames = root / rollout_file(row.key, row.sample, FRAMES, root)
     return read_video(root / row.video if mp4 or not frames.is_file() else frames)
 
 
@@ -545,7 +528,7 @@ class Evaluator:
                 **sim.config.render(),
             }
             self._writer = NativeWriter(c.record, info, provenance)
-        episode_id = f"train/{key.task}__{_slug(key.policy)}__{key.seed:06d}"
+        episode_id = f"train/{key.task}__{file_slug(key.policy)}__{key.seed:06d}"
         if self._writer.has(episode_id):
             return
         frames = env.video(i, raw=True)
@@ -585,16 +568,16 @@ class Evaluator:
         if self._wm is not None:
             # Past the episode's end a chunk's actions were not executed: n frames took n*k of them.
             actions = np.concatenate(executed)[: int(info["frame"][i]) * env.frame_skip]
-            with atomic_path(self.root / rollout_file(key, sample, ACTIONS)) as tmp:
+            with atomic_path(self.root / rollout_file(key, sample, ACTIONS, self.root)) as tmp:
                 np.savez(tmp, actions=actions.astype(np.float32), frame_skip=np.int64(env.frame_skip))
         # World-model videos are decoded on demand: only when stored or judged.
         video = env.video(i) if self.cfg.save_videos or self._reward is not None else None
         path = None
         if self.cfg.save_videos:
-            rel, fps = rollout_file(key, sample, VIDEOS), env.metadata["render_fps"]
+            rel, fps = rollout_file(key, sample, VIDEOS, self.root), env.metadata["render_fps"]
             write_video(self.root / rel, video, fps=fps)
             # The mp4 is lossy: a rescore judges these, the frames this run's judge sees.
-            write_lossless(self.root / rollout_file(key, sample, FRAMES), video, fps)
+            write_lossless(self.root / rollout_file(key, sample, FRAMES, self.root), video, fps)
             path = str(rel)
             if self._judges_mp4:  # the authors' judge saw their saved, H.264-compressed video
                 video = read_video(self.root / rel)
@@ -630,9 +613,9 @@ class Evaluator:
     def _discard(self, result: EpisodeResult) -> None:
         """Delete the files a rollout wrote for ``result``, whose row the store failed to commit: the
         episode is still pending, and nothing must point a later reader at files of no row."""
-        files = [result.video, str(rollout_file(result.key, result.sample, FRAMES))] if result.video else []
+        files = [result.video, str(rollout_file(result.key, result.sample, FRAMES, self.root))] if result.video else []
         if self._wm is not None and (result.status == "ok" or result.reward_error):
-            files.append(str(rollout_file(result.key, result.sample, ACTIONS)))
+            files.append(str(rollout_file(result.key, result.sample, ACTIONS, self.root)))
         for rel in files:
             (self.root / rel).unlink(missing_ok=True)
 

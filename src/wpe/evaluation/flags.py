@@ -221,11 +221,22 @@ def score_flag(risk: np.ndarray, wrong: np.ndarray, cfg: FlagConfig) -> tuple[Es
 # --- the judge's margin ---------------------------------------------------------------------
 
 
-def judge_threshold(reward: str) -> tuple[float | None, str]:
+@dataclass(frozen=True)
+class DecisionPoint:
+    """The score at which a judge decides: one for every task, or a task's own where it has one."""
+
+    default: float
+    per_task: dict[str, float] = field(default_factory=dict)
+
+    def at(self, task: str) -> float:
+        return self.per_task.get(task, self.default)
+
+
+def judge_threshold(reward: str) -> tuple[DecisionPoint | None, str]:
     """The score at which the reward ``reward`` decides, and how it was found (or why there is none)."""
     kind, _, arg = reward.partition(":")
     if kind in ("vlm", "vlm[paper]"):
-        return 0.5, "VLM: the yes share of the votes, decided at 0.5"
+        return DecisionPoint(0.5), "VLM: the yes share of the votes, decided at 0.5"
     if kind.startswith("vlm["):
         return None, f"reward {scrub_spec(reward)!r} scores by a voted rubric, not a vote split: no margin"
     if kind == "classifier":
@@ -233,10 +244,18 @@ def judge_threshold(reward: str) -> tuple[float | None, str]:
         from wpe.reward.classifier import ClassifierReward
 
         try:
-            threshold = float(ClassifierReward.load(arg, "cpu").meta["threshold"])  # only its metadata
+            meta = ClassifierReward.load(arg, "cpu").meta  # only its metadata
         except RewardError as exc:
             return None, f"the classifier's threshold is unknown: {exc}"
-        return threshold, f"classifier: |p - {threshold:.3f}|, its checkpoint's threshold"
+        point = DecisionPoint(
+            float(meta["threshold"]), {t: float(v) for t, v in meta.get("task_thresholds", {}).items()}
+        )
+        own = ", ".join(f"{t} {v:.3f}" for t, v in sorted(point.per_task.items()))
+        return point, (
+            f"classifier: |p - threshold|, its checkpoint's threshold ({own}; other tasks {point.default:.3f})"
+            if own
+            else f"classifier: |p - {point.default:.3f}|, its checkpoint's threshold"
+        )
     return None, f"reward {scrub_spec(reward)!r} gives no score to measure a margin on"
 
 
@@ -410,18 +429,18 @@ def compute_flags(
             continue
         f = RolloutFlags(key.policy, key.task, key.seed, bool(r.success), true.get(_start(key)), r.score)
         if threshold is not None and r.score is not None:
-            f.margin = abs(r.score - threshold)
+            f.margin = abs(r.score - threshold.at(key.task))
         if others := extra.get(key):
             f.samples, f.disagreement = len(others), float(np.mean([v != f.verdict for v in others]))
         if reference is not None:
-            path = store.parent / rollout_file(key, 0, ACTIONS)
+            path = store.parent / rollout_file(key, 0, ACTIONS, store.parent)
             if (actions := load_actions(path)) is not None:
                 f.distance = reference.distance(actions, path)
         rollouts.append(f)
     if not extra:
         notes["disagreement"] = "no extra world-model samples in the stores (wpe evaluate --samples K)"
     thresholds = {
-        "judge": threshold,
+        "judge": threshold.default if threshold else None,
         "margin": config.margin,
         "disagreement": config.disagreement,
         "distance": distance_threshold,
@@ -446,7 +465,9 @@ def _reference(
     wm: dict, env: str, train_data: Sequence[str | Path], cfg: FlagConfig, notes: dict[str, str]
 ) -> tuple[ActionReference | None, float | None]:
     """The action reference, where any of the world-model episodes recorded its actions."""
-    recorded = any((store.parent / rollout_file(key, 0, ACTIONS)).is_file() for (key, _), (store, _) in wm.items())
+    recorded = any(
+        (store.parent / rollout_file(key, 0, ACTIONS, store.parent)).is_file() for (key, _), (store, _) in wm.items()
+    )
     if not recorded:
         notes["distance"] = "no action records (stores written before wpe recorded the executed actions)"
         return None, None

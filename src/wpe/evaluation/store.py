@@ -20,6 +20,14 @@ re-judged from that video (``rescore`` under the same reward, ``evaluate --retry
 Shard stores (``--shard i/n``) merge into one; merging twice adds nothing. Policy and reward
 specs are stored scrubbed of credentials.
 
+Keys name runs, rewards and checkpoints by canonical spec (`wpe.identity`): a file is one thing
+however a spec typed its path, so stores written from other directories, or by ``wpe demo`` and a
+hand-run ``wpe evaluate``, pair their episodes. On disk a path is relative to the store's directory
+where they share one below the filesystem's root, so a checkout moved with its stores resumes them.
+Stores of schema 2 or older kept specs as typed (relative to the writer's working directory): the
+first read-write open rewrites their keys and moves their rollout files (`_migrate`); read-only,
+their keys are read as typed, resolved against the working directory.
+
 A store is opened read-write by whatever writes it and read-only (``readonly=True``) by
 whatever only reads it (``compare``, ``report``, merge sources), so a store on read-only media
 or in another user's directory can be read, and reading it changes no file.
@@ -30,6 +38,8 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import re
+import shutil
 import socket
 import sqlite3
 import threading
@@ -44,11 +54,14 @@ from pathlib import Path
 from typing import Any
 
 from wpe.errors import WpeError
+from wpe.identity import absolute_from, canonical, relative_to
 from wpe.secrets import scrub_spec
 
 # 2 added the samples and sample_claims tables (created on the first read-write open of a version-1
-# store; a version-1 store opened read-only simply has no samples).
-SCHEMA_VERSION = 2
+# store; a version-1 store opened read-only simply has no samples). 3: keys hold canonical specs,
+# their paths relative to the store's directory (`wpe.identity`).
+SCHEMA_VERSION = 3
+_SPECS = ("policy", "env", "reward")  # the key columns that name files
 # The reason of an episode whose rollout finished but whose reward model gave no verdict (it
 # raised, or a VLM judge got no answer past its retries): the rollout is kept, only the judging
 # is retried.
@@ -136,8 +149,9 @@ class EpisodeKey:
     reward: str  # reward source: "sim", "vlm:MODEL", ..., scrubbed of credentials on construction
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "policy", scrub_spec(self.policy))
-        object.__setattr__(self, "reward", scrub_spec(self.reward))
+        object.__setattr__(self, "policy", scrub_spec(canonical(self.policy)))
+        object.__setattr__(self, "env", canonical(self.env))
+        object.__setattr__(self, "reward", scrub_spec(canonical(self.reward)))
         object.__setattr__(self, "seed", int(self.seed))
 
 
@@ -175,18 +189,17 @@ def _now() -> str:
     return datetime.now(UTC).isoformat(timespec="seconds")
 
 
-def _row(r: EpisodeResult) -> tuple[Any, ...]:
-    """The row of ``r`` in its table: episodes (sample 0) or samples (the sample after the key)."""
-    k = r.key
+def _row(key: tuple[Any, ...], r: EpisodeResult) -> tuple[Any, ...]:
+    """The row of ``r`` in its table, after its ``key`` columns as the store writes them: episodes
+    (sample 0) or samples (the sample after the key)."""
     success = None if r.success is None else int(bool(r.success))
     error = None if r.error is None else scrub_spec(r.error)
     sample = (r.sample,) if r.sample else ()
-    return (k.run_id, k.policy, k.task, k.seed, k.env, k.reward, *sample, r.episode_index, r.status, success,
+    return (*key, *sample, r.episode_index, r.status, success,
             r.score, r.video, json.dumps(r.timings, sort_keys=True), error, r.created_at or _now())  # fmt: skip
 
 
-def _result(row: sqlite3.Row) -> EpisodeResult:
-    key = EpisodeKey(*(row[c] for c in _KEY))
+def _result(key: EpisodeKey, row: sqlite3.Row) -> EpisodeResult:
     success = None if row["success"] is None else bool(row["success"])
     sample = row["sample"] if "sample" in row.keys() else 0
     return EpisodeResult(key, row["episode_index"], row["status"], success, row["score"], row["video"],
@@ -210,12 +223,12 @@ class ResultStore:
     def __init__(self, path: str | Path, readonly: bool = False):
         self.path = Path(path)
         self.readonly = readonly
+        self.as_typed = False  # keys as typed, of a store before schema 3 read read-only
         try:
             if readonly:
                 self._db = _connect_readonly(self.path)
             else:
                 self.path.parent.mkdir(parents=True, exist_ok=True)
-                # A URI connection, so merge() can ATTACH its sources read-only by URI.
                 self._db = sqlite3.connect(_uri(self.path), uri=True, timeout=60.0)
         except sqlite3.DatabaseError as exc:
             raise StoreError(f"{self.path}: not a usable results store ({exc})") from None
@@ -234,6 +247,7 @@ class ResultStore:
                 if missing := sorted({"plan", "episodes", "settings"} - tables):
                     raise StoreError(f"{self.path}: not a results store (no table {', '.join(missing)})")
                 self.has_samples = "samples" in tables
+                self.as_typed = version < 3
                 return
             self._db.execute("PRAGMA journal_mode=WAL")
             # NORMAL is durable against a killed process in WAL mode; only power loss can
@@ -241,6 +255,8 @@ class ResultStore:
             self._db.execute("PRAGMA synchronous=NORMAL")
             with self._db:
                 self._db.executescript(_SCHEMA)
+                if 0 < version < 3:
+                    self._migrate()
                 self._db.execute(f"PRAGMA user_version = {SCHEMA_VERSION}")
         except StoreError:
             self._db.close()
@@ -252,6 +268,67 @@ class ResultStore:
     def _writing(self) -> None:
         if self.readonly:
             raise StoreError(f"{self.path}: the store was opened read-only")
+
+    # --- keys as written: canonical specs, paths relative to the store ---------------------
+
+    def written(self, spec: str) -> str:
+        """A canonical spec as this store writes it (`wpe.identity.relative_to`)."""
+        return spec if self.as_typed else relative_to(spec, self.path.parent)
+
+    def _in(self, spec: str) -> str:
+        """The canonical form of a spec this store wrote."""
+        return canonical(spec) if self.as_typed else absolute_from(spec, self.path.parent)
+
+    def _key(self, row: sqlite3.Row) -> EpisodeKey:
+        """The key of a row that has the key's columns (`_KEY`)."""
+        run_id, policy, task, seed, env, reward = (row[c] for c in _KEY)
+        return EpisodeKey(run_id, self._in(policy), task, seed, self._in(env), self._in(reward))
+
+    def _columns(self, k: EpisodeKey) -> tuple[Any, ...]:
+        return (k.run_id, self.written(k.policy), k.task, k.seed, self.written(k.env), self.written(k.reward))
+
+    def _filter(self, name: str, value: Any) -> Any:
+        """A filter's value as the store writes that column."""
+        if name == "env":
+            return self.written(canonical(value))
+        if name in ("policy", "reward"):
+            return self.written(scrub_spec(canonical(value)))
+        return value
+
+    def _migrate(self) -> None:
+        """Rewrite a store of schema 2 or older to schema 3 (in the open transaction): each key's
+        specs as typed (resolved against the working directory, as their writer resolved them)
+        become canonical and relative to the store; rows that thereby fall on one key merge as
+        `record` merges them (an ok row over an error); the rollout files move to their keys' new
+        directories (`rollout_dir`)."""
+        root, moves = self.path.parent, {}
+        for table in ("plan", "settings", "claims", "sample_claims", "episodes", "samples"):
+            rows = [dict(r) for r in self._db.execute(f"SELECT * FROM {table}")]
+            self._db.execute(f"DELETE FROM {table}")
+            for r in rows:
+                r.pop("id", None)
+                typed = dict(r)
+                for c in set(_SPECS) & set(r):
+                    spec = canonical(r[c])
+                    r[c] = relative_to(spec if c == "env" else scrub_spec(spec), root)
+                if "video" in r:
+                    old, new = (
+                        rollout_dir(typed["run_id"], typed["env"], typed["policy"]),
+                        rollout_dir(r["run_id"], r["env"], r["policy"]),
+                    )
+                    moves[old] = new
+                    if r["video"] and Path(r["video"]).parts[1:4] == old.parts:
+                        parts = Path(r["video"]).parts
+                        r["video"] = str(Path(parts[0], new, *parts[4:]))
+                values = f"({', '.join(r)}) VALUES ({', '.join('?' * len(r))})"
+                if table in ("episodes", "samples"):
+                    upsert = _UPSERT if table == "episodes" else _UPSERT_SAMPLE
+                    self._db.execute(upsert.format(source=f"VALUES ({', '.join('?' * len(r))})"), tuple(r.values()))
+                else:
+                    self._db.execute(f"INSERT OR IGNORE INTO {table} {values}", tuple(r.values()))
+        for old, new in moves.items():
+            for kind in ROLLOUT_KINDS if old != new else ():
+                _move_tree(root / kind / old, root / kind / new)
 
     @contextmanager
     def _tx(self, immediate: bool = False) -> Iterator[None]:
@@ -283,7 +360,7 @@ class ResultStore:
     def plan(self, entries: Iterable[tuple[EpisodeKey, int]]) -> int:
         """Record (key, episode_index) pairs as planned; returns how many were new."""
         self._writing()
-        rows = [(k.run_id, k.policy, k.task, k.seed, k.env, k.reward, int(i)) for k, i in entries]
+        rows = [(*self._columns(k), int(i)) for k, i in entries]
         with self._tx():
             before = self._db.total_changes
             self._db.executemany(f"INSERT OR IGNORE INTO plan VALUES ({', '.join('?' * 7)})", rows)
@@ -292,7 +369,8 @@ class ResultStore:
     def run_settings(self, run_id: str, env: str, reward: str) -> dict[str, Any] | None:
         """The settings a run was started with (`check_settings`), None for a run not in the store."""
         row = self._db.execute(
-            "SELECT value FROM settings WHERE run_id = ? AND env = ? AND reward = ?", (run_id, env, scrub_spec(reward))
+            "SELECT value FROM settings WHERE run_id = ? AND env = ? AND reward = ?",
+            (run_id, self._filter("env", env), self._filter("reward", reward)),
         ).fetchone()
         return None if row is None else json.loads(row["value"])
 
@@ -304,7 +382,7 @@ class ResultStore:
         experiments in one cell. A setting in ``defaults`` that the stored record lacks (it was
         written before the setting existed) counts as recorded at its default."""
         self._writing()
-        reward = scrub_spec(reward)  # as the episode keys store it
+        env, reward = self._filter("env", env), self._filter("reward", reward)  # as the episode keys store them
         settings = json.loads(json.dumps(settings))
         value = json.dumps(settings, sort_keys=True)
         with self._tx():
@@ -328,7 +406,7 @@ class ResultStore:
         rows = self._db.execute(
             "SELECT * FROM plan WHERE run_id = ? ORDER BY policy, task, env, reward, episode_index", (run_id,)
         )
-        return [(EpisodeKey(*(r[c] for c in _KEY)), r["episode_index"]) for r in rows]
+        return [(self._key(r), r["episode_index"]) for r in rows]
 
     def done(self, run_id: str, include_errors: bool = True, sample: int = 0) -> set[EpisodeKey]:
         """Keys of the run's stored episodes (without error rows if ``include_errors`` is False);
@@ -336,7 +414,7 @@ class ResultStore:
         table, _, pick, params = _tables(sample)
         where = pick + ("" if include_errors else " AND status = 'ok'")
         rows = self._db.execute(f"SELECT {', '.join(_KEY)} FROM {table} WHERE run_id = ?{where}", (run_id, *params))
-        return {EpisodeKey(*r) for r in rows}
+        return {self._key(r) for r in rows}
 
     def pending(self, run_id: str, retry_errors: bool = False, sample: int = 0) -> list[tuple[EpisodeKey, int]]:
         """Planned episodes not yet stored; with ``retry_errors``, errored ones too. With ``sample``
@@ -373,12 +451,12 @@ class ResultStore:
                     f"SELECT * FROM {claims} WHERE run_id = ? AND owner != ?{pick}", (run_id, self._owner, *params)
                 )
                 for r in rows:
-                    held[EpisodeKey(*(r[c] for c in _KEY))] = _holder(r["pid"], r["host"])
+                    held[self._key(r)] = _holder(r["pid"], r["host"])
                 done |= self.done(run_id, include_errors=not retry_errors, sample=sample)
             mine = [(k, i) for k, i in entries if k not in done and k not in held]
             self._db.executemany(
                 f"INSERT OR REPLACE INTO {claims} VALUES ({', '.join('?' * (10 + len(params)))})",
-                [(*(getattr(k, c) for c in _KEY), *params, self._owner, pid, self._host, now) for k, _ in mine],
+                [(*self._columns(k), *params, self._owner, pid, self._host, now) for k, _ in mine],
             )
             for table in ("claims", "sample_claims"):
                 self._db.execute(f"UPDATE {table} SET heartbeat = ? WHERE owner = ?", (now, self._owner))
@@ -459,7 +537,9 @@ class ResultStore:
         self._writing()
         upsert, n = (_UPSERT_SAMPLE, len(_SAMPLE_COLUMNS)) if result.sample else (_UPSERT, len(_COLUMNS))
         with self._tx():
-            cur = self._db.execute(upsert.format(source=f"VALUES ({', '.join('?' * n)})"), _row(result))
+            cur = self._db.execute(
+                upsert.format(source=f"VALUES ({', '.join('?' * n)})"), _row(self._columns(result.key), result)
+            )
             return cur.rowcount > 0
 
     def results(self, **where: Any) -> list[EpisodeResult]:
@@ -477,14 +557,15 @@ class ResultStore:
     def _select(self, table: str, allowed: set[str], where: dict[str, Any], order: str) -> list[EpisodeResult]:
         if unknown := sorted(set(where) - allowed):
             raise StoreError(f"unknown filter(s) {unknown}; valid: {sorted(allowed)}")
-        for name in ("policy", "reward"):  # stored scrubbed of credentials
-            if name in where:
-                where[name] = scrub_spec(where[name])
+        where = {c: self._filter(c, v) for c, v in where.items()}
+        # Specs as typed (a store before schema 3, read-only) match once read, not as stored.
+        late = {c: where.pop(c) for c in _SPECS if c in where} if self.as_typed else {}
         clause = " AND ".join(f"{c} = ?" for c in where) or "1"
         rows = self._db.execute(
             f"SELECT * FROM {table} WHERE {clause} ORDER BY policy, task, env, reward, {order}", tuple(where.values())
         )
-        return [_result(r) for r in rows]
+        results = [_result(self._key(r), r) for r in rows]
+        return [r for r in results if all(getattr(r.key, c) == v for c, v in late.items())]
 
     def outcomes(self, env: str, reward: str, run_id: str | None = None) -> dict[tuple[str, str], list[float | None]]:
         """Success per episode (None for errors or no verdict) by (policy, task), in episode order."""
@@ -511,7 +592,7 @@ class ResultStore:
         ``source_reward`` only the failed judgements are retried. A raising scorer gives (or keeps)
         an error row."""
         self._writing()
-        reward, source_reward = scrub_spec(reward), scrub_spec(source_reward)
+        reward, source_reward = scrub_spec(canonical(reward)), scrub_spec(canonical(source_reward))
         have = {r.key: r for r in self.results(**where, reward=reward)}
         todo = [(r, r.key) for r in have.values() if r.reward_error and r.video is not None]
         if reward != source_reward:
@@ -534,31 +615,76 @@ class ResultStore:
         return added
 
     def merge(self, sources: Iterable[str | Path]) -> int:
-        """Copy plans, episodes and extra samples of other stores (e.g. shards) into this one;
-        returns the number of episode and sample rows added or upgraded from error to ok."""
+        """Copy plans, settings, episodes and extra samples of other stores (e.g. shards) into this
+        one, their keys rewritten as this store writes them; returns the number of episode and
+        sample rows added or upgraded from error to ok. Rollout files stay where they are: a
+        row's video is found relative to this store's directory, as shards beside it write them."""
         self._writing()
         added = 0
         for src in sources:
             src = Path(src)
             if not src.is_file():
                 raise StoreError(f"{src}: no such results store")
-            with ResultStore(src, readonly=True) as source:  # checks the file is a store of a schema we read
-                tables = [("episodes", _UPSERT, _COLUMNS)] + (
-                    [("samples", _UPSERT_SAMPLE, _SAMPLE_COLUMNS)] if source.has_samples else []
+            with ResultStore(src, readonly=True) as source, self._tx():  # checks it is a store of a schema we read
+                plan = source._db.execute("SELECT * FROM plan").fetchall()
+                self._db.executemany(
+                    "INSERT OR IGNORE INTO plan VALUES (?, ?, ?, ?, ?, ?, ?)",
+                    [(*self._columns(source._key(r)), r["episode_index"]) for r in plan],
                 )
-            self._db.execute("ATTACH DATABASE ? AS src", (_readonly_uri(src),))
-            try:
-                with self._tx():
-                    self._db.execute("INSERT OR IGNORE INTO plan SELECT * FROM src.plan")
-                    self._db.execute("INSERT OR IGNORE INTO settings SELECT * FROM src.settings")
-                    before = self._db.total_changes
-                    for table, upsert, columns in tables:
-                        cols = ", ".join(columns)
-                        self._db.execute(upsert.format(source=f"SELECT {cols} FROM src.{table} WHERE true"))
-                    added += self._db.total_changes - before
-            finally:
-                self._db.execute("DETACH DATABASE src")
+                for r in source._db.execute("SELECT * FROM settings").fetchall():
+                    env, reward = (self.written(source._in(r[c])) for c in ("env", "reward"))
+                    self._db.execute(
+                        "INSERT OR IGNORE INTO settings VALUES (?, ?, ?, ?)", (r["run_id"], env, reward, r["value"])
+                    )
+                before = self._db.total_changes
+                for row in source.results() + source.samples():
+                    upsert, n = (_UPSERT_SAMPLE, len(_SAMPLE_COLUMNS)) if row.sample else (_UPSERT, len(_COLUMNS))
+                    self._db.execute(
+                        upsert.format(source=f"VALUES ({', '.join('?' * n)})"), _row(self._columns(row.key), row)
+                    )
+                added += self._db.total_changes - before
         return added
+
+
+def file_slug(text: str) -> str:
+    """A readable, collision-free file name for a spec string."""
+    digest = hashlib.sha256(text.encode()).hexdigest()[:8]
+    return f"{re.sub(r'[^A-Za-z0-9.-]+', '_', text)[-48:].strip('_')}-{digest}"
+
+
+VIDEOS, FRAMES, ACTIONS = "videos", "frames", "actions"
+ROLLOUT_KINDS = (VIDEOS, FRAMES, ACTIONS)
+
+
+def rollout_dir(run_id: str, env: str, policy: str) -> Path:
+    """The directory of a run's rollouts of one env and policy, under each kind's (`rollout_file`),
+    from the specs as the store writes them."""
+    return Path(file_slug(run_id), file_slug(env), file_slug(policy))
+
+
+def rollout_file(key: EpisodeKey, sample: int, kind: str, root: Path) -> Path:
+    """Where a rollout's file lies, relative to its store's directory ``root``: ``kind`` VIDEOS (its
+    video, an H.264 mp4 that players and the report read), FRAMES (the same frames, lossless: what a
+    judge is given, `judged_video`) or ACTIONS (the raw actions a world-model rollout executed:
+    ``actions`` float32 (n*k, A), n generated frames of frame skip k, and ``frame_skip``). Sample
+    k >= 1 of a start adds its index. Named from the key as the store writes it, so the files move
+    with the store."""
+    suffix = f"-sample{sample}" if sample else ""
+    ext = {VIDEOS: ".mp4", FRAMES: ".mkv", ACTIONS: ".npz"}[kind]
+    where = rollout_dir(key.run_id, relative_to(key.env, root), relative_to(key.policy, root))
+    return Path(kind, where, key.task, f"seed{key.seed}{suffix}{ext}")
+
+
+def _move_tree(src: Path, dst: Path) -> None:
+    """Move the files under ``src`` to the same places under ``dst``, keeping any already there."""
+    if not src.is_dir():
+        return
+    for f in sorted(p for p in src.rglob("*") if p.is_file()):
+        target = dst / f.relative_to(src)
+        if not target.exists():
+            target.parent.mkdir(parents=True, exist_ok=True)
+            os.replace(f, target)
+    shutil.rmtree(src, ignore_errors=True)
 
 
 def pooled_outcomes(
