@@ -89,6 +89,7 @@ def test_a_products_dir_keeps_each_finished_stage_and_a_new_work_dir_takes_them(
         "world_model_failures",
         "replays",
         "reward_val",
+        "reward_bc",
         "reward",
         "truth",
         "pack",

@@ -18,11 +18,14 @@ world-model training and evaluation also resume inside a stage):
 10. ``reward_val``  the family rolled out on scenes 4000+, which no stage trains on, and that
                     world model's replays of them: the classifier's validation set, videos like
                     those it will judge (rollouts of scenes the world model has not seen)
-11. ``reward``      the success classifier, on the true videos and the replays: generated frames
+11. ``reward_bc``   the family rolled out on scenes 6000+ and their replays: the policies'
+                    successes and near misses, of scenes the world model never saw, for the
+                    classifier to train on (expert-heavy training sets leave it blind to them)
+12. ``reward``      the success classifier, on the true videos and the replays: generated frames
                     in which a failure looks like a success are labelled failures; its
-                    early-stopping step, temperature and threshold are chosen on ``reward_val``
-12. ``truth``       the family's true values in Meta-World on scenes 1000+ (the evaluation scenes)
-13. ``pack``        the shipped directory: the last world model, classifier, policies, true
+                    early-stopping step, temperature and thresholds are chosen on ``reward_val``
+13. ``truth``       the family's true values in Meta-World on scenes 1000+ (the evaluation scenes)
+14. ``pack``        the shipped directory: the last world model, classifier, policies, true
                     outcomes and the first seed's true videos
 
 Seven stages make a product that later stages or the pack read: the codec, the three world models
@@ -72,6 +75,7 @@ FAILURE_SEED, FAILURE_EPISODES = 3000, 4  # per (task, perturbation, noise)
 FAILURE_MODES, FAILURE_NOISE = ("offset", "stall", "drop", "explore"), (0.1, 0.5)
 REPLAYED = ("reward_data", "failure_data")
 VAL_SEED, VAL_EPISODES = 4000, 8
+BC_SEED, BC_EPISODES = 6000, 16
 
 
 def family(root: Path) -> dict[str, str]:
@@ -281,16 +285,22 @@ def _replays(work: Path, names: tuple[str, ...]) -> None:
         replay_dataset(model, work / name, work / "replays" / name, "train", sampler=sampler)
 
 
-def _reward_val(work: Path) -> None:
-    _rollouts(work, "reward_val", VAL_SEED, VAL_EPISODES, str(work / "reward_val"))
-    _replays(work, ("reward_val",))
+def _rollouts_and_replays(work: Path, name: str, seed: int, episodes: int) -> None:
+    _rollouts(work, name, seed, episodes, str(work / name))
+    _replays(work, (name,))
 
 
 def _reward(work: Path) -> None:
     from wpe.reward.classifier import ClassifierConfig, train_classifier
 
     train_classifier(
-        [work / "reward_data", work / "data", work / "failure_data", *(work / "replays" / n for n in REPLAYED)],
+        [
+            work / "reward_data",
+            work / "data",
+            work / "failure_data",
+            work / "reward_bc",
+            *(work / "replays" / n for n in (*REPLAYED, "reward_bc")),
+        ],
         work / "reward.safetensors",
         ClassifierConfig(steps=1500, shift=4, bf16=_recipe(work)["precision"] == "bf16"),
         progress=True,
@@ -404,8 +414,21 @@ STAGES: dict[str, tuple[str, tuple[str, ...], Callable[[Path], None]]] = {
         ("reward_data", "failure_data", "world_model_failures"),
         lambda w: _replays(w, REPLAYED),
     ),
-    "reward_val": ("reward_val.done", ("policies", "world_model_failures"), _reward_val),
-    "reward": ("reward.safetensors", ("reward_data", "data", "failure_data", "replays", "reward_val"), _reward),
+    "reward_val": (
+        "reward_val.done",
+        ("policies", "world_model_failures"),
+        lambda w: _rollouts_and_replays(w, "reward_val", VAL_SEED, VAL_EPISODES),
+    ),
+    "reward_bc": (
+        "reward_bc.done",
+        ("policies", "world_model_failures"),
+        lambda w: _rollouts_and_replays(w, "reward_bc", BC_SEED, BC_EPISODES),
+    ),
+    "reward": (
+        "reward.safetensors",
+        ("reward_data", "data", "failure_data", "replays", "reward_val", "reward_bc"),
+        _reward,
+    ),
     "truth": ("truth", ("policies",), _truth),
 }
 # The stages whose product later stages or the pack read, which a products dir keeps (the others

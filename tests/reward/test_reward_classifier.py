@@ -21,6 +21,8 @@ from wpe.reward.classifier import (
     ClassifierConfig,
     ClassifierReward,
     choose_threshold,
+    choose_thresholds,
+    crossfit_task_rates,
     fit_temperature,
     rates,
     source_episode,
@@ -72,7 +74,8 @@ def test_checkpoint_round_trip_and_config(trained):
     assert 0.05 <= m["temperature"] <= 20 and m["validation"]["fpr"] <= m["max_fpr"] == 0.1
     ep = open_dataset(data).load("test/0001")
     v1, v2 = r1.judge(ep.frames, ep.instruction, ep.task), r2.judge(ep.frames, ep.instruction, ep.task)
-    assert v1.score == v2.score and 0.0 <= v1.score <= 1.0 and v1.success == (v1.score >= m["threshold"])
+    assert v1.score == v2.score and 0.0 <= v1.score <= 1.0 and v1.success == (v1.score >= r1.threshold(ep.task))
+    assert v1.detail == {"threshold": r1.threshold(ep.task)}
     # the task resolves from its id, its instruction or both
     assert r1.judge(ep.frames, ep.instruction).score == pytest.approx(v1.score)
     assert r1.judge(ep.frames, "", ep.task).score == pytest.approx(v1.score)
@@ -225,15 +228,53 @@ def test_temperature_recovers_a_known_scale():
 def test_threshold_rule_keeps_fpr_low():
     probs = np.array([0.1, 0.2, 0.35, 0.4, 0.6, 0.7, 0.8, 0.9, 0.3, 0.65])
     labels = np.array([0, 0, 0, 1, 1, 1, 1, 1, 1, 0], dtype=bool)
-    # Unconstrained, the cuts at 0.25 and 0.375 both reach accuracy 0.8 (FPR 2/4 and 1/4); the
-    # higher wins the tie. FPR <= 0.1 allows no false positive on 4 negatives: the cut moves
-    # above 0.65, accuracy 0.7.
+    # Unconstrained, the cut at 0.375 has the best balanced accuracy, (5/6 + 3/4) / 2 (0.25 finds
+    # every success at FPR 2/4: 0.75). FPR <= 0.1 allows no false positive on 4 negatives: the cut
+    # moves above 0.65, (3/6 + 1) / 2.
     assert choose_threshold(probs, labels, max_fpr=1.0) == pytest.approx(0.375)
     assert choose_threshold(probs, labels, max_fpr=0.3) == pytest.approx(0.375)
     t = choose_threshold(probs, labels, max_fpr=0.1)
     assert t == pytest.approx(0.675)
     assert rates(probs >= t, labels) == {"accuracy": 0.7, "tpr": 0.5, "fpr": 0.0}
     assert choose_threshold(np.array([0.2, 1.0]), np.array([True, False]), 0.0) > 1.0  # "never" is feasible
+
+
+def test_the_threshold_weighs_a_rare_success_like_the_many_failures():
+    """Plain accuracy would call nothing a success with 2 successes among 22 videos (accuracy 0.91,
+    against 0.86 for the cut that finds both at 3 false alarms); balanced accuracy finds them."""
+    probs = np.array([0.5, 0.6] + [0.025 * i for i in range(17)] + [0.7, 0.8, 0.9])
+    labels = np.array([True, True] + [False] * 20)
+    r = rates(probs >= choose_threshold(probs, labels, max_fpr=0.2), labels)
+    assert r["tpr"] == 1.0 and r["fpr"] == pytest.approx(0.15)
+
+
+def test_each_task_with_enough_validation_videos_gets_its_own_threshold():
+    """Task 0's videos all score high, task 1's low: no one cut separates both, one per task does;
+    task 2, with too few validation successes, takes the pooled one."""
+    rng = np.random.default_rng(0)
+    p0 = np.r_[rng.uniform(0.8, 0.9, 10), rng.uniform(0.6, 0.7, 10)]
+    p1 = np.r_[rng.uniform(0.3, 0.4, 10), rng.uniform(0.1, 0.2, 10)]
+    p2 = np.r_[0.95, rng.uniform(0.0, 0.5, 10)]
+    probs = np.r_[p0, p1, p2]
+    labels = np.r_[[True] * 10, [False] * 10, [True] * 10, [False] * 10, True, [False] * 10]
+    ids = np.r_[[0] * 20, [1] * 20, [2] * 11]
+    pooled, own = choose_thresholds(probs, labels, ids, ["a", "b", "c"], max_fpr=0.1)
+    assert sorted(own) == ["a", "b"] and 0.7 < own["a"] < 0.8 and 0.2 < own["b"] < 0.3
+    cut = np.array([own.get("abc"[i], pooled) for i in ids])
+    assert ((probs >= cut) == labels)[:40].all()
+    assert not ((probs >= pooled) == labels).all()
+
+    # Cross-fitted, a task whose scores carry nothing is not credited with the in-sample luck of its
+    # own threshold, while a separable task keeps its rates.
+    noise = rng.uniform(0, 1, 40)
+    probs, labels, ids = np.r_[p0, noise], np.r_[labels[:20], rng.random(40) < 0.5], np.r_[[0] * 20, [1] * 40]
+    groups = [f"ep{i}" for i in range(60)]
+    fitted = crossfit_task_rates(probs, labels, ids, groups, ["a", "b"], max_fpr=0.1, seed=0)
+    assert fitted["a"]["tpr"] == 1.0 and fitted["a"]["fpr"] == 0.0
+    pooled, own = choose_thresholds(probs, labels, ids, ["a", "b"], max_fpr=0.1)
+    b = ids == 1
+    in_sample = rates(probs[b] >= own["b"], labels[b])
+    assert fitted["b"]["tpr"] - fitted["b"]["fpr"] < in_sample["tpr"] - in_sample["fpr"]
 
 
 def test_bf16_autocast_forward_runs():

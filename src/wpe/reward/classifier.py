@@ -11,8 +11,13 @@ without it the network overfits its few hundred training videos within ~100 step
 Calibration: one temperature T fitted on validation logits (NLL with Platt's smoothed
 targets, grid over log T).
 Decision rule: the threshold on the calibrated probability that maximises validation
-accuracy subject to validation FPR <= ``max_fpr`` (ties: the higher threshold), so the
-judge errs towards "failure" rather than reporting successes that did not happen.
+balanced accuracy (the mean of TPR and 1 - FPR) subject to validation FPR <= ``max_fpr`` (ties:
+the higher threshold), so the judge errs towards "failure" rather than reporting successes that
+did not happen. One per task where the task's validation holds enough successes and failures
+(``MIN_TASK_CLASS`` each), the pooled one elsewhere: one threshold for all tasks traded one task's
+false alarms against another's misses (0.39 FPR on button-press beside 0.11 TPR on reach). Chosen
+on the validation set, its rates there flatter it, so the checkpoint also records them cross-fitted
+(each half of the validation episodes judged at the thresholds chosen on the other half).
 
 Checkpoint: one safetensors file; the JSON config (task vocabulary, K, resolution,
 temperature, threshold, validation numbers, pooled and per task) is its metadata, so weights and
@@ -52,7 +57,11 @@ from wpe.train_loop import TrainLoop
 FORMAT = "wpe-reward-classifier"
 META_KEY = "wpe_config"
 _PART_PREFIX = re.compile(r"^\d+:")  # `ConcatDataset` episode ids: "PART:ID"
-THRESHOLD_RULE = "max validation accuracy s.t. validation FPR <= max_fpr; ties -> higher threshold"
+THRESHOLD_RULE = (
+    "max validation balanced accuracy s.t. validation FPR <= max_fpr; ties -> higher threshold; "
+    "per task with >= MIN_TASK_CLASS validation successes and failures, else pooled"
+)
+MIN_TASK_CLASS = 5  # fewer validation successes (or failures) of a task than this: its threshold is the pooled one
 
 
 @dataclass
@@ -159,12 +168,56 @@ def choose_threshold(probs: np.ndarray, labels: np.ndarray, max_fpr: float) -> f
     u = np.unique(probs)
     above = (1.0 + u[-1]) / 2 if u[-1] < 1.0 else 1.0 + 1e-6  # "never a success" is always feasible
     candidates = np.concatenate([[u[0]], (u[:-1] + u[1:]) / 2, [above]])
-    best_t, best_acc = float(candidates[-1]), -1.0
+    best_t, best = float(candidates[-1]), -1.0
     for t in candidates[::-1]:  # high to low, so a tie keeps the higher threshold
         r = rates(probs >= t, labels)
-        if r["fpr"] <= max_fpr + 1e-12 and r["accuracy"] > best_acc:
-            best_t, best_acc = float(t), r["accuracy"]
+        balanced = ((r["tpr"] or 0.0) + 1 - r["fpr"]) / 2
+        if r["fpr"] <= max_fpr + 1e-12 and balanced > best:
+            best_t, best = float(t), balanced
     return best_t
+
+
+def choose_thresholds(
+    probs: np.ndarray, labels: np.ndarray, task_ids: np.ndarray, tasks: Sequence[str], max_fpr: float
+) -> tuple[float, dict[str, float]]:
+    """The pooled threshold and, for each task with at least ``MIN_TASK_CLASS`` validation successes
+    and failures, its own (THRESHOLD_RULE)."""
+    pooled = choose_threshold(probs, labels, max_fpr)
+    own = {}
+    for i, task in enumerate(tasks):
+        m = task_ids == i
+        if min(labels[m].sum(), (~labels[m]).sum()) >= MIN_TASK_CLASS:
+            own[task] = choose_threshold(probs[m], labels[m], max_fpr)
+    return pooled, own
+
+
+def _decide(probs: np.ndarray, task_ids: np.ndarray, tasks: Sequence[str], pooled: float, own: dict[str, float]):
+    cut = np.array([own.get(tasks[i], pooled) for i in task_ids]) if len(task_ids) else np.zeros(0)
+    return probs >= cut
+
+
+def crossfit_task_rates(
+    probs: np.ndarray, labels: np.ndarray, task_ids: np.ndarray, groups: Sequence[str], tasks: Sequence[str],
+    max_fpr: float, seed: int,
+) -> dict[str, dict]:  # fmt: skip
+    """`task_rates` of validation videos judged at thresholds chosen without them: the source
+    episodes (``groups``: a true video and its replays together) are split in two halves, stratified
+    by task and label, and each half is judged at `choose_thresholds` of the other. Empty when
+    there are not two halves to split."""
+    rng = np.random.default_rng(seed)
+    half: dict[str, int] = {}
+    for key in sorted({(int(t), bool(y)) for t, y in zip(task_ids, labels, strict=True)}):
+        ids = sorted({g for g, t, y in zip(groups, task_ids, labels, strict=True) if (int(t), bool(y)) == key})
+        half |= {g: i % 2 for i, g in enumerate(rng.permutation(ids).tolist())}
+    fold = np.array([half[g] for g in groups], dtype=int)
+    if not (fold == 0).any() or not (fold == 1).any():  # a single source episode: nothing to fit on
+        return {}
+    pred = np.zeros_like(labels)
+    for f in (0, 1):
+        fit, judged = fold != f, fold == f
+        pooled, own = choose_thresholds(probs[fit], labels[fit], task_ids[fit], tasks, max_fpr)
+        pred[judged] = _decide(probs[judged], task_ids[judged], tasks, pooled, own)
+    return task_rates(pred, labels, task_ids, tasks)
 
 
 def task_key(task: str, instruction: str) -> str:
@@ -297,10 +350,14 @@ def _train(
     lv, labels = _logits(net, xv, tv, cfg.bf16).numpy().astype(np.float64), yv.numpy()
     temperature = fit_temperature(lv, labels)
     probs = 1 / (1 + np.exp(-lv / temperature))
-    threshold = choose_threshold(probs, labels, cfg.max_fpr)
+    tasks, task_ids = list(vocab), tv.numpy()
+    threshold, own = choose_thresholds(probs, labels, task_ids, tasks, cfg.max_fpr)
+    pred = _decide(probs, task_ids, tasks, threshold, own)
     validation = {"episodes": len(val), "positives": int(labels.sum()), "loss": best_loss, "best_step": best_step}
-    validation.update(rates(probs >= threshold, labels))
-    validation["per_task"] = task_rates(probs >= threshold, labels, tv.numpy(), list(vocab))
+    validation.update(rates(pred, labels))
+    validation["per_task"] = task_rates(pred, labels, task_ids, tasks)
+    groups = [source_episode(r.episode_id) for r in val]
+    validation["per_task_crossfit"] = crossfit_task_rates(probs, labels, task_ids, groups, tasks, cfg.max_fpr, cfg.seed)
     meta = {
         "format": FORMAT,
         "version": 1,
@@ -311,6 +368,7 @@ def _train(
         "width": cfg.width,
         "temperature": temperature,
         "threshold": threshold,
+        "task_thresholds": own,
         "threshold_rule": THRESHOLD_RULE,
         "max_fpr": cfg.max_fpr,
         "bf16": cfg.bf16,
@@ -420,4 +478,10 @@ class ClassifierReward(RewardModel):
         ids = torch.tensor([self._task_id(t, i) for t, i in zip(tasks, instructions, strict=True)])
         x = torch.stack([prepare(check_video(v), m["frames"], m["resolution"]) for v in videos])
         probs = torch.sigmoid(_logits(self.net, x, ids, m["bf16"]) / m["temperature"]).tolist()
-        return [Verdict(p >= m["threshold"], p, {"threshold": m["threshold"]}) for p in probs]
+        cuts = [self.threshold(self.meta["tasks"][i]) for i in ids.tolist()]
+        return [Verdict(p >= t, p, {"threshold": t}) for p, t in zip(probs, cuts, strict=True)]
+
+    def threshold(self, task: str) -> float:
+        """The probability at which it calls a video of ``task`` (a vocabulary key) a success:
+        the task's own threshold, or the pooled one (checkpoints before 2026-12-24 have only that)."""
+        return self.meta.get("task_thresholds", {}).get(task, self.meta["threshold"])
