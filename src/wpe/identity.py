@@ -7,9 +7,9 @@ resolved absolute form and leaves the rest of the spec (options, queries) as it 
 (`wpe.evaluation.store.EpisodeKey`) hold canonical specs, so ``wpe demo``'s store and a hand-run
 ``wpe evaluate --env worldmodel:artifacts/...`` pair their episodes.
 
-A store writes a path relative to its own directory where the two share a directory below the
-filesystem's root (`relative_to`), so a checkout moved with its runs still resumes them, and reads
-it back through `absolute_from`.
+A store writes a path relative to its own directory where the two lie in one checkout or home
+(`relative_to`), so a checkout moved with its runs still resumes them, and reads it back through
+`absolute_from`.
 """
 
 from __future__ import annotations
@@ -48,13 +48,18 @@ def _canonical(spec: str, cwd: str) -> str:  # cwd: a relative path means anothe
     return map_paths(spec, lambda p: str((Path(cwd) / Path(p).expanduser()).resolve()))
 
 
+SHARED_DEPTH = 2  # directories below the filesystem's root that a path and a store must share to be written relative
+
+
 def relative_to(spec: str, root: Path) -> str:
     """A canonical ``spec`` as a store in directory ``root`` writes it: each path relative to
-    ``root`` where they share a directory below the filesystem's root, else absolute."""
+    ``root`` where the two share at least ``SHARED_DEPTH`` directories (a checkout, a home), else
+    absolute: ``/scratch/shared/wm`` seen from ``/scratch/alice/wpe/runs`` stays absolute, so moving
+    the checkout elsewhere does not move it."""
     base = root.resolve()
 
     def rel(p: str) -> str:
-        if os.path.commonpath([base, p]) == base.anchor:
+        if len(Path(os.path.commonpath([base, p])).parts) <= SHARED_DEPTH:
             return p
         return os.path.relpath(p, base)
 
@@ -62,6 +67,13 @@ def relative_to(spec: str, root: Path) -> str:
 
 
 def absolute_from(spec: str, root: Path) -> str:
-    """The canonical form of a ``spec`` that a store in directory ``root`` wrote (`relative_to`)."""
+    """The canonical form of a ``spec`` that a store in directory ``root`` wrote (`relative_to`):
+    its relative paths were made from resolved ones, so joining them back needs no resolving."""
     base = root.resolve()
-    return map_paths(spec, lambda p: str((base / p).resolve()))
+    return map_paths(spec, lambda p: p if os.path.isabs(p) else os.path.normpath(base / p))
+
+
+def location_free(spec: str) -> str:
+    """``spec`` with each path cut to its last component: the same on every machine that names
+    the same files, wherever its checkout lies (what a shard split hashes)."""
+    return map_paths(spec, lambda p: Path(p).name)

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import shutil
 import sqlite3
+from dataclasses import replace
 from pathlib import Path
 
 from wpe.evaluation.calibrate import paired_cells
@@ -181,3 +182,74 @@ def test_a_merge_rewrites_keys_for_the_store_it_merges_into(tmp_path, monkeypatc
         assert [r.key.env for r in store.results()] == [wm] and store.pending("run") == []
         assert store.run_settings("run", "worldmodel:artifacts/wm", cls) == {"max_steps": 10}
     assert sqlite3.connect(merged).execute("SELECT env FROM plan").fetchall() == [("worldmodel:artifacts/wm",)]
+
+
+def test_a_policy_named_by_a_relative_path_is_evaluated_and_resumed_by_its_absolute_one(tmp_path, monkeypatch):
+    from wpe.evaluation.evaluate import EvalConfig, evaluate
+    from wpe.policies.suite import SUITE_DIR
+
+    (tmp_path / "p").mkdir()
+    shutil.copyfile(SUITE_DIR / "policies" / "bc-0150.safetensors", tmp_path / "p" / "bc.safetensors")
+    shutil.copyfile(SUITE_DIR / "policies" / "bc-0150.json", tmp_path / "p" / "bc.json")
+    monkeypatch.chdir(tmp_path)
+    cfg = EvalConfig(policies=("noise(0.1):bc:p/bc.safetensors",), tasks=("reach-v3",), episodes=1, max_steps=8,
+                     save_videos=False)  # fmt: skip
+    summary = evaluate(cfg, tmp_path / "s.db", progress=False)
+    assert (summary.ran, summary.errors) == (1, 0), summary.error_reasons
+    with ResultStore(tmp_path / "s.db", readonly=True) as store:
+        assert [r.key.policy for r in store.results()] == [
+            f"noise(0.1):bc:{tmp_path.resolve() / 'p' / 'bc.safetensors'}"
+        ]
+    again = replace(cfg, policies=(f"noise(0.1):bc:{tmp_path / 'p' / 'bc.safetensors'}",))
+    assert evaluate(again, tmp_path / "s.db", progress=False).ran == 0
+
+
+def test_a_migration_killed_before_its_file_moves_finishes_them_at_the_next_open(tmp_path, monkeypatch):
+    wm, _ = _checkout(tmp_path)
+    monkeypatch.chdir(tmp_path)
+    path = tmp_path / "runs" / "old.db"
+    _version_2_store(path, [("random:", "worldmodel:artifacts/wm", 0, True)])
+
+    def killed(self):
+        raise KeyboardInterrupt
+
+    with monkeypatch.context() as m:
+        m.setattr(ResultStore, "_finish_moves", killed)
+        try:
+            ResultStore(path)
+        except KeyboardInterrupt:
+            pass
+    with ResultStore(path) as store:  # the keys were migrated; the files move now
+        (r,) = store.results()
+        assert r.key.env == wm and (path.parent / r.video).is_file()
+        assert (path.parent / rollout_file(r.key, 0, FRAMES, path.parent)).is_file()
+        assert store._db.execute("SELECT count(*) FROM pending_moves").fetchone()[0] == 0
+
+
+def test_a_store_from_before_canonical_keys_is_upgraded_before_a_merge_takes_it(tmp_path, monkeypatch, capsys):
+    from wpe.cli.main import main
+
+    _checkout(tmp_path)
+    monkeypatch.chdir(tmp_path)
+    old = tmp_path / "runs" / "shard.db"
+    _version_2_store(old, [("random:", "worldmodel:artifacts/wm", 0, True)])
+    assert main(["merge-results", "--into", str(tmp_path / "all.db"), str(old)]) == 2
+    assert f"wpe merge-results --into {old}" in capsys.readouterr().err
+    assert main(["merge-results", "--into", str(old)]) == 0
+    assert main(["merge-results", "--into", str(tmp_path / "all.db"), str(old)]) == 0
+    with ResultStore(tmp_path / "all.db", readonly=True) as store:
+        assert len(store.results(env="worldmodel:artifacts/wm")) == 1
+
+
+def test_shards_split_alike_from_checkouts_at_other_paths_and_far_paths_stay_absolute(tmp_path):
+    from wpe.evaluation.store import select_shard
+
+    def plan(root: str) -> list:
+        return plan_grid("r", [f"bc:{root}/p/bc.safetensors"], ["reach-v3"], range(40), f"worldmodel:{root}/wm", "sim")
+
+    for shard in ("0/3", "1/3", "2/3"):
+        here = [i for _, i in select_shard(plan("/home/a/wpe"), shard)]
+        assert here == [i for _, i in select_shard(plan("/scratch/job7/wpe"), shard)] and 5 < len(here) < 25
+    store_dir = Path("/scratch/alice/wpe/runs")
+    assert relative_to("worldmodel:/scratch/shared/wm", store_dir) == "worldmodel:/scratch/shared/wm"
+    assert relative_to("worldmodel:/scratch/alice/data/wm", store_dir) == "worldmodel:../../data/wm"

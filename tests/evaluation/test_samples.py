@@ -14,7 +14,7 @@ from flag_policies import expected
 from wpe.data.video import read_video
 from wpe.evaluation.evaluate import ACTIONS, EvalConfig, EvaluationError, evaluate, rollout_file, sample_seed
 from wpe.evaluation.flags import FlagConfig, compute_flags
-from wpe.evaluation.store import SCHEMA_VERSION, EpisodeKey, EpisodeResult, ResultStore, pooled_outcomes
+from wpe.evaluation.store import SCHEMA_VERSION, EpisodeKey, EpisodeResult, ResultStore, StoreError, pooled_outcomes
 from wpe.identity import absolute_from
 from wpe.model.run import read_config
 from wpe.rollout.config import SamplerConfig
@@ -140,6 +140,7 @@ def _version_1(path: Path) -> None:
                 db.execute(f"UPDATE {table} SET {', '.join(f'{c} = ?' for c in cols)} WHERE rowid = ?", (*typed, rowid))
         db.execute("DROP TABLE samples")
         db.execute("DROP TABLE sample_claims")
+        db.execute("DROP TABLE pending_moves")
         db.execute("PRAGMA user_version = 1")
         assert {r[0] for r in db.execute("SELECT name FROM sqlite_master WHERE type = 'table'")} == V1_TABLES
     sqlite3.connect(path).execute("PRAGMA wal_checkpoint(TRUNCATE)").connection.close()
@@ -153,9 +154,9 @@ def test_a_version_1_store_opens_resumes_and_merges(wm, tmp_path):
     _version_1(old)
     with ResultStore(old, readonly=True) as s:
         assert not s.has_samples and s.samples() == [] and len(s.results()) == 2
-    # Read-only readers (flags, merges) take it as it is.
-    with ResultStore(tmp_path / "merged.db") as merged:
-        assert merged.merge([old]) == 2
+    # Read-only readers (flags, compare) take it as it is; a merge asks for it to be upgraded first.
+    with ResultStore(tmp_path / "merged.db") as merged, pytest.raises(StoreError, match="upgrade it first"):
+        merged.merge([old])
     # Opened to write, it becomes today's version and its runs resume: only the new samples run.
     summary = evaluate(_cfg(wm, episodes=1, samples=2), old, progress=False)
     assert (summary.ran, summary.samples) == (2, 2) and _episodes(old) == before
@@ -164,4 +165,4 @@ def test_a_version_1_store_opens_resumes_and_merges(wm, tmp_path):
     assert len(_samples(old)) == 2
     # A merge carries the samples along.
     with ResultStore(tmp_path / "merged.db") as merged:
-        assert merged.merge([old]) == 2 and len(merged.samples()) == 2 and len(merged.results()) == 2
+        assert merged.merge([old]) == 4 and len(merged.samples()) == 2 and len(merged.results()) == 2

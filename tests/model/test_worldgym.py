@@ -195,14 +195,19 @@ def test_model_info_on_the_imported_full_size_config_is_the_papers_model(tmp_pat
     assert "parameters        607,928,384 (607.9M)" in out and "211.27 GFLOP per frame (window 20)" in out
 
 
-@pytest.mark.parametrize("guidance", [1.0, 3.0])
-def test_on_an_imported_run_cached_batched_rollouts_equal_uncached_single_ones(run, guidance):
+@pytest.mark.parametrize("guidance, solver", [(1.0, "ddim"), (3.0, "ddim"), (1.0, "dpm2m"), (3.0, "dpm2m")])
+def test_on_an_imported_run_cached_batched_rollouts_equal_uncached_single_ones(run, guidance, solver):
+    """With the exact 10-step sampler and with the few-step solver (4 steps) alike."""
     wm = load_world_model(run)
     g = torch.Generator().manual_seed(7)
     starts, actions = torch.randn(3, 2, 16, 8, 8, generator=g), torch.randn(3, 9, 10, generator=g)
 
     def roll(batch: list[int], use_cache: bool) -> dict[int, torch.Tensor]:
-        config = SamplerConfig(context=4, horizon=2, precision="fp32", use_cache=use_cache, action_guidance=guidance)
+        steps = {"ddim": 10, "dpm2m": 4}[solver]
+        config = SamplerConfig(
+            context=4, horizon=2, precision="fp32", use_cache=use_cache, action_guidance=guidance, solver=solver,
+            ddim_steps=steps,
+        )  # fmt: skip
         rollouts = Rollouts(WindowSampler.for_world_model(wm, config), 3)
         for i in batch:
             rollouts.reset(i, starts[i], actions[i, :2], seed=100 + i)

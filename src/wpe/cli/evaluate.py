@@ -130,8 +130,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     r.set_defaults(func=run_rescore)
 
     m = sub.add_parser("merge-results", help="merge shard stores into one (idempotent)")
-    m.add_argument("--into", required=True, help="the store to merge into")
-    m.add_argument("sources", nargs="+", help="shard stores")
+    m.add_argument("--into", required=True, help="the store to merge into (alone: upgrades a store of an older schema)")
+    m.add_argument("sources", nargs="*", help="shard stores")
     m.set_defaults(func=run_merge)
 
 

@@ -56,6 +56,7 @@ from wpe.evaluation.store import (  # the rollout files' layout is the store's; 
     rollout_file,
     select_shard,
 )
+from wpe.identity import canonical
 from wpe.io import atomic_path
 from wpe.policies.base import RAISED, TIMEOUT, WRONG_SHAPE, Policy, PolicyError, validate_actions
 from wpe.policies.factory import make_policy
@@ -235,16 +236,18 @@ def sample_seed(seed: int, sample: int) -> int:
 
 
 def policy_keys(specs: Iterable[str]) -> dict[str, str]:
-    """Store key -> spec of each policy. Keys are policy identities (specs without client-only
-    options such as ?timeout=, so changing one resumes a run) scrubbed of credentials."""
+    """Store key -> spec of each policy, in order. Keys are policy identities (specs without
+    client-only options such as ?timeout=, so changing one resumes a run) with their paths
+    resolved (`wpe.identity.canonical`), scrubbed of credentials: what `EpisodeKey` holds."""
     from wpe.policies.factory import policy_identity
 
     keys: dict[str, str] = {}
     for spec in specs:
-        key = scrub_spec(policy_identity(spec))
+        key = scrub_spec(canonical(policy_identity(spec)))
         if keys.setdefault(key, spec) != spec:
             raise EvaluationError(
-                f"two policy specs differ only in credentials or client-only options and would share results: {key}"
+                "two policy specs differ only in credentials, client-only options or how they name a file, "
+                f"and would share results: {key}"
             )
     return keys
 

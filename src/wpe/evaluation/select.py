@@ -477,14 +477,12 @@ class StoreArms:
     `evaluate`, which runs only the episodes the store lacks. ``cfg.episodes`` is ignored."""
 
     def __init__(self, store: str | Path, cfg: EvalConfig, progress: bool = False):
-        from wpe.evaluation.evaluate import Evaluator
+        from wpe.evaluation.evaluate import Evaluator, policy_keys
         from wpe.evaluation.store import ResultStore
-        from wpe.policies.factory import policy_identity
-        from wpe.secrets import scrub_spec
 
         self.path, self.cfg, self.progress = Path(store), cfg, progress
         self.specs = tuple(cfg.policies)
-        self.names = tuple(scrub_spec(policy_identity(s)) for s in self.specs)  # as the store keys them
+        self.names = tuple(policy_keys(self.specs))  # as the store keys them
         self.cost = len(cfg.tasks)
         with ResultStore(self.path) as s:  # every spec is checked now, not after other policies' rollouts
             Evaluator(cfg, s, progress=False).close()

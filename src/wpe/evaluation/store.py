@@ -23,10 +23,13 @@ specs are stored scrubbed of credentials.
 Keys name runs, rewards and checkpoints by canonical spec (`wpe.identity`): a file is one thing
 however a spec typed its path, so stores written from other directories, or by ``wpe demo`` and a
 hand-run ``wpe evaluate``, pair their episodes. On disk a path is relative to the store's directory
-where they share one below the filesystem's root, so a checkout moved with its stores resumes them.
-Stores of schema 2 or older kept specs as typed (relative to the writer's working directory): the
-first read-write open rewrites their keys and moves their rollout files (`_migrate`); read-only,
-their keys are read as typed, resolved against the working directory.
+where the two lie in one checkout or home (`wpe.identity.relative_to`), so a checkout moved with its
+stores resumes them. Stores of schema 2 or older kept specs as typed (relative to the writer's
+working directory): the first read-write open rewrites their keys and then moves their rollout
+files (`_migrate`; the moves are recorded first, so a kill between the two is finished by the next
+open); read-only, their keys are read as typed, resolved against the working directory, and their
+rollout files other than the video are not found (`rollout_file` names today's layout). A merge
+refuses such a source until it is upgraded (`wpe merge-results --into OLD`).
 
 A store is opened read-write by whatever writes it and read-only (``readonly=True``) by
 whatever only reads it (``compare``, ``report``, merge sources), so a store on read-only media
@@ -35,11 +38,11 @@ or in another user's directory can be read, and reading it changes no file.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import os
 import re
-import shutil
 import socket
 import sqlite3
 import threading
@@ -48,13 +51,13 @@ import urllib.parse
 import uuid
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from contextlib import contextmanager
-from dataclasses import dataclass, field, replace
+from dataclasses import astuple, dataclass, field, replace
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
 from wpe.errors import WpeError
-from wpe.identity import absolute_from, canonical, relative_to
+from wpe.identity import absolute_from, canonical, location_free, map_paths, relative_to
 from wpe.secrets import scrub_spec
 
 # 2 added the samples and sample_claims tables (created on the first read-write open of a version-1
@@ -107,6 +110,7 @@ CREATE TABLE IF NOT EXISTS samples (
     env TEXT NOT NULL, reward TEXT NOT NULL, sample INTEGER NOT NULL CHECK (sample >= 1), {_ROW_COLUMNS},
     UNIQUE ({", ".join(_SAMPLE_KEY)})
 );
+CREATE TABLE IF NOT EXISTS pending_moves (src TEXT NOT NULL, dst TEXT NOT NULL);
 CREATE TABLE IF NOT EXISTS sample_claims (
     run_id TEXT NOT NULL, policy TEXT NOT NULL, task TEXT NOT NULL, seed INTEGER NOT NULL,
     env TEXT NOT NULL, reward TEXT NOT NULL, sample INTEGER NOT NULL,
@@ -224,6 +228,8 @@ class ResultStore:
         self.path = Path(path)
         self.readonly = readonly
         self.as_typed = False  # keys as typed, of a store before schema 3 read read-only
+        self._written: dict[str, str] = {}  # canonical spec -> as written here, and back: few distinct specs
+        self._read: dict[str, str] = {}
         try:
             if readonly:
                 self._db = _connect_readonly(self.path)
@@ -255,9 +261,11 @@ class ResultStore:
             self._db.execute("PRAGMA synchronous=NORMAL")
             with self._db:
                 self._db.executescript(_SCHEMA)
-                if 0 < version < 3:
+            with self._tx(immediate=True):  # another writer may be migrating: it goes first, once
+                if 0 < self._db.execute("PRAGMA user_version").fetchone()[0] < 3:
                     self._migrate()
                 self._db.execute(f"PRAGMA user_version = {SCHEMA_VERSION}")
+            self._finish_moves()
         except StoreError:
             self._db.close()
             raise
@@ -273,11 +281,15 @@ class ResultStore:
 
     def written(self, spec: str) -> str:
         """A canonical spec as this store writes it (`wpe.identity.relative_to`)."""
-        return spec if self.as_typed else relative_to(spec, self.path.parent)
+        if spec not in self._written:
+            self._written[spec] = spec if self.as_typed else relative_to(spec, self.path.parent)
+        return self._written[spec]
 
     def _in(self, spec: str) -> str:
         """The canonical form of a spec this store wrote."""
-        return canonical(spec) if self.as_typed else absolute_from(spec, self.path.parent)
+        if spec not in self._read:
+            self._read[spec] = canonical(spec) if self.as_typed else absolute_from(spec, self.path.parent)
+        return self._read[spec]
 
     def _key(self, row: sqlite3.Row) -> EpisodeKey:
         """The key of a row that has the key's columns (`_KEY`)."""
@@ -297,38 +309,45 @@ class ResultStore:
 
     def _migrate(self) -> None:
         """Rewrite a store of schema 2 or older to schema 3 (in the open transaction): each key's
-        specs as typed (resolved against the working directory, as their writer resolved them)
-        become canonical and relative to the store; rows that thereby fall on one key merge as
-        `record` merges them (an ok row over an error); the rollout files move to their keys' new
-        directories (`rollout_dir`)."""
+        specs as typed become canonical (`_locate`: its writer's working directory is not known)
+        and relative to the store; rows that thereby fall on one key merge as `record` merges them
+        (an ok row over an error); the moves of the rollout files to their keys' new directories
+        (`rollout_dir`) are recorded, for `_finish_moves` after the commit."""
         root, moves = self.path.parent, {}
+        typed: dict[str, str] = {}  # spec as typed -> canonical
         for table in ("plan", "settings", "claims", "sample_claims", "episodes", "samples"):
             rows = [dict(r) for r in self._db.execute(f"SELECT * FROM {table}")]
             self._db.execute(f"DELETE FROM {table}")
             for r in rows:
                 r.pop("id", None)
-                typed = dict(r)
+                was = dict(r)
                 for c in set(_SPECS) & set(r):
-                    spec = canonical(r[c])
-                    r[c] = relative_to(spec if c == "env" else scrub_spec(spec), root)
+                    if r[c] not in typed:
+                        typed[r[c]] = map_paths(r[c].strip(), lambda p: _locate(p, root))
+                    r[c] = relative_to(typed[r[c]] if c == "env" else scrub_spec(typed[r[c]]), root)
                 if "video" in r:
-                    old, new = (
-                        rollout_dir(typed["run_id"], typed["env"], typed["policy"]),
-                        rollout_dir(r["run_id"], r["env"], r["policy"]),
-                    )
+                    old = rollout_dir(was["run_id"], was["env"], was["policy"])
+                    new = rollout_dir(r["run_id"], r["env"], r["policy"])
                     moves[old] = new
                     if r["video"] and Path(r["video"]).parts[1:4] == old.parts:
                         parts = Path(r["video"]).parts
                         r["video"] = str(Path(parts[0], new, *parts[4:]))
-                values = f"({', '.join(r)}) VALUES ({', '.join('?' * len(r))})"
+                values = f"VALUES ({', '.join('?' * len(r))})"
                 if table in ("episodes", "samples"):
                     upsert = _UPSERT if table == "episodes" else _UPSERT_SAMPLE
-                    self._db.execute(upsert.format(source=f"VALUES ({', '.join('?' * len(r))})"), tuple(r.values()))
+                    self._db.execute(upsert.format(source=values), tuple(r.values()))
                 else:
-                    self._db.execute(f"INSERT OR IGNORE INTO {table} {values}", tuple(r.values()))
-        for old, new in moves.items():
-            for kind in ROLLOUT_KINDS if old != new else ():
-                _move_tree(root / kind / old, root / kind / new)
+                    self._db.execute(f"INSERT OR IGNORE INTO {table} ({', '.join(r)}) {values}", tuple(r.values()))
+        planned = [(str(Path(k, a)), str(Path(k, b))) for a, b in moves.items() if a != b for k in ROLLOUT_KINDS]
+        self._db.executemany("INSERT INTO pending_moves VALUES (?, ?)", planned)
+
+    def _finish_moves(self) -> None:
+        """Move the rollout files a migration recorded (after its commit: a kill before this
+        leaves the moves for the next read-write open)."""
+        for src, dst in self._db.execute("SELECT src, dst FROM pending_moves").fetchall():
+            _move_tree(self.path.parent / src, self.path.parent / dst)
+            with self._tx():
+                self._db.execute("DELETE FROM pending_moves WHERE src = ? AND dst = ?", (src, dst))
 
     @contextmanager
     def _tx(self, immediate: bool = False) -> Iterator[None]:
@@ -626,6 +645,11 @@ class ResultStore:
             if not src.is_file():
                 raise StoreError(f"{src}: no such results store")
             with ResultStore(src, readonly=True) as source, self._tx():  # checks it is a store of a schema we read
+                if source.as_typed:
+                    raise StoreError(
+                        f"{src}: a store from before canonical keys (schema < 3); upgrade it first with "
+                        f"`wpe merge-results --into {src}` (rewrites its keys and moves its rollout files)"
+                    )
                 plan = source._db.execute("SELECT * FROM plan").fetchall()
                 self._db.executemany(
                     "INSERT OR IGNORE INTO plan VALUES (?, ?, ?, ?, ?, ?, ?)",
@@ -675,8 +699,22 @@ def rollout_file(key: EpisodeKey, sample: int, kind: str, root: Path) -> Path:
     return Path(kind, where, key.task, f"seed{key.seed}{suffix}{ext}")
 
 
+def _locate(path: str, root: Path) -> str:
+    """The file a path typed before schema 3 named: relative to the working directory its writer
+    ran in, which is unknown; the first of the working directory, the store's directory and its
+    ancestors where it exists, else the working directory's."""
+    p = Path(path).expanduser()
+    if p.is_absolute():
+        return str(p.resolve())
+    for base in (Path.cwd(), root, *root.resolve().parents):
+        if (base / p).exists():
+            return str((base / p).resolve())
+    return str((Path.cwd() / p).resolve())
+
+
 def _move_tree(src: Path, dst: Path) -> None:
-    """Move the files under ``src`` to the same places under ``dst``, keeping any already there."""
+    """Move the files under ``src`` to the same places under ``dst``. A file whose place is taken
+    stays where it is (nothing is deleted); emptied directories go."""
     if not src.is_dir():
         return
     for f in sorted(p for p in src.rglob("*") if p.is_file()):
@@ -684,7 +722,9 @@ def _move_tree(src: Path, dst: Path) -> None:
         if not target.exists():
             target.parent.mkdir(parents=True, exist_ok=True)
             os.replace(f, target)
-    shutil.rmtree(src, ignore_errors=True)
+    for d in sorted((p for p in src.rglob("*") if p.is_dir()), key=lambda p: len(p.parts), reverse=True) + [src]:
+        with contextlib.suppress(OSError):
+            d.rmdir()
 
 
 def pooled_outcomes(
@@ -793,6 +833,8 @@ def select_shard(entries: Iterable[tuple[EpisodeKey, int]], shard: str) -> Itera
     same split whatever order or subset of the plan it was handed."""
     index, count = parse_shard(shard)
     for key, i in entries:
-        digest = hashlib.sha256(repr(tuple(getattr(key, c) for c in _KEY)).encode()).digest()
+        # Paths cut to their names: shards run from checkouts at other paths split alike.
+        where = tuple(location_free(v) if c in _SPECS else v for c, v in zip(_KEY, astuple(key), strict=True))
+        digest = hashlib.sha256(repr(where).encode()).digest()
         if int.from_bytes(digest[:8], "big") % count == index:
             yield key, i
