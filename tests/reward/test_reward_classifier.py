@@ -287,3 +287,16 @@ def test_bf16_autocast_forward_runs():
     assert out.shape == (2,) and torch.isfinite(out.float()).all()
     with pytest.raises(RewardError, match="multiples of 16 and 8"):
         ClassifierConfig(resolution=40)
+
+
+def test_a_task_with_its_own_threshold_is_judged_at_it(trained):
+    """A task's own threshold decides its videos; tasks without one keep the pooled threshold."""
+    base = ClassifierReward.load(trained[1])
+    meta = {**base.meta, "threshold": 0.0, "task_thresholds": {"reach-left": 1.5}}  # never / always
+    r = ClassifierReward(base.net, meta)
+    video = reach_video(np.random.default_rng(0), end_x=2)
+    left, right = r.judge_many(
+        [video, video], [TASKS["reach-left"], TASKS["reach-right"]], ["reach-left", "reach-right"]
+    )
+    assert (left.success, right.success) == (False, True)
+    assert (left.detail, right.detail) == ({"threshold": 1.5}, {"threshold": 0.0})
