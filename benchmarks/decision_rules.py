@@ -31,7 +31,7 @@ from wpe.evaluation.agreement import agreement
 from wpe.evaluation.evaluate import SIM_REWARD
 from wpe.evaluation.store import ResultStore
 from wpe.io import write_json
-from wpe.reward.classifier import MIN_TASK_CLASS, ClassifierReward, choose_threshold
+from wpe.reward.classifier import ClassifierReward, choose_thresholds
 
 # name -> (validation kinds, one threshold per task, false-alarm cap)
 RULES = {
@@ -74,14 +74,11 @@ def _separation(task: np.ndarray, labels: np.ndarray, probs: np.ndarray) -> dict
 
 
 def thresholds(val: dict[str, tuple], kinds: tuple[str, ...], per_task: bool, cap: float, tasks: list[str]):
+    """Each task's threshold under one rule: the classifier's own choice (`choose_thresholds`) on
+    the validation videos of ``kinds``, or its pooled threshold for every task."""
     t, y, p = (np.concatenate([val[k][i] for k in kinds]) for i in range(3))
-    pooled = choose_threshold(p, y, cap)
-    out = {}
-    for task in tasks:
-        m = t == task
-        enough = min(y[m].sum(), (~y[m]).sum()) >= MIN_TASK_CLASS
-        out[task] = choose_threshold(p[m], y[m], cap) if per_task and enough else pooled
-    return out
+    pooled, own = choose_thresholds(p, y, np.array([tasks.index(x) for x in t]), tasks, cap)
+    return {task: own.get(task, pooled) if per_task else pooled for task in tasks}
 
 
 def main() -> None:
