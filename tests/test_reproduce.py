@@ -74,10 +74,10 @@ def test_a_products_dir_keeps_each_finished_stage_and_a_new_work_dir_takes_them(
     assert reproduce(second, tmp_path / "suite", products=products) == tmp_path / "suite"
     assert stand_ins == ["pack"]
     assert fix_recipe(second)["render"] == {"fovy": 25.0, "goal_marker": 0.05}
-    assert (second / "exports" / "world_model_failures" / "made").read_text() == "world_model_failures"
+    assert (second / "exports" / "world_model_bc" / "made").read_text() == "world_model_bc"
 
     # Lost after the first fine-tune: only what the rest needs is remade (the codec's data, say, is not).
-    for name in ("world_model_failures", "reward", "truth"):
+    for name in ("world_model_failures", "world_model_bc", "reward", "truth"):
         path = products / STAGES[name][0]
         shutil.rmtree(path) if path.is_dir() else path.unlink()
     stand_ins.clear()
@@ -87,9 +87,10 @@ def test_a_products_dir_keeps_each_finished_stage_and_a_new_work_dir_takes_them(
         "reward_data",
         "failure_data",
         "world_model_failures",
+        "reward_bc",
+        "world_model_bc",
         "replays",
         "reward_val",
-        "reward_bc",
         "reward",
         "truth",
         "pack",
@@ -193,11 +194,12 @@ def test_reproduce_trains_in_the_precision_its_work_dir_fixed(tmp_path, monkeypa
     monkeypatch.setattr(
         wpe.reward.classifier, "train_classifier", lambda d, o, cfg, **k: seen.setdefault("reward", cfg)
     )
-    stages = ["codec", "world_model", "world_model_tuned", "world_model_failures", "replays", "reward"]
+    stages = ["codec", "world_model", "world_model_tuned", "world_model_failures", "world_model_bc", "replays", "reward"]
     work = tmp_path / "work"
     reproduce(work, tmp_path / "suite", stages)  # auto: bf16 unless this CPU emulates it
     assert {seen["codec"].precision, seen["replay"].precision} == {precision}
-    assert {seen[run].precision for run in ("world_model", "world_model_tuned", "world_model_failures")} == {precision}
+    runs = ("world_model", "world_model_tuned", "world_model_failures", "world_model_bc")
+    assert {seen[run].precision for run in runs} == {precision}
     assert seen["reward"].bf16 == (precision == "bf16")
     other = "fp32" if precision == "bf16" else "bf16"
     with pytest.raises(SuiteError, match=f"in {precision}, not the default render in {other}; use another --work"):

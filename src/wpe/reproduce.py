@@ -13,22 +13,24 @@ world-model training and evaluation also resume inside a stage):
 6. ``world_model_tuned``  the world model fine-tuned on ``data`` + ``reward_data``
 7. ``failure_data`` the expert made to fail (offsets, stalls, drops, random segments; scenes 3000+)
 8. ``world_model_failures``  fine-tuned again, on ``data`` + ``reward_data`` + ``failure_data``
-9. ``replays``      that world model's replays of ``reward_data`` and ``failure_data`` (train split)
-                    under their recorded actions, labelled with the true outcomes
-10. ``reward_val``  the family rolled out on scenes 4000+, which no stage trains on, and that
+9. ``reward_bc``    the family rolled out on scenes 6000+: the policies' successes and near
+                    misses, for the classifier and the last world model to train on (expert-heavy
+                    training sets leave both blind to what the policies do)
+10. ``world_model_bc``  fine-tuned again, on ``data`` + ``reward_data`` + ``failure_data`` +
+                    ``reward_bc``: the world model the suite ships (`FINAL`)
+11. ``replays``     its replays of ``reward_data``, ``failure_data`` and ``reward_bc`` (train
+                    split) under their recorded actions, labelled with the true outcomes
+12. ``reward_val``  the family rolled out on scenes 4000+, which no stage trains on, and that
                     world model's replays of them: the classifier's validation set, videos like
                     those it will judge (rollouts of scenes the world model has not seen)
-11. ``reward_bc``   the family rolled out on scenes 6000+ and their replays: the policies'
-                    successes and near misses, of scenes the world model never saw, for the
-                    classifier to train on (expert-heavy training sets leave it blind to them)
-12. ``reward``      the success classifier, on the true videos and the replays: generated frames
+13. ``reward``      the success classifier, on the true videos and the replays: generated frames
                     in which a failure looks like a success are labelled failures; its
                     early-stopping step, temperature and thresholds are chosen on ``reward_val``
-13. ``truth``       the family's true values in Meta-World on scenes 1000+ (the evaluation scenes)
-14. ``pack``        the shipped directory: the last world model, classifier, policies, true
+14. ``truth``       the family's true values in Meta-World on scenes 1000+ (the evaluation scenes)
+15. ``pack``        the shipped directory: the last world model, classifier, policies, true
                     outcomes and the first seed's true videos
 
-Seven stages make a product that later stages or the pack read: the codec, the three world models
+Eight stages make a product that later stages or the pack read: the codec, the four world models
 (each exported as its bf16 EMA weights, which is what the next fine-tune starts from), the
 policies, the classifier and the truth. A products dir (``--products``, in the repository) keeps
 each one as its stage finishes and gives it to a work dir that lacks it, so a lost machine costs the
@@ -73,7 +75,8 @@ TRUE_SEED, TRUE_EPISODES = 1000, 24
 REWARD_SEED, REWARD_EPISODES = 2000, 4
 FAILURE_SEED, FAILURE_EPISODES = 3000, 4  # per (task, perturbation, noise)
 FAILURE_MODES, FAILURE_NOISE = ("offset", "stall", "drop", "explore"), (0.1, 0.5)
-REPLAYED = ("reward_data", "failure_data")
+REPLAYED = ("reward_data", "failure_data", "reward_bc")
+FINAL = "world_model_bc"  # the last world model: what replays, and what the suite ships
 VAL_SEED, VAL_EPISODES = 4000, 8
 BC_SEED, BC_EPISODES = 6000, 16
 
@@ -280,7 +283,7 @@ def _replays(work: Path, names: tuple[str, ...]) -> None:
     from wpe.rollout.replay import replay_dataset
 
     sampler = SamplerConfig(precision=_recipe(work)["precision"])
-    model = work / EXPORTS / "world_model_failures"
+    model = work / EXPORTS / FINAL
     for name in names:
         replay_dataset(model, work / name, work / "replays" / name, "train", sampler=sampler)
 
@@ -299,7 +302,7 @@ def _reward(work: Path) -> None:
             work / "data",
             work / "failure_data",
             work / "reward_bc",
-            *(work / "replays" / n for n in (*REPLAYED, "reward_bc")),
+            *(work / "replays" / n for n in REPLAYED),
         ],
         work / "reward.safetensors",
         ClassifierConfig(steps=1500, shift=4, bf16=_recipe(work)["precision"] == "bf16"),
@@ -361,7 +364,7 @@ def pack(work: Path, out: Path) -> Path:
     """Write the shipped suite directory from a work dir's products: the last world model, the
     classifier, the policies and the truth."""
     out.mkdir(parents=True, exist_ok=True)
-    shutil.copytree(work / EXPORTS / "world_model_failures", out / "world_model", dirs_exist_ok=True)
+    shutil.copytree(work / EXPORTS / FINAL, out / "world_model", dirs_exist_ok=True)
     shutil.copyfile(work / "reward.safetensors", out / "reward.safetensors")
     shutil.copytree(work / "policies", out / "policies", dirs_exist_ok=True)
     shutil.copytree(work / "truth", out, dirs_exist_ok=True)
@@ -409,32 +412,37 @@ STAGES: dict[str, tuple[str, tuple[str, ...], Callable[[Path], None]]] = {
         ("data", "reward_data", "failure_data", "world_model_tuned"),
         lambda w: _fine_tune(w, "world_model_failures", "world_model_tuned", ("data", "reward_data", "failure_data")),
     ),
+    "reward_bc": (
+        "reward_bc.done",
+        ("policies",),
+        lambda w: _rollouts(w, "reward_bc", BC_SEED, BC_EPISODES, str(w / "reward_bc")),
+    ),
+    FINAL: (
+        f"{EXPORTS}/{FINAL}",
+        ("data", "reward_data", "failure_data", "reward_bc", "world_model_failures"),
+        lambda w: _fine_tune(w, FINAL, "world_model_failures", ("data", "reward_data", "failure_data", "reward_bc")),
+    ),
     "replays": (
         "replays.done",
-        ("reward_data", "failure_data", "world_model_failures"),
+        (*REPLAYED, FINAL),
         lambda w: _replays(w, REPLAYED),
     ),
     "reward_val": (
         "reward_val.done",
-        ("policies", "world_model_failures"),
+        ("policies", FINAL),
         lambda w: _rollouts_and_replays(w, "reward_val", VAL_SEED, VAL_EPISODES),
-    ),
-    "reward_bc": (
-        "reward_bc.done",
-        ("policies", "world_model_failures"),
-        lambda w: _rollouts_and_replays(w, "reward_bc", BC_SEED, BC_EPISODES),
     ),
     "reward": (
         "reward.safetensors",
-        ("reward_data", "data", "failure_data", "replays", "reward_val", "reward_bc"),
+        ("reward_data", "data", "failure_data", "reward_bc", "replays", "reward_val"),
         _reward,
     ),
     "truth": ("truth", ("policies",), _truth),
 }
 # The stages whose product later stages or the pack read, which a products dir keeps (the others
 # make data sets, deterministic per seed, that are re-made where they are needed).
-PRODUCTS = ("codec", "world_model", "policies", "world_model_tuned", "world_model_failures", "reward", "truth")
-PACKED = ("world_model_failures", "reward", "policies", "truth")  # what `pack` reads
+PRODUCTS = ("codec", "world_model", "policies", "world_model_tuned", "world_model_failures", FINAL, "reward", "truth")
+PACKED = (FINAL, "reward", "policies", "truth")  # what `pack` reads
 
 
 def _copy(src: Path, dst: Path) -> None:
