@@ -14,6 +14,7 @@ from wpe.cli import (
     demo,
     evaluate,
     fidelity,
+    improve,
     play,
     policy,
     report,
@@ -25,7 +26,9 @@ from wpe.cli import (
 from wpe.errors import WpeError
 from wpe.secrets import scrub_spec
 
-COMMANDS = [demo, data, collect, train, worldgym, reward, evaluate, calibrate, select, policy, fidelity, report, play]
+COMMANDS = [
+    demo, data, collect, train, worldgym, reward, evaluate, calibrate, select, improve, policy, fidelity, report, play,
+]  # fmt: skip
 
 
 def build_parser() -> argparse.ArgumentParser:

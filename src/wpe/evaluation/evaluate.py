@@ -401,10 +401,7 @@ class Evaluator:
             obs = np.stack([self._starts.frame(task, i, data.height, data.width) for i in episodes])
             instructions = [_instruction(task, i, self._starts) for i in episodes]
         else:  # the simulator's first frames: one sim renders them all
-            sim = self._sim(task, 1)
-            starts = [sim.reset(seed=[s]) for s in seeds]
-            obs = np.concatenate([o for o, _ in starts])
-            instructions = list(np.concatenate([i["instruction"] for _, i in starts]))
+            obs, instructions = self._sim(task, 1).first_frames(seeds)
         env = WorldModelEnv(self._wm, len(seeds), max_steps=self.cfg.max_steps, sampler=self.cfg.sampler)
         noise = [sample_seed(s, sample) for s in seeds]
         obs, info = env.reset(seed=noise, options={"frames": obs, "instruction": instructions})

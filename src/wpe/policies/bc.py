@@ -271,7 +271,8 @@ def _lr_factor(cfg: BCConfig, step: int) -> float:
     return 0.5 * (1 + math.cos(math.pi * step / cfg.steps)) if cfg.schedule == "cosine" else 1.0
 
 
-def _save(out: Path, name: str, net: BCNet, meta: dict[str, Any]) -> None:
+def save_checkpoint(out: Path, name: str, net: BCNet, meta: dict[str, Any]) -> None:
+    """Write OUT/NAME.safetensors (weights, ``meta`` embedded) atomically, and its readable .json."""
     path = out / f"{name}.safetensors"
     with atomic_path(path) as tmp:
         tensors = {k: v.detach().cpu().contiguous() for k, v in net.state_dict().items()}
@@ -354,7 +355,7 @@ def _train(data: str | Path, out: Path, cfg: BCConfig, progress: bool) -> list[d
                 }
                 for name in names:
                     saved.append({**meta, "name": name})
-                    _save(out, name, net, saved[-1])
+                    save_checkpoint(out, name, net, saved[-1])
                 losses = []
     return saved
 
@@ -443,8 +444,9 @@ class BCPolicy(Policy):
     def reset(self, instruction: str, seed: int | None = None) -> None:
         self.task_id(instruction)  # an unknown task fails at the episode's start, not at its first step
 
-    def act(self, frames: np.ndarray, instruction: str, state: np.ndarray | None = None) -> np.ndarray:
-        task = self.task_id(instruction)
+    def inputs(self, frames: np.ndarray) -> torch.Tensor:
+        """The network's input for one observation history: uint8 (history, 3, H, W) on the policy's
+        device, at the checkpoint's resolution (`act`; batches of them train `wpe improve`'s policies)."""
         f = np.asarray(frames)
         if f.ndim != 4 or f.shape[0] == 0 or f.shape[-1] != 3 or f.dtype != np.uint8:
             raise PolicyError(
@@ -456,10 +458,19 @@ class BCPolicy(Policy):
         if x.shape[-2:] != self.resolution:
             # Rounded back to whole pixel values, as the training frames were.
             x = F.interpolate(x.float(), size=self.resolution, mode="bilinear", antialias=True, align_corners=False)
-            x = x.round().clamp(0, 255)
+            x = x.round().clamp(0, 255).to(torch.uint8)
+        return x
+
+    def to_actions(self, normalised: np.ndarray) -> np.ndarray:
+        """Raw actions from the network's normalised ones (any leading shape), clipped to the data's range."""
+        return np.clip(normalised * self._std + self._mean, self._low, self._high).astype(np.float32)
+
+    def act(self, frames: np.ndarray, instruction: str, state: np.ndarray | None = None) -> np.ndarray:
+        task = self.task_id(instruction)
+        x = self.inputs(frames)
         with torch.no_grad():
             y = self.net(x[None], torch.tensor([task], device=self.device))[0].float().cpu().numpy()
-        return np.clip(y * self._std + self._mean, self._low, self._high).astype(np.float32)
+        return self.to_actions(y)
 
 
 def build(spec: str, path: str, opts: dict[str, Any], ctx: dict[str, Any]) -> BCPolicy:

@@ -34,6 +34,9 @@ class GridWorldConfig:
     square: int = 8  # square side, pixels; the target sits on a grid of cells this size
     max_speed: float = 4.0  # pixels per step at |action| = 1
     max_steps: int = 50
+    # A fixed target cell (column, row) instead of one drawn per seed: with (last, last) the constant
+    # action (1, 1) is optimal from every start (the frame's edge stops the square on the cell).
+    target: tuple[int, int] | None = None
 
     def __post_init__(self) -> None:
         if not 1 <= self.n_squares <= len(PALETTE):
@@ -42,6 +45,9 @@ class GridWorldConfig:
             raise ValueError(f"need 0 < square < size, got square={self.square}, size={self.size}")
         if self.max_speed <= 0:
             raise ValueError(f"max_speed must be positive, got {self.max_speed}")
+        cells = self.size // self.square
+        if self.target is not None and not all(0 <= int(c) < cells for c in self.target):
+            raise ValueError(f"target must be a cell (column, row) in [0, {cells}), got {self.target}")
 
 
 class GridWorld:
@@ -73,6 +79,8 @@ class GridWorld:
         rng = np.random.default_rng(seed)
         cells = c.size // c.square
         self._target = rng.integers(0, cells, size=2) * c.square
+        if c.target is not None:
+            self._target = np.array(c.target, dtype=np.int64) * c.square
         # Resample until square 0 does not start on the target, so success takes some motion.
         while True:
             self._pos = rng.integers(0, c.size - c.square + 1, size=(c.n_squares, 2))
