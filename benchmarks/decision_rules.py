@@ -31,30 +31,37 @@ from wpe.evaluation.agreement import agreement
 from wpe.evaluation.evaluate import SIM_REWARD
 from wpe.evaluation.store import ResultStore
 from wpe.io import write_json
-from wpe.reward.classifier import ClassifierReward, choose_thresholds
+from wpe.reward.classifier import ClassifierReward, choose_thresholds, source_episode
 
-# name -> (validation kinds, one threshold per task, false-alarm cap)
+# name -> (validation kinds, thresholds: "pooled" for all tasks, "own" per task, "crossfit" per task
+# where cross-fitting says it beats the pooled one; false-alarm cap)
 RULES = {
-    "one threshold for all tasks, true + replays, FPR <= 0.1": (("true", "replays"), False, 0.1),
-    "per task, true + replays, FPR <= 0.1 (the recipe's)": (("true", "replays"), True, 0.1),
-    "per task, true videos, FPR <= 0.1": (("true",), True, 0.1),
-    "per task, replays, FPR <= 0.1": (("replays",), True, 0.1),
-    "per task, replays, FPR <= 0.2": (("replays",), True, 0.2),
-    "per task, true + replays, no cap": (("true", "replays"), True, 1.0),
+    "one threshold for all tasks, true + replays, FPR <= 0.1": (("true", "replays"), "pooled", 0.1),
+    "per task, true + replays, FPR <= 0.1": (("true", "replays"), "own", 0.1),
+    "per task where cross-fitting favours it, true + replays, FPR <= 0.1 (the recipe's)": (
+        ("true", "replays"),
+        "crossfit",
+        0.1,
+    ),
+    "per task, true videos, FPR <= 0.1": (("true",), "own", 0.1),
+    "per task, replays, FPR <= 0.1": (("replays",), "own", 0.1),
+    "per task, replays, FPR <= 0.2": (("replays",), "own", 0.2),
+    "per task, true + replays, no cap": (("true", "replays"), "own", 1.0),
 }
 
 
-def scores(reward: ClassifierReward, path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(task, label, probability) of every labelled episode of a dataset."""
+def scores(reward: ClassifierReward, path: Path) -> tuple[np.ndarray, ...]:
+    """(task, label, probability, source episode) of every labelled episode of a dataset."""
     ds = open_datasets([path], match=())
-    tasks, labels, probs = [], [], []
+    tasks, labels, probs, groups = [], [], [], []
     for rec in (r for r in ds.records() if r.success is not None):
         ep = ds.load(rec.episode_id)
         (verdict,) = reward.judge_many([ep.frames], [ep.instruction], [ep.task])
         tasks.append(ep.task)
         labels.append(bool(rec.success))
         probs.append(verdict.score)
-    return np.array(tasks), np.array(labels), np.array(probs)
+        groups.append(source_episode(rec.episode_id))
+    return np.array(tasks), np.array(labels), np.array(probs), np.array(groups)
 
 
 def _num(x: float) -> float | None:
@@ -73,12 +80,14 @@ def _separation(task: np.ndarray, labels: np.ndarray, probs: np.ndarray) -> dict
     return {"successes": int(labels[task].sum()), "videos": int(task.sum()), "auroc": auroc(labels[task], probs[task])}
 
 
-def thresholds(val: dict[str, tuple], kinds: tuple[str, ...], per_task: bool, cap: float, tasks: list[str]):
-    """Each task's threshold under one rule: the classifier's own choice (`choose_thresholds`) on
-    the validation videos of ``kinds``, or its pooled threshold for every task."""
-    t, y, p = (np.concatenate([val[k][i] for k in kinds]) for i in range(3))
-    pooled, own = choose_thresholds(p, y, np.array([tasks.index(x) for x in t]), tasks, cap)
-    return {task: own.get(task, pooled) if per_task else pooled for task in tasks}
+def thresholds(val: dict[str, tuple], kinds: tuple[str, ...], which: str, cap: float, tasks: list[str]):
+    """Each task's threshold under one rule, the classifier's own choice (`choose_thresholds`) on
+    the validation videos of ``kinds``: its pooled threshold for every task, or each task's own
+    (every one, or those cross-fitting favours)."""
+    t, y, p, g = (np.concatenate([val[k][i] for k in kinds]) for i in range(4))
+    ids = np.array([tasks.index(x) for x in t])
+    pooled, own = choose_thresholds(p, y, ids, tasks, cap, list(g) if which == "crossfit" else None)
+    return {task: pooled if which == "pooled" else own.get(task, pooled) for task in tasks}
 
 
 def main() -> None:
@@ -93,7 +102,7 @@ def main() -> None:
     reward = ClassifierReward.load(args.reward, "cpu")
     tasks = list(reward.meta["tasks"])
     val = {"true": scores(reward, Path(args.true_val)), "replays": scores(reward, Path(args.replay_val))}
-    separation = {kind: {t: _separation(tk == t, y, p) for t in tasks} for kind, (tk, y, p) in val.items()}
+    separation = {kind: {t: _separation(tk == t, y, p) for t in tasks} for kind, (tk, y, p, _) in val.items()}
     for kind, per_task in separation.items():
         print(
             f"AUROC on {kind}: "
@@ -108,8 +117,8 @@ def main() -> None:
     if {r.key.reward for r in rows} != {f"classifier:{Path(args.reward).resolve()}"}:
         raise SystemExit(f"{args.store}: its world-model episodes were not all judged by {args.reward}")
     results = {}
-    for name, (kinds, per_task, cap) in RULES.items():
-        cut = thresholds(val, kinds, per_task, cap, tasks)
+    for name, (kinds, which, cap) in RULES.items():
+        cut = thresholds(val, kinds, which, cap, tasks)
         wpe: dict[tuple[str, str], list[float]] = {}
         for r in rows:
             wpe.setdefault((r.key.policy, r.key.task), []).append(float(r.score >= cut[r.key.task]))

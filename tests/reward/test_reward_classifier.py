@@ -275,6 +275,10 @@ def test_each_task_with_enough_validation_videos_gets_its_own_threshold():
     b = ids == 1
     in_sample = rates(probs[b] >= own["b"], labels[b])
     assert fitted["b"]["tpr"] - fitted["b"]["fpr"] < in_sample["tpr"] - in_sample["fpr"]
+    # Given the source episodes, a task keeps its own threshold only where cross-fitting says it
+    # beats the pooled one: the separable task keeps it, the one of noise falls back to the pooled.
+    pooled_g, own_g = choose_thresholds(probs, labels, ids, ["a", "b"], max_fpr=0.1, groups=groups)
+    assert pooled_g == pooled and own_g == {"a": own["a"]}
 
 
 def test_bf16_autocast_forward_runs():

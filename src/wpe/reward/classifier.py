@@ -59,7 +59,8 @@ META_KEY = "wpe_config"
 _PART_PREFIX = re.compile(r"^\d+:")  # `ConcatDataset` episode ids: "PART:ID"
 THRESHOLD_RULE = (
     "max validation balanced accuracy s.t. validation FPR <= max_fpr; ties -> higher threshold; "
-    "per task with >= MIN_TASK_CLASS validation successes and failures, else pooled"
+    "per task with >= MIN_TASK_CLASS validation successes and failures where, cross-fitted over source "
+    "episodes, its balanced accuracy beats the pooled threshold's, else pooled"
 )
 MIN_TASK_CLASS = 5  # fewer validation successes (or failures) of a task than this: its threshold is the pooled one
 
@@ -177,17 +178,43 @@ def choose_threshold(probs: np.ndarray, labels: np.ndarray, max_fpr: float) -> f
     return best_t
 
 
+def _balanced(pred: np.ndarray, labels: np.ndarray) -> float:
+    r = rates(pred, labels)
+    return ((r["tpr"] or 0.0) + 1 - r["fpr"]) / 2
+
+
 def choose_thresholds(
-    probs: np.ndarray, labels: np.ndarray, task_ids: np.ndarray, tasks: Sequence[str], max_fpr: float
+    probs: np.ndarray,
+    labels: np.ndarray,
+    task_ids: np.ndarray,
+    tasks: Sequence[str],
+    max_fpr: float,
+    groups: Sequence[str] | None = None,
+    seed: int = 0,
 ) -> tuple[float, dict[str, float]]:
     """The pooled threshold and, for each task with at least ``MIN_TASK_CLASS`` validation successes
-    and failures, its own (THRESHOLD_RULE)."""
+    and failures, its own (THRESHOLD_RULE). With ``groups`` (each video's source episode), a task
+    keeps its own only where, cross-fitted (`crossfit_predictions`), it decides that task's videos
+    at a higher balanced accuracy than the pooled threshold does: a cut chosen on a few dozen videos
+    of one task can fit their luck, which the pooled one, chosen on all, is less prone to."""
     pooled = choose_threshold(probs, labels, max_fpr)
     own = {}
     for i, task in enumerate(tasks):
         m = task_ids == i
         if min(labels[m].sum(), (~labels[m]).sum()) >= MIN_TASK_CLASS:
             own[task] = choose_threshold(probs[m], labels[m], max_fpr)
+    if (
+        groups is not None
+        and own
+        and (fitted := crossfit_predictions(probs, labels, task_ids, groups, tasks, max_fpr, seed))
+    ):
+        by_own, by_pooled = fitted
+        masks = {task: task_ids == i for i, task in enumerate(tasks)}
+        own = {
+            t: v
+            for t, v in own.items()
+            if _balanced(by_own[masks[t]], labels[masks[t]]) > _balanced(by_pooled[masks[t]], labels[masks[t]])
+        }
     return pooled, own
 
 
@@ -196,14 +223,14 @@ def _decide(probs: np.ndarray, task_ids: np.ndarray, tasks: Sequence[str], poole
     return probs >= cut
 
 
-def crossfit_task_rates(
+def crossfit_predictions(
     probs: np.ndarray, labels: np.ndarray, task_ids: np.ndarray, groups: Sequence[str], tasks: Sequence[str],
     max_fpr: float, seed: int,
-) -> dict[str, dict]:  # fmt: skip
-    """`task_rates` of validation videos judged at thresholds chosen without them: the source
-    episodes (``groups``: a true video and its replays together) are split in two halves, stratified
-    by task and label, and each half is judged at `choose_thresholds` of the other. Empty when
-    there are not two halves to split."""
+) -> tuple[np.ndarray, np.ndarray] | None:  # fmt: skip
+    """Validation videos judged at thresholds chosen without them: the source episodes (``groups``:
+    a true video and its replays together) are split in two halves, stratified by task and label,
+    and each half is judged at `choose_thresholds` of the other, under each task's own threshold and
+    under the pooled one. None when there are not two halves to split."""
     rng = np.random.default_rng(seed)
     half: dict[str, int] = {}
     for key in sorted({(int(t), bool(y)) for t, y in zip(task_ids, labels, strict=True)}):
@@ -211,13 +238,28 @@ def crossfit_task_rates(
         half |= {g: i % 2 for i, g in enumerate(rng.permutation(ids).tolist())}
     fold = np.array([half[g] for g in groups], dtype=int)
     if not (fold == 0).any() or not (fold == 1).any():  # a single source episode: nothing to fit on
-        return {}
-    pred = np.zeros_like(labels)
+        return None
+    by_own, by_pooled = np.zeros_like(labels), np.zeros_like(labels)
     for f in (0, 1):
         fit, judged = fold != f, fold == f
         pooled, own = choose_thresholds(probs[fit], labels[fit], task_ids[fit], tasks, max_fpr)
-        pred[judged] = _decide(probs[judged], task_ids[judged], tasks, pooled, own)
-    return task_rates(pred, labels, task_ids, tasks)
+        by_own[judged] = _decide(probs[judged], task_ids[judged], tasks, pooled, own)
+        by_pooled[judged] = probs[judged] >= pooled
+    return by_own, by_pooled
+
+
+def crossfit_task_rates(
+    probs: np.ndarray, labels: np.ndarray, task_ids: np.ndarray, groups: Sequence[str], tasks: Sequence[str],
+    max_fpr: float, seed: int,
+) -> dict[str, dict]:  # fmt: skip
+    """`task_rates` of the cross-fitted decisions (`crossfit_predictions`) at the thresholds this
+    rule keeps: each task's own where it has one, else the pooled; empty when nothing can be split."""
+    fitted = crossfit_predictions(probs, labels, task_ids, groups, tasks, max_fpr, seed)
+    if fitted is None:
+        return {}
+    _, own = choose_thresholds(probs, labels, task_ids, tasks, max_fpr, groups, seed)
+    keep = np.array([tasks[i] in own for i in task_ids], dtype=bool)
+    return task_rates(np.where(keep, fitted[0], fitted[1]), labels, task_ids, tasks)
 
 
 def task_key(task: str, instruction: str) -> str:
@@ -351,12 +393,12 @@ def _train(
     temperature = fit_temperature(lv, labels)
     probs = 1 / (1 + np.exp(-lv / temperature))
     tasks, task_ids = list(vocab), tv.numpy()
-    threshold, own = choose_thresholds(probs, labels, task_ids, tasks, cfg.max_fpr)
+    groups = [source_episode(r.episode_id) for r in val]
+    threshold, own = choose_thresholds(probs, labels, task_ids, tasks, cfg.max_fpr, groups, cfg.seed)
     pred = _decide(probs, task_ids, tasks, threshold, own)
     validation = {"episodes": len(val), "positives": int(labels.sum()), "loss": best_loss, "best_step": best_step}
     validation.update(rates(pred, labels))
     validation["per_task"] = task_rates(pred, labels, task_ids, tasks)
-    groups = [source_episode(r.episode_id) for r in val]
     validation["per_task_crossfit"] = crossfit_task_rates(probs, labels, task_ids, groups, tasks, cfg.max_fpr, cfg.seed)
     meta = {
         "format": FORMAT,
