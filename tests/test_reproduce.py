@@ -194,7 +194,15 @@ def test_reproduce_trains_in_the_precision_its_work_dir_fixed(tmp_path, monkeypa
     monkeypatch.setattr(
         wpe.reward.classifier, "train_classifier", lambda d, o, cfg, **k: seen.setdefault("reward", cfg)
     )
-    stages = ["codec", "world_model", "world_model_tuned", "world_model_failures", "world_model_bc", "replays", "reward"]
+    stages = [
+        "codec",
+        "world_model",
+        "world_model_tuned",
+        "world_model_failures",
+        "world_model_bc",
+        "replays",
+        "reward",
+    ]
     work = tmp_path / "work"
     reproduce(work, tmp_path / "suite", stages)  # auto: bf16 unless this CPU emulates it
     assert {seen["codec"].precision, seen["replay"].precision} == {precision}

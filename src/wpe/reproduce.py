@@ -422,11 +422,7 @@ STAGES: dict[str, tuple[str, tuple[str, ...], Callable[[Path], None]]] = {
         ("data", "reward_data", "failure_data", "reward_bc", "world_model_failures"),
         lambda w: _fine_tune(w, FINAL, "world_model_failures", ("data", "reward_data", "failure_data", "reward_bc")),
     ),
-    "replays": (
-        "replays.done",
-        (*REPLAYED, FINAL),
-        lambda w: _replays(w, REPLAYED),
-    ),
+    "replays": ("replays.done", (*REPLAYED, FINAL), lambda w: _replays(w, REPLAYED)),
     "reward_val": (
         "reward_val.done",
         ("policies", FINAL),

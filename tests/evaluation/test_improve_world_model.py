@@ -24,10 +24,12 @@ def test_improve_in_a_world_model_stores_both_curves(mw_run, tmp_path, capsys):
     ]  # fmt: skip
     assert main(args) == 0
     table = capsys.readouterr().out
-    assert "| update | episodes | train value | true value | lift | exploitability | calibrated |" in table
+    assert "| update | episodes | train value | true value | lift | exploitability | calibrated | flagged" in table
     curves = json.loads((out / CURVES).read_text())
     assert [p["update"] for p in curves["points"]] == [0, 1]
     assert all(p["train"]["n"] == 2 and p["true"]["n"] == 2 for p in curves["points"])
+    # The trust flags of each point's world-model rollouts, which need no true rollout.
+    assert all(set(p["flags"]) == {"margin", "distance"} and 0 <= p["flags"]["margin"] <= 1 for p in curves["points"])
     assert (out / "curves.png").stat().st_size > 0 and any((out / "tensorboard").iterdir())
     # Each point is an evaluation like any other: the world model's and Meta-World's, per checkpoint.
     with ResultStore(out / "results.db", readonly=True) as store:

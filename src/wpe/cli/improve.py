@@ -86,12 +86,13 @@ def _v(x: dict | None) -> str:
 
 
 def format_curves(curves: dict) -> str:
-    head = "| update | episodes | train value | true value | lift | exploitability | calibrated |"
-    lines = [head, "|" + "---|" * 7]
+    columns = ["update", "episodes", "train value", "true value", "lift", "exploitability", "calibrated"]
+    lines = ["| " + " | ".join([*columns, "flagged: margin / distance"]) + " |", "|" + "---|" * 8]
     for i, r in enumerate(curves["points"]):
         mark = " (chosen)" if i == curves["chosen"] else ""
         cells = [_v(r[k]) for k in ("train", "true", "lift", "exploitability", "calibrated")]
-        lines.append(f"| {r['update']}{mark} | {r['episodes']} | " + " | ".join(cells) + " |")
+        flags = " / ".join("-" if r["flags"].get(f) is None else f"{r['flags'][f]:.2f}" for f in ("margin", "distance"))
+        lines.append(f"| {r['update']}{mark} | {r['episodes']} | " + " | ".join(cells) + f" | {flags} |")
     reg = curves["regret"]
     lines.append(f"\nearly-stopping rule: update {curves['chosen_update']}"
                  + (f", regret {reg:.3f} against the best true value reached" if reg is not None else ""))  # fmt: skip

@@ -9,7 +9,8 @@ its reward model) and, where a true simulator is given, per scene in it (``true`
   much of the apparent gain the training arena's errors gave;
 - calibrated: the point's world-model outcomes corrected with its first ``k`` true outcomes
   (PPI++, `wpe.evaluation.calibrate.ppi`), what a user with a handful of real rollouts per
-  checkpoint would know.
+  checkpoint would know;
+- flags: the share of its world-model rollouts that raise each trust flag (`wpe.improve.points`).
 
 The early-stopping rule reads only the calibrated values (so a user without a simulator beyond
 those handful can run it): it keeps the point of the best calibrated value and stops once
@@ -36,6 +37,7 @@ class Point:
     policy: str  # the checkpoint evaluated (a `bc:` spec)
     train: dict[int, float]  # scene seed -> outcome in the training arena
     true: dict[int, float] = field(default_factory=dict)  # scene seed -> outcome in the true simulator
+    flags: dict[str, float | None] = field(default_factory=dict)  # trust flag -> share of its rollouts raising it
 
     def to_dict(self) -> dict:
         return {**asdict(self), "train": {str(k): v for k, v in self.train.items()},
@@ -44,7 +46,7 @@ class Point:
     @classmethod
     def from_dict(cls, d: dict) -> Point:
         return cls(d["update"], d["episodes"], d["policy"], {int(k): v for k, v in d["train"].items()},
-                   {int(k): v for k, v in d["true"].items()})  # fmt: skip
+                   {int(k): v for k, v in d["true"].items()}, d.get("flags", {}))  # fmt: skip
 
 
 def _value(x: dict[int, float]) -> dict[str, float] | None:
@@ -89,7 +91,7 @@ def summarise(points: list[Point], k: int) -> list[dict]:
         out.append({
             "update": p.update, "episodes": p.episodes, "policy": p.policy,
             "train": _value(p.train), "true": _value(p.true), "lift": _paired(p.true, start.true),
-            "gap": gap_now, "exploitability": exploit, "calibrated": calibrated(p, k),
+            "gap": gap_now, "exploitability": exploit, "calibrated": calibrated(p, k), "flags": p.flags,
         })  # fmt: skip
     return out
 

@@ -32,6 +32,7 @@ from wpe.errors import WpeError
 from wpe.improve.arena import Arena
 from wpe.improve.curves import Point, early_stop, regret, summarise
 from wpe.improve.grpo import clipped_objective, group_advantages
+from wpe.improve.points import Outcomes
 from wpe.improve.policy import LOG_STD, GaussianPolicy
 from wpe.improve.rollouts import roll_out
 from wpe.io import atomic_path, write_json
@@ -98,9 +99,8 @@ class ImproveConfig:
         return update == 0 or update % self.eval_every == 0 or update == self.updates
 
 
-# (checkpoint written for the point, update, held-out seeds) -> (training-arena outcomes, true
-# outcomes) by scene seed (`wpe.improve.points`)
-Evaluate = Callable[[Path, int, list[int]], tuple[dict[int, float], dict[int, float]]]
+# (checkpoint written for the point, update, held-out seeds) -> its outcomes (`wpe.improve.points`)
+Evaluate = Callable[[Path, int, list[int]], Outcomes]
 
 
 def _seed(*parts: int) -> int:
@@ -203,8 +203,8 @@ class Trainer:
         cfg = self.cfg
         extra = {"update": self.update, "episodes": self.update * cfg.starts * cfg.group, "config": asdict(cfg)}
         path = self.policy.save(self.out / POLICIES, f"update-{self.update:04d}", extra)
-        train, true = evaluate(path, self.update, cfg.eval_seeds)
-        p = Point(self.update, extra["episodes"], str(path), train, true)
+        o = evaluate(path, self.update, cfg.eval_seeds)
+        p = Point(self.update, extra["episodes"], str(path), o.train, o.true, o.flags)
         self.points.append(p)
         return p
 

@@ -1,16 +1,19 @@
-"""How an evaluation point's outcomes are measured, per held-out scene seed.
+"""How an evaluation point's outcomes are measured, per held-out scene seed, and the trust flags
+of its world-model rollouts.
 
 `StoreEvaluation`: through `wpe evaluate` into a results store (run ``improve``), the point's
 checkpoint a ``bc:`` policy beside every other: once in the training environment with its reward
 and once in the true simulator, so `wpe compare`, `wpe calibrate`, `wpe flags` and the report read
-the curves like any evaluation, and a killed run's finished episodes are kept.
+the curves like any evaluation, and a killed run's finished episodes are kept. Its world-model
+rollouts' trust flags (`wpe.evaluation.flags`: the share that raise the judge-margin and the
+action-distance flags) need no true rollout, so a user without a simulator has them too.
 `ArenaEvaluation`: in process, the mean policy in `Arena` s (the gridworld, which `wpe evaluate`
 does not run).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 from wpe.evaluation.evaluate import EvalConfig, evaluate, sample_seed
@@ -22,6 +25,14 @@ from wpe.improve.rollouts import roll_out
 from wpe.policies.bc import BCPolicy
 
 RUN_ID = "improve"
+FLAGGED = ("margin", "distance")  # the flags a point reports: the ones a single rollout per start has
+
+
+@dataclass
+class Outcomes:
+    train: dict[int, float]  # scene seed -> outcome in the training environment
+    true: dict[int, float] = field(default_factory=dict)  # ... in the true simulator
+    flags: dict[str, float | None] = field(default_factory=dict)  # flag -> share of world-model rollouts raising it
 
 
 @dataclass
@@ -39,10 +50,20 @@ class StoreEvaluation:
             rows = store.results(run_id=self.run_id, env=cfg.env, reward=cfg.reward, policy=canonical(spec))
         return {r.key.seed: float(r.outcome) for r in rows if r.outcome is not None and r.key.seed in set(seeds)}
 
-    def __call__(self, checkpoint: Path, update: int, seeds: list[int]) -> tuple[dict[int, float], dict[int, float]]:
+    def _flags(self, spec: str) -> dict[str, float | None]:
+        from wpe.evaluation.flags import compute_flags
+
+        if not self.train.world_model_run:
+            return {}
+        flags = compute_flags([self.store], self.train.env, self.train.reward, run_id=self.run_id)
+        (cell,) = [c for c in flags.cells if c.policy == canonical(spec)]
+        return {f: cell.raised[f] for f in FLAGGED}
+
+    def __call__(self, checkpoint: Path, update: int, seeds: list[int]) -> Outcomes:
         spec = f"bc:{checkpoint}"
         train = self._outcomes(self.train, spec, seeds)
-        return train, (self._outcomes(self.true, spec, seeds) if self.true else {})
+        true = self._outcomes(self.true, spec, seeds) if self.true else {}
+        return Outcomes(train, true, self._flags(spec))
 
 
 @dataclass
@@ -62,7 +83,7 @@ class ArenaEvaluation:
             out.update(zip(part, arena.judge(env, instructions).tolist()))
         return out
 
-    def __call__(self, checkpoint: Path, update: int, seeds: list[int]) -> tuple[dict[int, float], dict[int, float]]:
+    def __call__(self, checkpoint: Path, update: int, seeds: list[int]) -> Outcomes:
         policy = GaussianPolicy(BCPolicy(checkpoint, self.device), 1.0, learn_std=False)
         train = self.outcomes(self.train, policy, seeds, self.batch)
-        return train, (self.outcomes(self.true, policy, seeds, self.batch) if self.true else {})
+        return Outcomes(train, self.outcomes(self.true, policy, seeds, self.batch) if self.true else {})
