@@ -24,8 +24,10 @@ from pathlib import Path
 SRC = Path(__file__).resolve().parents[1] / "src"
 # Subpackages that must not import wpe.training (all that sampling and evaluation load), and the
 # ones wpe.training must not import.
-WITHOUT_TRAINING = ("wpe.rollout", "wpe.sim", "wpe.evaluation", "wpe.model", "wpe.reward", "wpe.policies", "wpe.data")
-ABOVE_TRAINING = ("wpe.evaluation", "wpe.studies")
+WITHOUT_TRAINING = (
+    "wpe.rollout", "wpe.sim", "wpe.evaluation", "wpe.model", "wpe.reward", "wpe.policies", "wpe.data", "wpe.improve",
+)  # fmt: skip
+ABOVE_TRAINING = ("wpe.evaluation", "wpe.studies", "wpe.improve")
 
 
 @dataclass(frozen=True)
