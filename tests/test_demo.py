@@ -55,10 +55,10 @@ def test_demo_on_a_subset_writes_the_report(tmp_path, capsys, four_gpus):
     assert len(result["cells"]) == 4
     html = (out / "report.html").read_text()
     assert "bc-3000" in html and "<video" in html
-    # The shipped classifier found none of its reach validation successes, and does find button presses.
-    blind = "Tasks the reward cannot judge (its own validation):\n\n- reach-v3: the classifier found 0 of its 12"
+    # The shipped classifier finds a third of its reach validation successes, and most button presses.
+    blind = "Tasks the reward cannot judge (its own validation):\n\n- reach-v3: the classifier found 15 of its 44"
     assert blind in printed and blind in (out / "agreement.md").read_text() and "- button-press-v3" not in printed
-    assert "<li>reach-v3: the classifier found 0 of its 12" in html
+    assert "<li>reach-v3: the classifier found 15 of its 44" in html
     # A user's own evaluation of another checkpoint in the shipped world model, named by the path
     # typed from the checkout where the demo recorded its absolute path, calibrates with the demo's.
     wm, cls = (
@@ -95,18 +95,19 @@ def test_demo_refuses_unknown_names(tmp_path, capsys):
 
 
 def test_the_demo_measures_truth_in_its_world_models_render(tmp_path):
-    """--verify-truth renders Meta-World as the suite's world model saw it (a suite rebuilt with
-    `wpe reproduce --goal-marker`, say), not with the evaluation defaults."""
+    """--verify-truth renders Meta-World as the suite's world model saw it: the shipped suite's
+    goal render (`wpe reproduce --fovy 25 --goal-marker 0.05`), and the evaluation defaults for a
+    model whose data recorded no render options."""
+    shipped = Suite.load()
+    true, _ = demo_configs(shipped, shipped.specs(["random"]), ("reach-v3",))
+    assert (true.fovy, true.goal_marker, true.camera, true.frame_skip) == (25.0, 0.05, "corner2", 4)
     (tmp_path / "world_model").mkdir()
     shutil.copyfile(SUITE_DIR / "suite.json", tmp_path / "suite.json")
     config = json.loads((SUITE_DIR / "world_model" / "config.json").read_text())
-    config["data"]["render"] = {"fovy": 25.0, "goal_marker": 0.05}
+    config["data"]["render"] = {}
     (tmp_path / "world_model" / "config.json").write_text(json.dumps(config))
     suite = Suite.load(tmp_path)
     true, _ = demo_configs(suite, suite.specs(["random"]), ("reach-v3",))
-    assert (true.fovy, true.goal_marker, true.camera, true.frame_skip) == (25.0, 0.05, "corner2", 4)
-    shipped = Suite.load()
-    true, _ = demo_configs(shipped, shipped.specs(["random"]), ("reach-v3",))
     assert (true.fovy, true.goal_marker) == (40.0, None)
 
 

@@ -141,7 +141,8 @@ def test_keys_on_the_page_drive_the_world_model_beside_the_simulator_and_are_sav
     out, seed = tmp_path / "out", 7
     cfg = PlayConfig(run=str(SHIPPED), env="metaworld", task="reach-v3", policy="random:", seed=seed, sampler=FAST,
                      max_steps=200, device="cpu", out=str(out))  # fmt: skip
-    truth = MetaWorldSim(MetaWorldConfig("reach-v3", masks=False)).reset(seed).frame  # scene 7, independently
+    render = json.loads((SHIPPED / "config.json").read_text())["data"]["render"]  # the model's fovy, goal marker
+    truth = MetaWorldSim(MetaWorldConfig("reach-v3", masks=False, **render)).reset(seed).frame  # scene 7, independently
     with Served(cfg) as served:
         k = served.server.session.frame_skip
         page = Page(served.url, tmp_path / "profile")
