@@ -10,17 +10,19 @@ floor that a few-step setting's disagreement is read against.
 Per setting: the world model's time (the episodes' summed ``env_s``: the sampler's share of the
 rollouts, policies and judge left out) and its ratio to the 10-step run's, verdict agreement with
 the 10-step run's verdicts of the same episodes, and the demo's agreement with the truth (pooled
-Pearson, Spearman, MMRV, MAE with their bootstrap intervals).
+Pearson, Spearman, MMRV, MAE with their bootstrap intervals). A setting may name another run of
+the same codec and window, a few-step student (`wpe distill`), as ``SOLVER:STEPS:RUN``: it is judged
+against the suite's 10-step run on the same starts and seeds.
 
     python benchmarks/few_step.py --work runs/few_step --out benchmarks/results/few_step.json \\
-        --setting ddim:5 --setting dpm2m:5 --setting dpm2m:4 --setting dpm2m:3
+        --setting ddim:5 --setting dpm2m:5 --setting dpm2m:4 --setting dpm2m:3 --setting ddim:1:runs/student-1
 """
 
 from __future__ import annotations
 
 import argparse
 import time
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 from machine import machine
@@ -31,21 +33,38 @@ from wpe.evaluation.store import ResultStore
 from wpe.io import write_json
 from wpe.suite import Suite
 
-BASELINE = ("ddim", 10)
+
+@dataclass(frozen=True)
+class Setting:
+    solver: str
+    steps: int
+    run: str | None = None  # another world-model run (a distilled student); None: the suite's
+
+    @property
+    def name(self) -> str:
+        return f"{self.solver}:{self.steps}" + (f":{self.run}" if self.run else "")
+
+    def env(self, suite: Suite) -> str:
+        return f"worldmodel:{Path(self.run).resolve()}" if self.run else suite.env
 
 
-def parse_setting(text: str) -> tuple[str, int]:
-    solver, _, steps = text.partition(":")
-    return solver, int(steps)
+BASELINE = Setting("ddim", 10)
 
 
-def run_setting(suite: Suite, work: Path, solver: str, steps: int, samples: int, workers: int | None) -> dict:
-    """Evaluate the demo's cells with this sampler into work/SOLVER-STEPS/results.db; returns the
-    store's path and the evaluation's wall time (this call's)."""
+def parse_setting(text: str) -> Setting:
+    solver, steps, *run = text.split(":", 2)
+    return Setting(solver, int(steps), run[0] if run else None)
+
+
+def run_setting(suite: Suite, work: Path, setting: Setting, samples: int, workers: int | None) -> dict:
+    """Evaluate the demo's cells with this sampler (and run) into work/SOLVER-STEPS[-RUN]/results.db;
+    returns the store's path and the evaluation's wall time (this call's)."""
     specs = suite.specs(None)
     _, cfg = demo_configs(suite, specs, suite.tasks, workers=workers)
-    cfg = replace(cfg, sampler=replace(cfg.sampler, solver=solver, ddim_steps=steps), samples=samples)
-    store = work / f"{solver}-{steps}" / "results.db"
+    sampler = replace(cfg.sampler, solver=setting.solver, ddim_steps=setting.steps)
+    cfg = replace(cfg, env=setting.env(suite), sampler=sampler, samples=samples)
+    store = work / ("-".join([setting.solver, str(setting.steps)] + ([Path(setting.run).name] if setting.run else [])))
+    store = store / "results.db"
     store.parent.mkdir(parents=True, exist_ok=True)
     with ResultStore(store) as s:
         load_truth(suite, s, specs, suite.tasks)
@@ -53,25 +72,26 @@ def run_setting(suite: Suite, work: Path, solver: str, steps: int, samples: int,
     summary = evaluate(cfg, store, progress=True)
     return {
         "store": store,
+        "env": cfg.env,
         "wall_s": time.perf_counter() - start,
         "ran": summary.ran,
         "precision": cfg.sampler.precision,
     }
 
 
-def verdicts(store: Path, suite: Suite, sample: int = 0) -> dict[tuple, bool | None]:
-    with ResultStore(store, readonly=True) as s:
+def verdicts(run: dict, suite: Suite, sample: int = 0) -> dict[tuple, bool | None]:
+    with ResultStore(run["store"], readonly=True) as s:
         rows = (
-            s.results(env=suite.env, reward=suite.reward)
+            s.results(env=run["env"], reward=suite.reward)
             if sample == 0
-            else s.samples(env=suite.env, reward=suite.reward, sample=sample)
+            else s.samples(env=run["env"], reward=suite.reward, sample=sample)
         )
     return {(r.key.policy, r.key.task, r.key.seed): r.success if r.status == "ok" else None for r in rows}
 
 
-def world_model_seconds(store: Path, suite: Suite) -> float:
-    with ResultStore(store, readonly=True) as s:
-        return sum(r.timings.get("env_s", 0.0) for r in s.results(env=suite.env, reward=suite.reward))
+def world_model_seconds(run: dict, suite: Suite) -> float:
+    with ResultStore(run["store"], readonly=True) as s:
+        return sum(r.timings.get("env_s", 0.0) for r in s.results(env=run["env"], reward=suite.reward))
 
 
 def agree(a: dict, b: dict) -> dict:
@@ -80,9 +100,9 @@ def agree(a: dict, b: dict) -> dict:
     return {"episodes": len(both), "agree": same, "share": same / len(both) if both else None}
 
 
-def truth_agreement(store: Path, suite: Suite) -> dict:
-    with ResultStore(store, readonly=True) as s:
-        wpe = s.outcomes(suite.env, suite.reward, RUN_ID)
+def truth_agreement(run: dict, suite: Suite) -> dict:
+    with ResultStore(run["store"], readonly=True) as s:
+        wpe = s.outcomes(run["env"], suite.reward, RUN_ID)
         true = s.outcomes("metaworld", SIM_REWARD, RUN_ID)
     pooled = agreement(wpe, true).to_dict()["pooled"]
     return {k: pooled[k] for k in ("pearson", "spearman", "mmrv", "mae", "bias") if k in pooled}
@@ -93,30 +113,36 @@ def main() -> None:
     p.add_argument("--suite", default=None, help="suite directory (default: the shipped one)")
     p.add_argument("--work", required=True, help="directory of the settings' stores (resumable)")
     p.add_argument("--out", required=True, help="results JSON")
-    p.add_argument("--setting", action="append", type=parse_setting, default=[], help="SOLVER:STEPS, repeatable")
+    p.add_argument(
+        "--setting",
+        action="append",
+        type=parse_setting,
+        default=[],
+        help="SOLVER:STEPS or SOLVER:STEPS:RUN, repeatable",
+    )
     p.add_argument("--workers", type=int, default=None)
     args = p.parse_args()
     suite = Suite.load(args.suite) if args.suite else Suite.load()
     work = Path(args.work)
-    runs = {BASELINE: run_setting(suite, work, *BASELINE, samples=2, workers=args.workers)}
+    runs = {BASELINE: run_setting(suite, work, BASELINE, samples=2, workers=args.workers)}
     for setting in args.setting:
-        runs[setting] = run_setting(suite, work, *setting, samples=1, workers=args.workers)
-    base = verdicts(runs[BASELINE]["store"], suite)
-    base_s = world_model_seconds(runs[BASELINE]["store"], suite)
+        runs[setting] = run_setting(suite, work, setting, samples=1, workers=args.workers)
+    base = verdicts(runs[BASELINE], suite)
+    base_s = world_model_seconds(runs[BASELINE], suite)
     results = {
-        "noise_floor": agree(base, verdicts(runs[BASELINE]["store"], suite, sample=1)),
+        "noise_floor": agree(base, verdicts(runs[BASELINE], suite, sample=1)),
         "settings": {},
         "machine": machine(),
     }
-    for (solver, steps), run in runs.items():
-        seconds = world_model_seconds(run["store"], suite)
-        results["settings"][f"{solver}:{steps}"] = {
+    for setting, run in runs.items():
+        seconds = world_model_seconds(run, suite)
+        results["settings"][setting.name] = {
             "world_model_s": seconds,
             "speedup": base_s / seconds if seconds else None,
             "wall_s_this_call": run["wall_s"],
             "precision": run["precision"],
-            "verdicts_vs_10_step": agree(base, verdicts(run["store"], suite)),
-            "vs_truth": truth_agreement(run["store"], suite),
+            "verdicts_vs_10_step": agree(base, verdicts(run, suite)),
+            "vs_truth": truth_agreement(run, suite),
         }
     write_json(args.out, results)
     floor = results["noise_floor"]

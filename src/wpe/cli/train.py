@@ -1,4 +1,4 @@
-"""`wpe train-codec`, `wpe train` and `wpe model-info`."""
+"""`wpe train-codec`, `wpe train`, `wpe distill`, `wpe export-run` and `wpe model-info`."""
 
 from __future__ import annotations
 
@@ -9,6 +9,7 @@ from wpe.cli.args import add_device_arg, config_from_args
 from wpe.model.presets import PRESETS, get_preset
 from wpe.training.codec import CodecTrainConfig
 from wpe.training.config import TrainConfig
+from wpe.training.distill import DistillConfig
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -71,6 +72,34 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--init-from", help="fine-tune: start from this run's weights, architecture and action scaling")
     p.set_defaults(func=run_train)
 
+    d = DistillConfig()
+    p = sub.add_parser(
+        "distill",
+        help="a few-step student of a world-model run, trained on the teacher's own rollouts "
+        "(sample it with --ddim-steps STEPS)",
+    )
+    p.add_argument("run", help="the teacher: a world-model run directory")
+    p.add_argument("--steps", type=int, default=d.steps, help="the student's denoising steps (divides --teacher-steps)")
+    p.add_argument("--out", required=True, help="the student's run directory (resumable)")
+    p.add_argument(
+        "--data", required=True, help="dataset whose episodes' first frames and actions the teacher rolls out"
+    )
+    p.add_argument("--teacher-steps", type=int, default=d.teacher_steps)
+    p.add_argument("--context", type=int, default=d.context, help="c of the blocks distilled for")
+    p.add_argument("--horizon", type=int, default=d.horizon, help="h of the blocks distilled for")
+    p.add_argument("--episodes", type=int, default=d.episodes, help="teacher rollouts to train on")
+    p.add_argument("--frames", type=int, default=d.frames, help="world-model frames per teacher rollout")
+    p.add_argument("--split", default=d.split)
+    p.add_argument("--train-steps", type=int, default=d.train_steps)
+    p.add_argument("--batch-size", type=int, default=d.batch_size, help="windows per update")
+    p.add_argument("--lr", type=float, default=d.lr)
+    p.add_argument("--ema-decay", type=float, default=d.ema_decay)
+    p.add_argument("--precision", choices=["bf16", "fp32"], default=d.precision)
+    p.add_argument("--ckpt-every", type=int, default=d.ckpt_every)
+    p.add_argument("--seed", type=int, default=d.seed)
+    add_device_arg(p)
+    p.set_defaults(func=run_distill)
+
     p = sub.add_parser("export-run", help="a world-model run reduced to its sampling weights, to ship or share")
     p.add_argument("--run", required=True, help="run directory")
     p.add_argument("--out", required=True, help="directory to write")
@@ -113,6 +142,17 @@ def run_train(args: argparse.Namespace) -> int:
         validate=FidelityValidation(args.data),
     )
     print(json.dumps(metrics, indent=2))
+    return 0
+
+
+def run_distill(args: argparse.Namespace) -> int:
+    from wpe.training.distill import distill
+
+    summary = distill(args.run, args.data, args.out, config_from_args(DistillConfig, args), device=args.device)
+    print(
+        f"student of {args.run} at {args.out}: {summary['steps']} updates, loss {summary['loss_first']:.4f} -> "
+        f"{summary['loss_last']:.4f}; sample it with --ddim-steps {args.steps}"
+    )
     return 0
 
 

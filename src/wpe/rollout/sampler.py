@@ -125,6 +125,7 @@ class WindowSampler:
         actions: Tensor,
         noise: Tensor | None = None,
         past_kv: KVCache | None = None,
+        trajectory: list[Tensor] | None = None,
     ) -> tuple[Tensor, KVCache | None]:
         """One block: ``context`` (B, u, C, h, w) clean latents with the actions that caused them,
         ``actions`` (B, n, A) for the n new frames; returns the n new latents and the context's
@@ -132,10 +133,12 @@ class WindowSampler:
 
         ``past_kv`` (cache only): k/v of P earlier context frames, rotated to positions 0..P-1,
         that ``context`` follows (the rolling cache); the window is then P + u + n frames.
+        ``trajectory`` (cache only): a list that gets the new frames after every step of the
+        schedule (what a few-step student is distilled from, `wpe.training.distill`).
         """
         cfg = self.config
-        if past_kv is not None and not cfg.use_cache:
-            raise ValueError("past_kv (the rolling cache) needs use_cache")
+        if (past_kv is not None or trajectory is not None) and not cfg.use_cache:
+            raise ValueError("past_kv (the rolling cache) and trajectory need use_cache")
         b, n = actions.shape[:2]
         c = context.shape[1] + (0 if past_kv is None else past_kv.frames)
         if c + n > self.max_frames:
@@ -156,7 +159,7 @@ class WindowSampler:
                 return ddim_sample(model_fn, self.diffusion, x, schedule, cfg.stabilization_t, solver.step)[:, c:], None
             solver = make_solver(cfg.solver, self.diffusion, b, n)
             return self._cached_block(
-                context, context_actions, actions, noise, schedule[:, context.shape[1] :], past_kv, solver
+                context, context_actions, actions, noise, schedule[:, context.shape[1] :], past_kv, solver, trajectory
             )
 
     def _guided(
@@ -190,6 +193,7 @@ class WindowSampler:
         schedule: Tensor,
         past_kv: KVCache | None,
         solver: Solver,
+        trajectory: list[Tensor] | None = None,
     ) -> tuple[Tensor, KVCache]:
         """The solver's steps (DDIM's by default) over the new frames with the context (and finished
         new frames) in the KV cache.
@@ -221,6 +225,8 @@ class WindowSampler:
             t, t_next = schedule[step], schedule[step + 1]
             changing = torch.nonzero(t != t_next).flatten().tolist()
             if not changing:
+                if trajectory is not None:
+                    trajectory.append(x)
                 continue
             lo, hi = cached, changing[-1] + 1
             t_dev = schedule_dev[step].expand(b, n)
@@ -240,6 +246,8 @@ class WindowSampler:
             t_next_dev = schedule_dev[step + 1, lo:hi].expand(b, hi - lo)
             stepped = solver.step(x[:, lo:hi], t_dev[:, lo:hi], t_next_dev, v, slice(lo, hi))
             x = torch.cat([x[:, :lo], stepped, x[:, hi:]], 1)
+            if trajectory is not None:
+                trajectory.append(x)
             # Cache every new frame that was already finished in this pass: the cache grows to the
             # context and new frames [0, finished).
             finished = lo
@@ -316,6 +324,10 @@ class Rollouts:
     def latents(self, index: int) -> Tensor:
         """All latents of rollout ``index`` (T, C, h, w): context first, then generated."""
         return torch.stack(self._latents[index])
+
+    def actions(self, index: int) -> Tensor:
+        """The frame actions (T, D) that caused rollout ``index``'s latents, row for row."""
+        return torch.stack(self._actions[index])
 
     def _noise(self, index: int, n: int, like: Tensor) -> Tensor:
         return torch.randn(n, *like.shape, device=like.device, dtype=like.dtype, generator=self._generators[index])
