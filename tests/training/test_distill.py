@@ -84,13 +84,9 @@ def test_a_killed_distillation_resumes_bit_for_bit(grid_run, tmp_path):
     whole, halves = tmp_path / "whole", tmp_path / "halves"
     distill(grid_run, data, whole, FAST, device="cpu", progress=False)
     distill(grid_run, data, halves, replace(FAST, train_steps=2), device="cpu", progress=False)
-    with pytest.raises(TrainingError, match="train_steps=2"):  # another setting than the run's: refused
+    with pytest.raises(TrainingError, match="lr=0.001"):  # another setting than the run's: refused
         distill(grid_run, data, halves, replace(FAST, lr=5e-4), device="cpu", progress=False)
-    # Only the number of updates may grow on a resume... by asking for a run of that length.
-    cfg = json.loads((halves / "config.json").read_text())
-    cfg["train"]["distill"]["train_steps"] = 4
-    (halves / "config.json").write_text(json.dumps(cfg))
-    distill(grid_run, data, halves, FAST, device="cpu", progress=False)
+    distill(grid_run, data, halves, FAST, device="cpu", progress=False)  # more updates: the same run goes on
     a, b = (load_file(str(latest_checkpoint(r) / "model.safetensors")) for r in (whole, halves))
     assert all(torch.equal(a[k], b[k]) for k in a)
 

@@ -52,6 +52,7 @@ from wpe.training.checkpoint import load_state, save_checkpoint
 from wpe.training.config import TrainingError
 
 TEACHER = "teacher"
+RESUMABLE = {"train_steps"}  # what a resume may change: a longer run continues the same one
 
 
 @dataclass(frozen=True)
@@ -343,11 +344,12 @@ def distill(
 
         was = read_config(out).train.get("distill", {})
         now = config.train["distill"]
-        if changed := sorted(k for k in now if was.get(k) != now[k]):
+        if changed := sorted(k for k in now if was.get(k) != now[k] and k not in RESUMABLE):
             raise TrainingError(
                 f"{out}: a distillation with other settings ({', '.join(f'{k}={was.get(k)!r}' for k in changed)}); "
-                "use another --out or the same settings"
+                f"use another --out, or the same settings (only {', '.join(sorted(RESUMABLE))} may change)"
             )
+        write_json(out / CONFIG, config.to_json())
     else:
         out.mkdir(parents=True, exist_ok=True)
         shutil.copytree(run / teacher.config.codec, out / teacher.config.codec, dirs_exist_ok=True)
