@@ -78,7 +78,7 @@ def per_policy(wpe: dict, true: dict, names: list[str], tasks: list[str]) -> dic
         "spearman": float(scipy.stats.spearmanr(w, v).statistic),
         "ties_over_0.1": ties,
         "true_best": best,
-        "true_best_ranked_first": bool(w[names.index(best)] == w.max()),
+        "true_best_first_alone": bool(w[names.index(best)] == w.max() and (w == w.max()).sum() == 1),
     }
 
 
@@ -155,7 +155,7 @@ def main() -> None:
         lines += [f"## {name}", "", s["table"], ""]
         lines += [
             f"Per policy (mean over tasks): Spearman {pp['spearman']:.3f}; true best {pp['true_best']}, ranked "
-            f"first: {pp['true_best_ranked_first']}; ties of policies > 0.1 apart: {pp['ties_over_0.1']}",
+            f"first alone: {pp['true_best_first_alone']}; ties of policies > 0.1 apart: {pp['ties_over_0.1']}",
             "",
         ]
     lines += ["## bc-3000's noise curve (mean over tasks)", "", "| policy | WPE | true |", "|---|---|---|"]
