@@ -210,6 +210,9 @@ class Windows:
 
 
 class Distiller:
+    """The student (a trainable copy of the teacher's network), its EMA, the loop and the random
+    streams (the teacher's sampling noise, the windows' draws), all restored on a resume."""
+
     def __init__(self, teacher: WorldModel, windows: Windows, cfg: DistillConfig, out: Path, progress: bool):
         self.teacher, self.windows, self.cfg, self.out = teacher, windows, cfg, out
         self.device = next(teacher.model.parameters()).device
