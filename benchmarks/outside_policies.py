@@ -33,7 +33,7 @@ import scipy.stats
 
 from machine import machine
 from wpe.demo import RUN_ID, run_demo
-from wpe.evaluation.agreement import agreement, format_table
+from wpe.evaluation.agreement import Agreement, agreement, format_table
 from wpe.evaluation.evaluate import SIM_REWARD
 from wpe.evaluation.store import ResultStore
 from wpe.io import write_json
@@ -66,10 +66,11 @@ def variant_suite(shipped: Path, out: Path) -> Suite:
     return Suite.load(out)
 
 
-def per_policy(wpe: dict, true: dict, names: list[str], tasks: list[str]) -> dict:
-    """Each policy's mean over tasks, the Spearman of the two, ties and whether the true best leads."""
-    w = np.array([np.mean([np.mean(wpe[n, t]) for t in tasks]) for n in names])
-    v = np.array([np.mean([np.mean(true[n, t]) for t in tasks]) for n in names])
+def per_policy(result: Agreement, names: list[str]) -> dict:
+    """The agreement's per-policy means over tasks, their Spearman, ties and whether the true best leads."""
+    # Rounded, so that equal means summed in another order tie, and a gap of exactly 0.1 is not "more".
+    w = np.round([result.wpe_policy[n].value for n in names], 9)
+    v = np.round([result.true_policy[n].value for n in names], 9)
     ties = [(a, b) for i, a in enumerate(names) for j, b in enumerate(names)
             if i < j and w[i] == w[j] and abs(v[i] - v[j]) > 0.1]  # fmt: skip
     best = names[int(np.argmax(v))]
@@ -91,7 +92,7 @@ def scope(wpe: dict, true: dict, names: list[str], tasks: list[str]) -> dict:
         "table": format_table(result),
         "pooled": d["pooled"],
         "per_task": {t: d["per_task"][t]["spearman"] for t in result.tasks},
-        "per_policy": per_policy(wpe, true, names, list(tasks)),
+        "per_policy": per_policy(result, names),
         "rollout_ceiling": d["rollout_ceiling"],
     }
 
@@ -124,15 +125,18 @@ def main() -> None:
     with ResultStore(work / "demo" / "results.db") as store:
 
         def outcomes(env: str, reward: str) -> dict:
-            return {(name_of[p], t): [float(o) for o in x if o is not None]
-                    for (p, t), x in store.outcomes(env, reward, RUN_ID).items() if p in name_of}  # fmt: skip
+            return {(name_of[p], t): x for (p, t), x in store.outcomes(env, reward, RUN_ID).items() if p in name_of}
 
         wpe, true = outcomes(suite.env, suite.reward), outcomes("metaworld", SIM_REWARD)
         replicated = truth_replicated(shipped, store, specs)
     own = [n for n in suite.policies if n not in OUTSIDE]
     tasks = list(suite.tasks)
-    noise = {n: {k: float(np.mean([np.mean(d[n, t]) for t in tasks])) for k, d in (("wpe", wpe), ("true", true))}
-             for n in NOISE_CURVE}  # fmt: skip
+    scopes = {
+        "own": scope(wpe, true, own, tasks),
+        "outside": scope(wpe, true, list(OUTSIDE), tasks),
+        "all": scope(wpe, true, list(suite.policies), tasks),
+    }
+    noise = {n: scopes["all"]["per_policy"]["values"][n] for n in NOISE_CURVE}
     results = {
         "machine": machine(),
         "episodes": args.episodes,
@@ -140,11 +144,7 @@ def main() -> None:
         "seconds": seconds,
         "demo_seconds_world_model": demo["seconds"],
         "outside": OUTSIDE,
-        "scopes": {
-            "own": scope(wpe, true, own, tasks),
-            "outside": scope(wpe, true, list(OUTSIDE), tasks),
-            "all": scope(wpe, true, list(suite.policies), tasks),
-        },
+        "scopes": scopes,
         "noise_curve": noise,
         "truth_replicated": replicated,
     }

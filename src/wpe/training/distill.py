@@ -42,7 +42,7 @@ from wpe.errors import DatasetError
 from wpe.io import atomic_path, write_json
 from wpe.model.diffusion import CLEAN, Diffusion, ddim_timesteps, stabilize
 from wpe.model.ema import EMA
-from wpe.model.run import CONFIG, RunConfig, WorldModel, latest_checkpoint, load_weights, load_world_model
+from wpe.model.run import CONFIG, RunConfig, WorldModel, latest_checkpoint, load_weights, load_world_model, read_config
 from wpe.rollout.config import SamplerConfig
 from wpe.rollout.env import WorldModelEnv
 from wpe.rollout.sampler import WindowSampler
@@ -343,8 +343,6 @@ def distill(
     teacher.model.requires_grad_(False)
     config = _run_config(teacher, run, data, cfg)
     if (out / CONFIG).is_file():
-        from wpe.model.run import read_config
-
         was = read_config(out).train.get("distill", {})
         now = config.train["distill"]
         if changed := sorted(k for k in now if was.get(k) != now[k] and k not in RESUMABLE):
