@@ -2,7 +2,7 @@
 
 Every setting runs the demo's world-model evaluation (`wpe.demo.demo_configs`: the suite's 7
 policies x 5 tasks, 4 rollouts per cell on scenes 1000-1003, the suite's classifier judging) with
-only the sampler's solver and step count changed, into a store of its own under ``--work``
+only the world model and the sampler's solver and step count changed, into a store of its own under ``--work``
 (resumable: a rerun adds what is missing). The 10-step run also draws a second sample of every
 start under other sampling noise: how often two 10-step runs disagree on a verdict is the noise
 floor that a few-step setting's disagreement is read against.
@@ -10,12 +10,14 @@ floor that a few-step setting's disagreement is read against.
 Per setting: the world model's time (the episodes' summed ``env_s``: the sampler's share of the
 rollouts, policies and judge left out) and its ratio to the 10-step run's, verdict agreement with
 the 10-step run's verdicts of the same episodes, and the demo's agreement with the truth (pooled
-Pearson, Spearman, MMRV, MAE with their bootstrap intervals). A setting may name another run of
-the same codec and window, a few-step student (`wpe distill`), as ``SOLVER:STEPS:RUN``: it is judged
-against the suite's 10-step run on the same starts and seeds.
+Pearson, Spearman, MMRV, MAE with their bootstrap intervals). The 10-step run and a setting
+without a run sample the teacher (``--teacher``: by default the suite's recipe's last world model,
+whose one-step student the suite ships); ``SOLVER:STEPS:RUN`` samples another run of the same codec
+and window, a few-step student (`wpe distill`), judged against the teacher's 10-step run on the same
+starts and seeds.
 
     python benchmarks/few_step.py --work runs/few_step --out benchmarks/results/few_step.json \\
-        --setting ddim:5 --setting dpm2m:5 --setting dpm2m:4 --setting dpm2m:3 --setting ddim:1:runs/student-1
+        --setting ddim:1 --setting dpm2m:3 --setting ddim:1:artifacts/metaworld-5/world_model
 """
 
 from __future__ import annotations
@@ -38,17 +40,20 @@ from wpe.suite import Suite
 class Setting:
     solver: str
     steps: int
-    run: str | None = None  # another world-model run (a distilled student); None: the suite's
+    run: str | None = None  # another world-model run (a distilled student); None: the teacher
 
     @property
     def name(self) -> str:
         return f"{self.solver}:{self.steps}" + (f":{self.run}" if self.run else "")
 
-    def env(self, suite: Suite) -> str:
-        return f"worldmodel:{Path(self.run).resolve()}" if self.run else suite.env
+    def env(self, teacher: Path) -> str:
+        return f"worldmodel:{Path(self.run or teacher).resolve()}"
 
 
 BASELINE = Setting("ddim", 10)
+TEACHER = (
+    Path(__file__).resolve().parents[1] / "artifacts" / "stages" / "metaworld-5-goal" / "exports" / "world_model_bc"
+)
 
 
 def parse_setting(text: str) -> Setting:
@@ -56,13 +61,13 @@ def parse_setting(text: str) -> Setting:
     return Setting(solver, int(steps), run[0] if run else None)
 
 
-def run_setting(suite: Suite, work: Path, setting: Setting, samples: int, workers: int | None) -> dict:
-    """Evaluate the demo's cells with this sampler (and run) into work/SOLVER-STEPS[-RUN]/results.db;
-    returns the store's path and the evaluation's wall time (this call's)."""
+def run_setting(suite: Suite, teacher: Path, work: Path, setting: Setting, samples: int, workers: int | None) -> dict:
+    """Evaluate the demo's cells with this sampler (and run, else ``teacher``) into
+    work/SOLVER-STEPS[-RUN]/results.db; returns the store's path and the evaluation's wall time (this call's)."""
     specs = suite.specs(None)
     _, cfg = demo_configs(suite, specs, suite.tasks, workers=workers)
     sampler = replace(cfg.sampler, solver=setting.solver, ddim_steps=setting.steps)
-    cfg = replace(cfg, env=setting.env(suite), sampler=sampler, samples=samples)
+    cfg = replace(cfg, env=setting.env(teacher), sampler=sampler, samples=samples)
     store = work / ("-".join([setting.solver, str(setting.steps)] + ([Path(setting.run).name] if setting.run else [])))
     store = store / "results.db"
     store.parent.mkdir(parents=True, exist_ok=True)
@@ -111,6 +116,13 @@ def truth_agreement(run: dict, suite: Suite) -> dict:
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--suite", default=None, help="suite directory (default: the shipped one)")
+    p.add_argument(
+        "--teacher",
+        type=Path,
+        default=TEACHER,
+        help="the world model the 10-step run and the settings without a run sample (default: the shipped "
+        "suite's teacher, artifacts/stages/metaworld-5-goal/exports/world_model_bc)",
+    )
     p.add_argument("--work", required=True, help="directory of the settings' stores (resumable)")
     p.add_argument("--out", required=True, help="results JSON")
     p.add_argument(
@@ -124,12 +136,13 @@ def main() -> None:
     args = p.parse_args()
     suite = Suite.load(args.suite) if args.suite else Suite.load()
     work = Path(args.work)
-    runs = {BASELINE: run_setting(suite, work, BASELINE, samples=2, workers=args.workers)}
+    runs = {BASELINE: run_setting(suite, args.teacher, work, BASELINE, samples=2, workers=args.workers)}
     for setting in args.setting:
-        runs[setting] = run_setting(suite, work, setting, samples=1, workers=args.workers)
+        runs[setting] = run_setting(suite, args.teacher, work, setting, samples=1, workers=args.workers)
     base = verdicts(runs[BASELINE], suite)
     base_s = world_model_seconds(runs[BASELINE], suite)
     results = {
+        "teacher": str(args.teacher.resolve()),
         "noise_floor": agree(base, verdicts(runs[BASELINE], suite, sample=1)),
         "settings": {},
         "machine": machine(),

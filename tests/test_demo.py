@@ -82,7 +82,8 @@ def test_demo_on_a_subset_writes_the_report(tmp_path, capsys, four_gpus):
     assert main(args) == 0
     printed = capsys.readouterr().out
     assert "episodes run now: 0" in printed
-    assert f"sampled in {torch_utils.resolve_precision('auto', 'cpu')}" in printed  # fp32 on a CPU without bf16
+    precision = torch_utils.resolve_precision("auto", "cpu")  # fp32 on a CPU without bf16
+    assert f"sampled in {precision} at 1 denoising step per frame" in printed  # the shipped one-step student
     assert "elsewhere" not in (out / "report.html").read_text()
 
 

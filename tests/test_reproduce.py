@@ -176,6 +176,7 @@ def test_reproduce_trains_in_the_precision_its_work_dir_fixed(tmp_path, monkeypa
     import wpe.rollout.replay
     import wpe.training.checkpoint
     import wpe.training.codec
+    import wpe.training.distill
     import wpe.training.world_model
 
     monkeypatch.setattr(torch_utils, "native_cpu_bf16", lambda: native)
@@ -194,6 +195,9 @@ def test_reproduce_trains_in_the_precision_its_work_dir_fixed(tmp_path, monkeypa
     monkeypatch.setattr(
         wpe.reward.classifier, "train_classifier", lambda d, o, cfg, **k: seen.setdefault("reward", cfg)
     )
+    monkeypatch.setattr(
+        wpe.training.distill, "distill", lambda teacher, data, out, cfg: seen.setdefault("distill", cfg)
+    )
     stages = [
         "codec",
         "world_model",
@@ -202,6 +206,7 @@ def test_reproduce_trains_in_the_precision_its_work_dir_fixed(tmp_path, monkeypa
         "world_model_bc",
         "replays",
         "reward",
+        "distill",
     ]
     work = tmp_path / "work"
     reproduce(work, tmp_path / "suite", stages)  # auto: bf16 unless this CPU emulates it
@@ -209,6 +214,7 @@ def test_reproduce_trains_in_the_precision_its_work_dir_fixed(tmp_path, monkeypa
     runs = ("world_model", "world_model_tuned", "world_model_failures", "world_model_bc")
     assert {seen[run].precision for run in runs} == {precision}
     assert seen["reward"].bf16 == (precision == "bf16")
+    assert (seen["distill"].precision, seen["distill"].steps) == (precision, 1)  # the student learns in it too
     other = "fp32" if precision == "bf16" else "bf16"
     with pytest.raises(SuiteError, match=f"in {precision}, not the default render in {other}; use another --work"):
         reproduce(work, tmp_path / "suite", stages, precision=other)

@@ -2,7 +2,8 @@
 with the policies' true values in Meta-World, and write an HTML report.
 
 The suite directory (``artifacts/metaworld-5``) holds everything needed without training:
-the world model (exported EMA weights + codec), the success classifier that judges its
+the world model (a one-step student of the recipe's last world model, `wpe.reproduce`: exported
+EMA weights + codec, sampled at the one step its run records), the success classifier that judges its
 videos, the behaviour-cloning policies, and the true per-episode outcomes of every policy
 measured in Meta-World (``truth.json``, with the true videos of the first seed for the report).
 ``--verify-truth`` measures the true side again in the simulator instead of reading it.
@@ -67,7 +68,8 @@ def demo_configs(
     """The demo's two evaluations of the policies ``specs`` (`Suite.specs`): the true one in
     Meta-World (the suite's number of true episodes) and the WPE one, ``episodes`` rollouts per cell
     in the suite's world model sampled at ``precision`` (`resolve_precision`: auto is bf16 except on
-    a CPU without native bf16), in ``workers`` processes (None: `resolve_workers`'s choice)."""
+    a CPU without native bf16) and the model's own denoising steps, in ``workers`` processes (None:
+    `resolve_workers`'s choice)."""
     common = dict(
         policies=tuple(specs.values()),
         tasks=tasks,
@@ -147,10 +149,12 @@ def run_demo(
         title="wpe demo: metaworld-5 policy family",
         cells=cells,
     )
+    steps = wpe_cfg.sampler.with_steps(read_config(suite.world_model).sampling_steps).ddim_steps
     print(format_table(result, notes))
     print(
         f"world-model episodes run now: {summary.ran} in {summary.seconds:.0f} s"
         + (f" by {summary.workers} processes" if summary.workers > 1 else "")
-        + f", sampled in {wpe_cfg.sampler.precision}; report: {report}"
+        + f", sampled in {wpe_cfg.sampler.precision} at {steps} denoising step{'s' * (steps > 1)} per frame; "
+        f"report: {report}"
     )
     return {"report": str(report), "agreement": result.to_dict(), "seconds": summary.seconds}

@@ -17,7 +17,7 @@ world-model training and evaluation also resume inside a stage):
                     misses, for the classifier and the last world model to train on (expert-heavy
                     training sets leave both blind to what the policies do)
 10. ``world_model_bc``  fine-tuned again, on ``data`` + ``reward_data`` + ``failure_data`` +
-                    ``reward_bc``: the world model the suite ships (`FINAL`)
+                    ``reward_bc``: the last world model (`FINAL`), the teacher of ``distill``
 11. ``replays``     its replays of ``reward_data``, ``failure_data`` and ``reward_bc`` (train
                     split) under their recorded actions, labelled with the true outcomes
 12. ``reward_val``  the family rolled out on scenes 4000+, which no stage trains on, and that
@@ -27,12 +27,16 @@ world-model training and evaluation also resume inside a stage):
                     in which a failure looks like a success are labelled failures; its
                     early-stopping step, temperature and thresholds are chosen on ``reward_val``
 14. ``truth``       the family's true values in Meta-World on scenes 1000+ (the evaluation scenes)
-15. ``pack``        the shipped directory: the last world model, classifier, policies, true
-                    outcomes and the first seed's true videos
+15. ``distill``     the last world model's one-step student (`wpe.training.distill`), trained on
+                    its rollouts of ``reward_bc``'s episodes: the world model the suite ships
+                    (`SHIPPED`), sampling at a third of the teacher's cost with 94% of its verdicts
+                    (docs/benchmarks.md, "On the goal-render suite, with a distilled student")
+16. ``pack``        the shipped directory: the student, classifier, policies, true outcomes and
+                    the first seed's true videos
 
-Eight stages make a product that later stages or the pack read: the codec, the four world models
+Nine stages make a product that later stages or the pack read: the codec, the four world models
 (each exported as its bf16 EMA weights, which is what the next fine-tune starts from), the
-policies, the classifier and the truth. A products dir (``--products``, in the repository) keeps
+policies, the classifier, the truth and the student. A products dir (``--products``, in the repository) keeps
 each one as its stage finishes and gives it to a work dir that lacks it, so a lost machine costs the
 stage in progress; the data sets are deterministic per seed and remade where a missing stage needs
 them.
@@ -76,7 +80,8 @@ REWARD_SEED, REWARD_EPISODES = 2000, 4
 FAILURE_SEED, FAILURE_EPISODES = 3000, 4  # per (task, perturbation, noise)
 FAILURE_MODES, FAILURE_NOISE = ("offset", "stall", "drop", "explore"), (0.1, 0.5)
 REPLAYED = ("reward_data", "failure_data", "reward_bc")
-FINAL = "world_model_bc"  # the last world model: what replays, and what the suite ships
+FINAL = "world_model_bc"  # the last world model: what replays, and the student's teacher
+SHIPPED = "world_model_distilled"  # its one-step student: what the suite ships
 VAL_SEED, VAL_EPISODES = 4000, 8
 BC_SEED, BC_EPISODES = 6000, 16
 
@@ -250,6 +255,27 @@ def _fine_tune(work: Path, name: str, init: str, data: tuple[str, ...]) -> None:
     )
 
 
+# The student of docs/benchmarks.md: one step, 1,500 updates on 64 teacher rollouts of 32 frames (31 min).
+DISTILL_STEPS, DISTILL_UPDATES = 1, 1500
+
+
+def _distill(work: Path) -> None:
+    from wpe.training.checkpoint import export_run
+    from wpe.training.distill import DistillConfig, distill
+
+    cfg = DistillConfig(
+        steps=DISTILL_STEPS,
+        episodes=64,
+        frames=32,
+        train_steps=DISTILL_UPDATES,
+        batch_size=8,
+        lr=5e-5,
+        precision=_recipe(work)["precision"],
+    )
+    distill(work / EXPORTS / FINAL, work / "reward_bc", work / "distill_train", cfg)
+    export_run(work / "distill_train", work / EXPORTS / SHIPPED, "bf16")
+
+
 def _policies(work: Path) -> None:
     from wpe.policies.bc import BCConfig, train_bc
 
@@ -361,10 +387,10 @@ def write_truth(store_path: Path, out: Path, names: dict[str, str], truth_run: s
 
 
 def pack(work: Path, out: Path) -> Path:
-    """Write the shipped suite directory from a work dir's products: the last world model, the
+    """Write the shipped suite directory from a work dir's products: the distilled world model, the
     classifier, the policies and the truth."""
     out.mkdir(parents=True, exist_ok=True)
-    shutil.copytree(work / EXPORTS / FINAL, out / "world_model", dirs_exist_ok=True)
+    shutil.copytree(work / EXPORTS / SHIPPED, out / "world_model", dirs_exist_ok=True)
     shutil.copyfile(work / "reward.safetensors", out / "reward.safetensors")
     shutil.copytree(work / "policies", out / "policies", dirs_exist_ok=True)
     shutil.copytree(work / "truth", out, dirs_exist_ok=True)
@@ -434,11 +460,22 @@ STAGES: dict[str, tuple[str, tuple[str, ...], Callable[[Path], None]]] = {
         _reward,
     ),
     "truth": ("truth", ("policies",), _truth),
+    "distill": (f"{EXPORTS}/{SHIPPED}", ("reward_bc", FINAL), _distill),
 }
 # The stages whose product later stages or the pack read, which a products dir keeps (the others
 # make data sets, deterministic per seed, that are re-made where they are needed).
-PRODUCTS = ("codec", "world_model", "policies", "world_model_tuned", "world_model_failures", FINAL, "reward", "truth")
-PACKED = (FINAL, "reward", "policies", "truth")  # what `pack` reads
+PRODUCTS = (
+    "codec",
+    "world_model",
+    "policies",
+    "world_model_tuned",
+    "world_model_failures",
+    FINAL,
+    "reward",
+    "truth",
+    "distill",
+)
+PACKED = ("distill", "reward", "policies", "truth")  # what `pack` reads
 
 
 def _copy(src: Path, dst: Path) -> None:

@@ -217,6 +217,7 @@ def test_world_model_rollouts_start_from_the_simulator_frames(mw_run, tmp_path):
         (value,) = db.execute("SELECT value FROM settings WHERE env = ?", (stored_env,)).fetchone()
         recorded = json.loads(value)
         assert recorded["device"] == "cpu"  # auto, on this CPU-only machine
+        assert recorded["ddim_steps"] == 10  # none asked: the model's own, recorded as stores always had it
         old = {
             k: recorded[k]
             for k in (

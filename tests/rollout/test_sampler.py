@@ -4,7 +4,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from wpe.model.diffusion import Diffusion
+from wpe.model.diffusion import SAMPLING_STEPS, Diffusion
 from wpe.model.dit import DiT
 from wpe.model.kv_cache import KVCache
 from wpe.model.presets import DiTConfig
@@ -310,7 +310,7 @@ def test_rolling_cache_is_exact_until_the_window_slides(lag):
 def test_rolling_cache_computes_only_the_new_context_frames():
     model = _model()
     g = torch.Generator().manual_seed(7)
-    steps = SamplerConfig().ddim_steps
+    steps = SAMPLING_STEPS
     passes = {}
     for rolling in (True, False):
         r = _rollouts(model, cache=True, context=4, num=2, rolling=rolling)

@@ -10,7 +10,7 @@ import torch
 from safetensors.torch import load_file
 
 from wpe.cli.main import main
-from wpe.model.diffusion import CLEAN, Diffusion, ddim_step, ddim_timesteps
+from wpe.model.diffusion import CLEAN, SAMPLING_STEPS, Diffusion, ddim_step, ddim_timesteps
 from wpe.model.run import latest_checkpoint, load_world_model
 from wpe.rollout.config import SamplerConfig
 from wpe.rollout.sampler import WindowSampler
@@ -104,6 +104,16 @@ def test_the_cli_writes_a_run_that_samples_at_its_steps(grid_run, tmp_path, caps
             str(grid_run.parent / "grid"), "--context", "2", "--episodes", "2", "--frames", "6", "--train-steps", "2",
             "--batch-size", "2", "--precision", "fp32", "--device", "cpu"]  # fmt: skip
     assert main(args) == 0
-    assert "sample it with --ddim-steps 2" in capsys.readouterr().out
+    assert "it samples with 2 steps unless --ddim-steps says otherwise" in capsys.readouterr().out
     wm = load_world_model(out)
     assert wm.step == 2 and ddim_timesteps(2).tolist() == ddim_timesteps(4)[::2].tolist()
+    # A sampler asked for no steps takes the run's own: the student's 2, the teacher's 10; asked, as asked.
+    own = {
+        r: WindowSampler.for_world_model(load_world_model(r), SamplerConfig()).config.ddim_steps
+        for r in (out, grid_run)
+    }
+    assert own == {out: 2, grid_run: SAMPLING_STEPS}
+    assert WindowSampler.for_world_model(wm, SamplerConfig(ddim_steps=4)).config.ddim_steps == 4
+    # Distilled again, the student is the teacher at its own 2 steps: 2 more is no distillation.
+    with pytest.raises(TrainingError, match="teacher_steps=2"):
+        distill(out, grid_run.parent / "grid", tmp_path / "again", replace(FAST, teacher_steps=None), progress=False)

@@ -76,7 +76,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "distill",
         help="a few-step student of a world-model run, trained on the teacher's own rollouts "
-        "(sample it with --ddim-steps STEPS)",
+        "(which samples with STEPS where no --ddim-steps are asked)",
     )
     p.add_argument("run", help="the teacher: a world-model run directory")
     p.add_argument("--steps", type=int, default=d.steps, help="the student's denoising steps (divides --teacher-steps)")
@@ -84,7 +84,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--data", required=True, help="dataset whose episodes' first frames and actions the teacher rolls out"
     )
-    p.add_argument("--teacher-steps", type=int, default=d.teacher_steps)
+    p.add_argument(
+        "--teacher-steps", type=int, default=d.teacher_steps, help="the teacher's steps (default: the teacher's own)"
+    )
     p.add_argument("--context", type=int, default=d.context, help="c of the blocks distilled for")
     p.add_argument("--horizon", type=int, default=d.horizon, help="h of the blocks distilled for")
     p.add_argument("--episodes", type=int, default=d.episodes, help="teacher rollouts to train on")
@@ -151,7 +153,7 @@ def run_distill(args: argparse.Namespace) -> int:
     summary = distill(args.run, args.data, args.out, config_from_args(DistillConfig, args), device=args.device)
     print(
         f"student of {args.run} at {args.out}: {summary['steps']} updates, loss {summary['loss_first']:.4f} -> "
-        f"{summary['loss_last']:.4f}; sample it with --ddim-steps {args.steps}"
+        f"{summary['loss_last']:.4f}; it samples with {args.steps} steps unless --ddim-steps says otherwise"
     )
     return 0
 

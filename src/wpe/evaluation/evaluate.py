@@ -655,7 +655,8 @@ class Evaluator:
         if self._wm is None:
             out.update(resolution=c.resolution, camera=c.camera, frame_skip=c.frame_skip)
         else:
-            out.update(asdict(c.sampler), weights=c.weights, world_model_step=self._wm.step, starts=c.starts)
+            sampler = c.sampler.with_steps(self._wm.config.sampling_steps)  # what runs, as earlier stores have it
+            out.update(asdict(sampler), weights=c.weights, world_model_step=self._wm.step, starts=c.starts)
             out.update(criteria_setting(c.reward, self._starts))
         return out
 

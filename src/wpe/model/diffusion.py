@@ -133,7 +133,10 @@ class Diffusion:
 # --- sampling --------------------------------------------------------------------------------
 
 
-def ddim_timesteps(num_steps: int = 10, num_timesteps: int = 1000) -> Tensor:
+SAMPLING_STEPS = 10  # denoising steps per frame of a trained model, as WorldGym samples
+
+
+def ddim_timesteps(num_steps: int = SAMPLING_STEPS, num_timesteps: int = 1000) -> Tensor:
     """num_steps + 1 evenly spaced levels from CLEAN (-1) to num_timesteps - 1, ascending.
 
     With the defaults: -1, 99, 199, ..., 999, as WorldGym samples.

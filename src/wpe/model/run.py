@@ -25,7 +25,7 @@ from safetensors.torch import load_file
 from wpe.data.actions import ActionNormalizer
 from wpe.errors import WpeError
 from wpe.model.codecs import FrameCodec, load_codec
-from wpe.model.diffusion import Diffusion, ScheduleConfig
+from wpe.model.diffusion import SAMPLING_STEPS, Diffusion, ScheduleConfig
 from wpe.model.dit import DiT
 from wpe.model.presets import DiTConfig
 
@@ -82,6 +82,12 @@ class RunConfig:
         """Share of frame actions withheld in training: > 0 means the network also learned to
         predict without actions, which action guidance needs."""
         return float(self.train.get("action_dropout", 0.0))
+
+    @property
+    def sampling_steps(self) -> int:
+        """Denoising steps per frame the network was trained to sample with: those of a distilled
+        student (`wpe.training.distill`), else `SAMPLING_STEPS`."""
+        return int(self.train.get("distill", {}).get("steps", SAMPLING_STEPS))
 
     def to_json(self) -> dict[str, Any]:
         """The JSON object of config.json (tuples as lists), its top-level keys in the order runs have

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
 
+from wpe.model.diffusion import SAMPLING_STEPS
 from wpe.model.solvers import SOLVERS
 from wpe.torch_utils import PRECISIONS
 
@@ -33,7 +34,14 @@ class SamplerConfig:
             "none": "as many as the actions given at once, e.g. a policy's chunk, up to the window",
         },
     )
-    ddim_steps: int = field(default=10, metadata={"help": "denoising steps per frame (DDIM's, or the solver's)"})
+    # None: the model's own (`RunConfig.sampling_steps`).
+    ddim_steps: int | None = field(
+        default=None,
+        metadata={
+            "help": "denoising steps per frame (DDIM's, or the solver's)",
+            "none": f"the model's own: {SAMPLING_STEPS}, or the steps a student was distilled for (wpe distill)",
+        },
+    )
     solver: str = field(
         default="ddim",
         metadata={
@@ -78,7 +86,7 @@ class SamplerConfig:
         if (
             (self.context is not None and self.context < 1)
             or (self.horizon is not None and self.horizon < 1)
-            or self.ddim_steps < 1
+            or (self.ddim_steps is not None and self.ddim_steps < 1)
             or self.lag < 0
         ):
             raise ValueError(
@@ -94,10 +102,17 @@ class SamplerConfig:
         if self.solver not in SOLVERS:
             raise ValueError(f"solver must be one of {SOLVERS}, got {self.solver!r}")
 
+    def with_steps(self, steps: int) -> SamplerConfig:
+        """These settings with ``steps`` denoising steps where none were asked: a model's own
+        (`RunConfig.sampling_steps`), so that what is recorded is what runs."""
+        return self if self.ddim_steps is not None else replace(self, ddim_steps=steps)
+
     def for_window(self, max_frames: int) -> SamplerConfig:
-        """These settings for a model trained on ``max_frames``-frame windows: the default context
-        made concrete, and a block of context + horizon checked to fit."""
-        out = self if self.context is not None else replace(self, context=min(DEFAULT_CONTEXT, max_frames - 1))
+        """These settings for a network trained on ``max_frames``-frame windows: the default context
+        made concrete, and a block of context + horizon checked to fit (a network without its run's
+        record samples with `SAMPLING_STEPS` where no steps were asked)."""
+        out = self.with_steps(SAMPLING_STEPS)
+        out = out if out.context is not None else replace(out, context=min(DEFAULT_CONTEXT, max_frames - 1))
         window = out.context + (out.horizon or 1)
         if window > max_frames:
             raise ValueError(

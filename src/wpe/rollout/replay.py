@@ -68,7 +68,7 @@ def replay_dataset(
     # others where they differ from their defaults, so outputs started before those existed resume;
     # so too the device where it is not the CPU, which every earlier replay ran on (CUDA samples
     # other noise and rounds differently).
-    settings, defaults = asdict(sampler), asdict(SamplerConfig())
+    settings, defaults = asdict(sampler.with_steps(wm.config.sampling_steps)), asdict(SamplerConfig())
     recorded = {k: v for k, v in settings.items() if k in ("ddim_steps", "precision") or v != defaults[k]}
     if on.type != "cpu":
         recorded["device"] = on.type

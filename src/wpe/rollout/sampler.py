@@ -83,8 +83,9 @@ class WindowSampler:
 
     @classmethod
     def for_world_model(cls, wm: WorldModel, config: SamplerConfig) -> WindowSampler:
-        """The sampler of a loaded run, refusing guidance for a network that never learned to
-        predict without actions (action guidance would contrast it with an input it never saw)."""
+        """The sampler of a loaded run, at the run's own denoising steps where none were asked, refusing
+        guidance for a network that never learned to predict without actions (action guidance would
+        contrast it with an input it never saw)."""
         if config.action_guidance != 1.0 and not wm.config.action_dropout:
             fix = (
                 "if its checkpoint was trained with action dropout, import it again with "
@@ -96,7 +97,7 @@ class WindowSampler:
                 f"action_guidance {config.action_guidance} needs a world model trained with action "
                 f"dropout; this one was not (use 1, or {fix})"
             )
-        return cls(wm.model, wm.diffusion, config)
+        return cls(wm.model, wm.diffusion, config.with_steps(wm.config.sampling_steps))
 
     @property
     def max_frames(self) -> int:

@@ -4,7 +4,8 @@ The student starts as a copy of the teacher and learns to take in one DDIM step 
 sampler takes in ``teacher_steps / K`` (progressive distillation's target, Salimans & Ho 2022,
 arXiv 2202.00512, straight from the teacher's grid to the student's in one round). The student's
 grid is the teacher's every (teacher_steps / K)-th level (`ddim_timesteps` nests for divisors), so
-the student samples with the ordinary sampler at ``--ddim-steps K`` and loads like any run.
+the student samples with the ordinary sampler at K steps, which its run records as its own
+(`RunConfig.sampling_steps`: a sampler asked for no steps takes K), and loads like any run.
 
 What it trains on is the teacher's own rollouts, as a sampler meets them:
 1. ``teacher/``: recorded episodes' first frame and actions replayed through the teacher
@@ -58,7 +59,7 @@ RESUMABLE = {"train_steps"}  # what a resume may change: a longer run continues 
 @dataclass(frozen=True)
 class DistillConfig:
     steps: int = 2  # the student's denoising steps per frame
-    teacher_steps: int = 10
+    teacher_steps: int | None = None  # None: the teacher's own (`RunConfig.sampling_steps`)
     context: int = 4  # c and h of the blocks distilled for (the demo's sampler)
     horizon: int = 1
     episodes: int = 64  # teacher rollouts made first, from the data's episodes
@@ -77,8 +78,8 @@ class DistillConfig:
 
     def __post_init__(self) -> None:
         checks = {
-            "steps": self.steps >= 1 and self.teacher_steps % self.steps == 0,
-            "teacher_steps": self.teacher_steps > self.steps,
+            "steps": self.steps >= 1 and (self.teacher_steps or self.steps) % self.steps == 0,
+            "teacher_steps": self.teacher_steps is None or self.teacher_steps > self.steps,
             "context": self.context >= 1,
             "horizon": self.horizon >= 1,
             "episodes": self.episodes >= 1,
@@ -341,6 +342,8 @@ def distill(
     on = resolve_device(device)
     teacher = load_world_model(run, on)
     teacher.model.requires_grad_(False)
+    if cfg.teacher_steps is None:  # a student distilled again learns from its own few steps
+        cfg = replace(cfg, teacher_steps=teacher.config.sampling_steps)
     config = _run_config(teacher, run, data, cfg)
     if (out / CONFIG).is_file():
         was = read_config(out).train.get("distill", {})
