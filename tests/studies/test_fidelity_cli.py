@@ -100,6 +100,13 @@ def test_lpips_is_zero_for_equal_images_and_needs_local_weights(grid_run, lpips_
     assert "LPIPS needs local weights" in err and f"empty/hub/checkpoints/{BACKBONE}" in err and HEADS in err
 
 
+def test_fidelity_records_the_steps_it_sampled_with(grid_run, tmp_path):
+    # None asked: the run's own (10 for a trained model), written as a number, not as "the default".
+    args = ["--context", "2", "--frames", "1", "--videos", "0", "--precision", "fp32", "--out", str(tmp_path / "o")]
+    assert main(_fidelity(grid_run, *args)) == 0
+    assert json.loads((tmp_path / "o" / "fidelity.json").read_text())["config"]["sampler"]["ddim_steps"] == 10
+
+
 def test_mask_files_replace_episode_masks_and_must_fit(grid_run, tmp_path, capsys):
     ds = open_dataset(_data(grid_run))
     ids = ds.episode_ids("test")

@@ -235,8 +235,10 @@ def run_fidelity(args: argparse.Namespace) -> int:
     )
     from wpe.studies.heldout import heldout_episodes
 
-    cfg = FidelityConfig(frames=args.frames, sampler=sampler_config(args, OPEN_LOOP), lpips=args.lpips)
+    sampler = sampler_config(args, OPEN_LOOP)
     wm = _load(args)
+    sampler = sampler.with_steps(wm.config.sampling_steps)  # recorded as it runs
+    cfg = FidelityConfig(frames=args.frames, sampler=sampler, lpips=args.lpips)
     out = Path(args.out) if args.out else Path(args.run) / "fidelity"
     episodes = heldout_episodes(
         wm, args.data, args.split, args.episodes_per_task, frames_needed(cfg, wm.frame_skip), args.masks_dir
