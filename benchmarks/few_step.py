@@ -33,7 +33,7 @@ from wpe.evaluation.agreement import agreement
 from wpe.evaluation.evaluate import SIM_REWARD, evaluate
 from wpe.evaluation.store import ResultStore
 from wpe.io import write_json
-from wpe.suite import Suite
+from wpe.suite import SHIPPED_TEACHER, Suite
 
 
 @dataclass(frozen=True)
@@ -51,9 +51,6 @@ class Setting:
 
 
 BASELINE = Setting("ddim", 10)
-TEACHER = (
-    Path(__file__).resolve().parents[1] / "artifacts" / "stages" / "metaworld-5-goal" / "exports" / "world_model_bc"
-)
 
 
 def parse_setting(text: str) -> Setting:
@@ -119,7 +116,7 @@ def main() -> None:
     p.add_argument(
         "--teacher",
         type=Path,
-        default=TEACHER,
+        default=SHIPPED_TEACHER,
         help="the world model the 10-step run and the settings without a run sample (default: the shipped "
         "suite's teacher, artifacts/stages/metaworld-5-goal/exports/world_model_bc)",
     )

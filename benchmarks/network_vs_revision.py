@@ -33,11 +33,12 @@ from wpe.io import write_json
 from wpe.model.run import load_world_model
 from wpe.rollout.config import SamplerConfig
 from wpe.rollout.sampler import Rollouts, WindowSampler
+from wpe.suite import SHIPPED_TEACHER
 
 ROOT = Path(__file__).resolve().parent
 REPO = ROOT.parent
 OUT = ROOT / "results" / "network_vs_revision.json"
-DEFAULT_RUN = REPO / "artifacts" / "metaworld-5" / "world_model"
+DEFAULT_RUN = SHIPPED_TEACHER  # the shipped student's network, as these benchmarks time it: 10 DDIM steps
 
 
 def dit_at(rev: str):

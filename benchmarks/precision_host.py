@@ -1,11 +1,11 @@
-"""bf16 against fp32 on this host's CPU: matmul peaks and rollouts of the shipped world model.
+"""bf16 against fp32 on this host's CPU: matmul peaks and rollouts of the shipped student's 10-step teacher.
 
 bf16 autocast is 1.6x faster than fp32 on a CPU with oneDNN's bf16 kernels (AVX512-BF16, AMX) and
 much slower on one without them, where torch emulates it. The machines this project runs on are
 not all of one kind, so a figure in seconds says little without this file beside it. Reported: the
 CPU, torch's CPU capability and whether it has native bf16 (`wpe.torch_utils.native_cpu_bf16`), the
-best n x n matmul FLOP/s in each precision, and generated frames/s of the shipped world model at the
-demo's sampler settings (c = 4, h = 1, 10 DDIM steps, B rollouts from random frames), the two
+best n x n matmul FLOP/s in each precision, and generated frames/s of the shipped student's 10-step
+teacher (the same network) at c = 4, h = 1, 10 DDIM steps, B rollouts from random frames, the two
 precisions interleaved over rounds, medians.
 
     python benchmarks/precision_host.py          # results/precision_host_<capability>.json

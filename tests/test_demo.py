@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import os
 import shutil
+import sqlite3
 from dataclasses import replace
 
 import pytest
@@ -13,8 +14,9 @@ from wpe import torch_utils
 from wpe.cli.main import main
 from wpe.demo import demo_configs
 from wpe.evaluation.store import EpisodeResult, ResultStore
+from wpe.model.run import read_config
 from wpe.policies.suite import SUITE_DIR, SuiteError
-from wpe.suite import Suite
+from wpe.suite import SHIPPED_TEACHER, Suite
 
 
 def test_shipped_suite_is_complete_and_small():
@@ -27,6 +29,9 @@ def test_shipped_suite_is_complete_and_small():
     assert cells == {(p, t) for p in suite.policies for t in suite.tasks}
     assert all(sum(1 for e in truth if (e["policy"], e["task"]) == c) == suite.true_episodes for c in cells)
     assert all((SUITE_DIR / "videos" / e["video"]).is_file() for e in truth if e["video"])
+    # Its world model is a one-step student; the 10-step teacher it came from is kept beside the suite.
+    student, teacher = read_config(suite.world_model), read_config(SHIPPED_TEACHER)
+    assert (student.sampling_steps, teacher.sampling_steps) == (1, 10) and student.model == teacher.model
 
 
 @pytest.mark.slow
@@ -85,6 +90,14 @@ def test_demo_on_a_subset_writes_the_report(tmp_path, capsys, four_gpus):
     precision = torch_utils.resolve_precision("auto", "cpu")  # fp32 on a CPU without bf16
     assert f"sampled in {precision} at 1 denoising step per frame" in printed  # the shipped one-step student
     assert "elsewhere" not in (out / "report.html").read_text()
+    # A store the demo of an earlier suite wrote (its world model sampled 10 steps) is refused, saying what to do.
+    with sqlite3.connect(out / "results.db") as db:
+        env, value = db.execute("SELECT env, value FROM settings WHERE env LIKE 'worldmodel:%'").fetchone()
+        db.execute(
+            "UPDATE settings SET value = ? WHERE env = ?", (json.dumps({**json.loads(value), "ddim_steps": 10}), env)
+        )
+    assert main(args) == 2
+    assert "'ddim_steps': (10, 1)" in (err := capsys.readouterr().err) and "use a fresh --out" in err
 
 
 def test_demo_refuses_unknown_names(tmp_path, capsys):

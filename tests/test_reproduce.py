@@ -18,13 +18,16 @@ from wpe.cli.main import main
 from wpe.policies.suite import SUITE_DIR, SuiteError
 from wpe.reproduce import (
     CODEC_STEPS,
+    FINAL,
     PACKED,
     PRODUCTS,
+    SHIPPED,
     STAGES,
     WARM_CODEC_STEPS,
     WARM_WORLD_MODEL_STEPS,
     WORLD_MODEL_STEPS,
     fix_recipe,
+    pack,
     reproduce,
 )
 
@@ -103,6 +106,17 @@ def test_a_products_dir_keeps_each_finished_stage_and_a_new_work_dir_takes_them(
     stand_ins.clear()
     reproduce(tmp_path / "third", tmp_path / "suite", ["codec", "reward"], products=products)
     assert stand_ins == ["codec", "pack"]
+
+
+def test_the_pack_ships_the_distilled_student_not_its_teacher(tmp_path):
+    work, out = tmp_path / "work", tmp_path / "suite"
+    for name in PACKED + (FINAL,):
+        _make(work / STAGES[name][0])
+    suite = pack(work, out)
+    assert (suite / "world_model" / "made").read_text() == STAGES["distill"][0].split("/")[-1] == SHIPPED
+    assert (suite / "reward.safetensors").read_text() == "weights" and (suite / "policies" / "made").is_file()
+    assert (suite / "made").read_text() == "truth"  # the truth's files sit at the suite's top
+    assert json.loads((suite / "suite.json").read_text())["policies"] == wpe.reproduce.POLICIES
 
 
 def test_a_products_dir_serves_one_recipe(tmp_path, stand_ins):

@@ -16,7 +16,7 @@ import shutil
 from pathlib import Path
 
 from wpe.evaluation.evaluate import SIM_REWARD, EvalConfig, evaluate
-from wpe.evaluation.store import EpisodeKey, EpisodeResult, ResultStore
+from wpe.evaluation.store import EpisodeKey, EpisodeResult, ResultStore, SettingsError
 from wpe.model.run import read_config
 from wpe.policies.suite import SUITE_DIR, SuiteError
 from wpe.processes import resolve_workers
@@ -131,7 +131,10 @@ def run_demo(
     if verify_truth:
         evaluate(true_cfg, store_path, progress)
     wpe_env = suite.env
-    summary = evaluate(wpe_cfg, store_path, progress)
+    try:
+        summary = evaluate(wpe_cfg, store_path, progress)
+    except SettingsError as exc:  # e.g. a demo_out written before the suite shipped another world model
+        raise SuiteError(f"{exc}; the suite's world model or its sampling changed since: use a fresh --out") from None
     cells = {(p, t) for p in specs.values() for t in tasks}  # a store may hold cells of earlier calls
     with ResultStore(store_path) as store:
         wpe = {c: x for c, x in store.outcomes(wpe_env, suite.reward, RUN_ID).items() if c in cells}

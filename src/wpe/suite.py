@@ -11,6 +11,11 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from wpe.policies.suite import SUITE_DIR, SuiteError, read_description
+from wpe.reproduce import EXPORTS, FINAL
+
+# The world model the shipped suite's one-step student was distilled from, in the committed products
+# of its recipe (`wpe reproduce --products artifacts/stages/metaworld-5-goal`).
+SHIPPED_TEACHER = SUITE_DIR.parent / "stages" / "metaworld-5-goal" / EXPORTS / FINAL
 
 
 @dataclass

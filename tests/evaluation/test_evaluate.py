@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import signal
 import sqlite3
 import subprocess
@@ -180,6 +181,25 @@ def test_killed_run_resumes_to_the_same_results(tmp_path):
     assert main([*args, "--store", str(killed)]) == 0
     assert _rows(killed) == whole
     assert len(whole) == 12
+
+
+def test_a_student_does_not_resume_its_teachers_store(mw_run, tmp_path):
+    """A distilled run at the path, step and steps its teacher was evaluated with is another model."""
+    run = tmp_path / "run"
+    shutil.copytree(mw_run["run"], run)
+    sampler = SamplerConfig(ddim_steps=2, precision="fp32")
+    reward = f"classifier:{mw_run['classifier']}"
+    cfg = EvalConfig(
+        policies=(NOISY,), tasks=("reach-v3",), episodes=1, max_steps=8, env=f"worldmodel:{run}", reward=reward,
+        sampler=sampler,
+    )  # fmt: skip
+    store = tmp_path / "s.db"
+    assert evaluate(cfg, store, progress=False).ran == 1
+    config = json.loads((run / "config.json").read_text())
+    config["train"] = {"distill": {"steps": 2}, "teacher_train": config["train"]}  # as wpe distill writes it
+    (run / "config.json").write_text(json.dumps(config))
+    with pytest.raises(StoreError, match=r"'distilled_steps': \(None, 2\)"):
+        evaluate(cfg, store, progress=False)
 
 
 def test_world_model_rollouts_start_from_the_simulator_frames(mw_run, tmp_path):

@@ -10,7 +10,8 @@ from dataclasses import asdict, replace
 from pathlib import Path
 
 from wpe.cli.args import add_device_arg, add_sampler_args, comma_list, config_from_args, sampler_config
-from wpe.rollout.config import OPEN_LOOP
+from wpe.model.diffusion import SAMPLING_STEPS
+from wpe.rollout.config import OPEN_LOOP, SamplerConfig
 from wpe.studies.action_encoding import SCORING
 from wpe.training.config import TrainConfig
 
@@ -209,6 +210,12 @@ def _load(args: argparse.Namespace):
     return load_world_model(args.run, device=resolve_device(args.device), weights=args.weights)
 
 
+def _sampler(args: argparse.Namespace, wm, base: SamplerConfig = SamplerConfig()) -> SamplerConfig:
+    """The sampling flags over ``base``, at the run's own denoising steps where none were asked, so
+    that a study records the steps it ran (a student's K, else 10)."""
+    return sampler_config(args, base).with_steps(wm.config.sampling_steps)
+
+
 def _publish(out: str, name: str, result: dict, table: str, plot) -> int:
     """Write a study's report files (`wpe.studies.common.write_study`) and print its table."""
     from wpe.studies.common import write_study
@@ -235,10 +242,8 @@ def run_fidelity(args: argparse.Namespace) -> int:
     )
     from wpe.studies.heldout import heldout_episodes
 
-    sampler = sampler_config(args, OPEN_LOOP)
     wm = _load(args)
-    sampler = sampler.with_steps(wm.config.sampling_steps)  # recorded as it runs
-    cfg = FidelityConfig(frames=args.frames, sampler=sampler, lpips=args.lpips)
+    cfg = FidelityConfig(frames=args.frames, sampler=_sampler(args, wm, OPEN_LOOP), lpips=args.lpips)
     out = Path(args.out) if args.out else Path(args.run) / "fidelity"
     episodes = heldout_episodes(
         wm, args.data, args.split, args.episodes_per_task, frames_needed(cfg, wm.frame_skip), args.masks_dir
@@ -277,12 +282,12 @@ def run_context_horizon(args: argparse.Namespace) -> int:
     from wpe.studies.fidelity import FidelityConfig, frames_needed
     from wpe.studies.heldout import heldout_episodes
 
+    wm = _load(args)
     cfg = ContextHorizonConfig(
         contexts=args.contexts,
         horizons=args.horizons,
-        base=FidelityConfig(frames=args.frames, sampler=sampler_config(args, OPEN_LOOP)),
+        base=FidelityConfig(frames=args.frames, sampler=_sampler(args, wm, OPEN_LOOP)),
     )
-    wm = _load(args)
     window = wm.model.config.max_frames
     need = frames_needed(cfg.cell_config(cfg.max_context(window), 1, window), wm.frame_skip)
     episodes = heldout_episodes(wm, args.data, args.split, args.episodes_per_task, need, args.masks_dir)
@@ -294,8 +299,8 @@ def run_sweep(args: argparse.Namespace) -> int:
     from wpe.io import write_json
     from wpe.studies.sweep import SweepConfig, contact_sheet, format_table, sweep
 
-    cfg = config_from_args(SweepConfig, args, sampler=sampler_config(args))
     wm = _load(args)
+    cfg = config_from_args(SweepConfig, args, sampler=_sampler(args, wm))
     result, true, gen = sweep(wm, cfg)
     result = {**_run_info(args, wm), **result}
     out = Path(args.out)
@@ -310,7 +315,8 @@ def run_action_encoding(args: argparse.Namespace) -> int:
     from wpe.studies.action_encoding import ActionEncodingStudyConfig, action_encoding_study, format_table, plot
     from wpe.torch_utils import resolve_device
 
-    sampler = sampler_config(args, replace(SCORING, precision=args.precision))
+    # The networks it trains sample at the trained default: recorded as they run.
+    sampler = sampler_config(args, replace(SCORING, precision=args.precision)).with_steps(SAMPLING_STEPS)
     cfg = config_from_args(ActionEncodingStudyConfig, args, sampler=sampler)
     result = action_encoding_study(cfg, args.out, device=resolve_device(args.device))
     return _publish(args.out, "action_encoding", result, format_table(result), plot)
@@ -324,8 +330,9 @@ def run_data_size(args: argparse.Namespace) -> int:
     cfg = DataSizeConfig(
         fractions=args.fractions,
         train=config_from_args(TrainConfig, args, model_overrides=json.loads(args.model)),
-        fidelity=FidelityConfig(
-            frames=args.frames, sampler=sampler_config(args, replace(OPEN_LOOP, precision=args.precision))
+        fidelity=FidelityConfig(  # the networks it trains sample at the trained default
+            frames=args.frames,
+            sampler=sampler_config(args, replace(OPEN_LOOP, precision=args.precision)).with_steps(SAMPLING_STEPS),
         ),
         episodes_per_task=args.episodes_per_task,
     )

@@ -658,6 +658,8 @@ class Evaluator:
             sampler = c.sampler.with_steps(self._wm.config.sampling_steps)  # what runs, as earlier stores have it
             out.update(asdict(sampler), weights=c.weights, world_model_step=self._wm.step, starts=c.starts)
             out.update(criteria_setting(c.reward, self._starts))
+            if distilled := self._wm.config.train.get("distill"):  # only for students: earlier stores resume
+                out["distilled_steps"] = distilled["steps"]  # a student is not its teacher at the same path and step
         return out
 
     def run(self) -> Summary:

@@ -143,6 +143,10 @@ class StoreError(WpeError, ValueError):
     """The results store file or a row is unusable."""
 
 
+class SettingsError(StoreError):
+    """A run resumed with other settings than it was started with (`ResultStore.check_settings`)."""
+
+
 @dataclass(frozen=True, order=True)
 class EpisodeKey:
     run_id: str
@@ -416,7 +420,7 @@ class ResultStore:
                 for k in sorted(set(old) | set(settings))
                 if old.get(k) != settings.get(k)
             }
-            raise StoreError(
+            raise SettingsError(
                 f"{self.path}: run {run_id!r} ({env}, {reward}) was started with other settings "
                 f"(stored, now): {diff}; use another --run-id or store"
             )

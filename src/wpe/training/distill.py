@@ -78,7 +78,7 @@ class DistillConfig:
 
     def __post_init__(self) -> None:
         checks = {
-            "steps": self.steps >= 1 and (self.teacher_steps or self.steps) % self.steps == 0,
+            "steps": self.steps >= 1 and (self.teacher_steps is None or self.teacher_steps % self.steps == 0),
             "teacher_steps": self.teacher_steps is None or self.teacher_steps > self.steps,
             "context": self.context >= 1,
             "horizon": self.horizon >= 1,
@@ -231,8 +231,9 @@ class Distiller:
             progress=progress,
         )
         self.g = torch.Generator(device=self.device).manual_seed(cfg.seed)
-        levels = ddim_timesteps(cfg.teacher_steps, teacher.diffusion.num_timesteps).flip(0)  # noisiest first
-        self.stride = cfg.teacher_steps // cfg.steps
+        teacher_steps = self.sampler.config.ddim_steps  # cfg's, else the teacher's own
+        levels = ddim_timesteps(teacher_steps, teacher.diffusion.num_timesteps).flip(0)  # noisiest first
+        self.stride = teacher_steps // cfg.steps
         self.levels = levels  # the teacher's rows: levels[m] before its step m
         self.history: list[dict[str, float]] = []
 
