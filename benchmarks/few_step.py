@@ -8,7 +8,8 @@ start under other sampling noise: how often two 10-step runs disagree on a verdi
 floor that a few-step setting's disagreement is read against.
 
 Per setting: the world model's time (the episodes' summed ``env_s``: the sampler's share of the
-rollouts, policies and judge left out) and its ratio to the 10-step run's, verdict agreement with
+rollouts, policies and judge left out) and its ratio to the 10-step run's (one pass per setting,
+minutes apart: the speed figure to quote is `few_step_speed.py`'s, interleaved), verdict agreement with
 the 10-step run's verdicts of the same episodes, and the demo's agreement with the truth (pooled
 Pearson, Spearman, MMRV, MAE with their bootstrap intervals). The 10-step run and a setting
 without a run sample the teacher (``--teacher``: by default the suite's recipe's last world model,

@@ -115,5 +115,5 @@ def test_the_cli_writes_a_run_that_samples_at_its_steps(grid_run, tmp_path, caps
     assert own == {out: 2, grid_run: SAMPLING_STEPS}
     assert WindowSampler.for_world_model(wm, SamplerConfig(ddim_steps=4)).config.ddim_steps == 4
     # Distilled again, the student is the teacher at its own 2 steps: 2 more is no distillation.
-    with pytest.raises(TrainingError, match="teacher_steps=2"):
+    with pytest.raises(TrainingError, match="samples with 2 steps \\(a distilled student\\), which 2 steps cannot"):
         distill(out, grid_run.parent / "grid", tmp_path / "again", replace(FAST, teacher_steps=None), progress=False)

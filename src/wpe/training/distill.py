@@ -344,7 +344,14 @@ def distill(
     teacher = load_world_model(run, on)
     teacher.model.requires_grad_(False)
     if cfg.teacher_steps is None:  # a student distilled again learns from its own few steps
-        cfg = replace(cfg, teacher_steps=teacher.config.sampling_steps)
+        own = teacher.config.sampling_steps
+        if own <= cfg.steps or own % cfg.steps:
+            student = " (a distilled student)" if "distill" in teacher.config.train else ""
+            raise TrainingError(
+                f"{run}: samples with {own} steps{student}, which {cfg.steps} steps cannot distil (fewer, and "
+                "dividing them); distil its teacher, or give --teacher-steps"
+            )
+        cfg = replace(cfg, teacher_steps=own)
     config = _run_config(teacher, run, data, cfg)
     if (out / CONFIG).is_file():
         was = read_config(out).train.get("distill", {})
