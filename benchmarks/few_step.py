@@ -15,7 +15,8 @@ Pearson, Spearman, MMRV, MAE with their bootstrap intervals). The 10-step run an
 without a run sample the teacher (``--teacher``: by default the suite's recipe's last world model,
 whose one-step student the suite ships); ``SOLVER:STEPS:RUN`` samples another run of the same codec
 and window, a few-step student (`wpe distill`), judged against the teacher's 10-step run on the same
-starts and seeds.
+starts and seeds. ``+rolling`` after the solver also keeps context keys/values across blocks
+(`SamplerConfig.rolling_cache`).
 
     python benchmarks/few_step.py --work runs/few_step --out benchmarks/results/few_step.json \\
         --setting ddim:1 --setting dpm2m:3 --setting ddim:1:artifacts/metaworld-5/world_model
@@ -42,10 +43,11 @@ class Setting:
     solver: str
     steps: int
     run: str | None = None  # another world-model run (a distilled student); None: the teacher
+    rolling: bool = False  # the rolling context cache (`SamplerConfig.rolling_cache`)
 
     @property
     def name(self) -> str:
-        return f"{self.solver}:{self.steps}" + (f":{self.run}" if self.run else "")
+        return f"{self.solver}{'+rolling' * self.rolling}:{self.steps}" + (f":{self.run}" if self.run else "")
 
     def env(self, teacher: Path) -> str:
         return f"worldmodel:{Path(self.run or teacher).resolve()}"
@@ -55,8 +57,12 @@ BASELINE = Setting("ddim", 10)
 
 
 def parse_setting(text: str) -> Setting:
+    """``SOLVER[+rolling]:STEPS[:RUN]``."""
     solver, steps, *run = text.split(":", 2)
-    return Setting(solver, int(steps), run[0] if run else None)
+    solver, plus, flag = solver.partition("+")
+    if plus and flag != "rolling":
+        raise argparse.ArgumentTypeError(f"{text}: the only option after the solver is +rolling")
+    return Setting(solver, int(steps), run[0] if run else None, bool(plus))
 
 
 def run_setting(suite: Suite, teacher: Path, work: Path, setting: Setting, samples: int, workers: int | None) -> dict:
@@ -64,9 +70,10 @@ def run_setting(suite: Suite, teacher: Path, work: Path, setting: Setting, sampl
     work/SOLVER-STEPS[-RUN]/results.db; returns the store's path and the evaluation's wall time (this call's)."""
     specs = suite.specs(None)
     _, cfg = demo_configs(suite, specs, suite.tasks, workers=workers)
-    sampler = replace(cfg.sampler, solver=setting.solver, ddim_steps=setting.steps)
+    sampler = replace(cfg.sampler, solver=setting.solver, ddim_steps=setting.steps, rolling_cache=setting.rolling)
     cfg = replace(cfg, env=setting.env(teacher), sampler=sampler, samples=samples)
-    store = work / ("-".join([setting.solver, str(setting.steps)] + ([Path(setting.run).name] if setting.run else [])))
+    parts = [setting.solver + "-rolling" * setting.rolling, str(setting.steps)]
+    store = work / "-".join(parts + ([Path(setting.run).name] if setting.run else []))
     store = store / "results.db"
     store.parent.mkdir(parents=True, exist_ok=True)
     with ResultStore(store) as s:
@@ -124,11 +131,7 @@ def main() -> None:
     p.add_argument("--work", required=True, help="directory of the settings' stores (resumable)")
     p.add_argument("--out", required=True, help="results JSON")
     p.add_argument(
-        "--setting",
-        action="append",
-        type=parse_setting,
-        default=[],
-        help="SOLVER:STEPS or SOLVER:STEPS:RUN, repeatable",
+        "--setting", action="append", type=parse_setting, default=[], help="SOLVER[+rolling]:STEPS[:RUN], repeatable"
     )
     p.add_argument("--workers", type=int, default=None)
     args = p.parse_args()

@@ -7,7 +7,7 @@ frames, one world-model frame per env step, decoding included, policies and judg
 per round, the settings in turn, over several rounds; reported are each setting's median frames/s
 and its ratio to the 10-step teacher's median, and the per-round ratios' range.
 
-Settings are `few_step.py`'s ``SOLVER:STEPS[:RUN]`` (no run: the teacher).
+Settings are `few_step.py`'s ``SOLVER[+rolling]:STEPS[:RUN]`` (no run: the teacher).
 
     python benchmarks/few_step_speed.py --setting ddim:1:artifacts/metaworld-5/world_model --setting ddim:1 \\
         --setting ddim:2    # results/few_step_speed.json
@@ -34,7 +34,9 @@ OUT = Path(__file__).with_name("results") / "few_step_speed.json"
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--teacher", type=Path, default=SHIPPED_TEACHER, help="the 10-step run (default: the shipped one's)")
-    p.add_argument("--setting", action="append", type=parse_setting, default=[], help="SOLVER:STEPS[:RUN], repeatable")
+    p.add_argument(
+        "--setting", action="append", type=parse_setting, default=[], help="SOLVER[+rolling]:STEPS[:RUN], repeatable"
+    )
     p.add_argument("--batch", type=int, default=14, help="rollouts advanced together (the demo's batch)")
     p.add_argument("--frames", type=int, default=16, help="world-model frames per episode")
     p.add_argument("--rounds", type=int, default=5)
@@ -49,7 +51,7 @@ def main() -> None:
     for r in range(args.rounds + 1):  # round 0 warms up every setting
         for s in settings:
             wm = models[s.run]
-            t = episode_time(wm, args.batch, args.frames * wm.frame_skip, 4, args.precision, s.steps)
+            t = episode_time(wm, args.batch, args.frames * wm.frame_skip, 4, args.precision, s.steps, s.rolling)
             if r:
                 seconds[s].append(t["seconds_steps"])
             print(f"round {r} {s.name}: {t['seconds_steps']:.1f} s", flush=True)

@@ -29,7 +29,7 @@ world-model training and evaluation also resume inside a stage):
 14. ``truth``       the family's true values in Meta-World on scenes 1000+ (the evaluation scenes)
 15. ``distill``     the last world model's one-step student (`wpe.training.distill`), trained on
                     its rollouts of ``reward_bc``'s episodes: the world model the suite ships
-                    (`SHIPPED`), at 2.4x the teacher's world-model frames/s with 94% of its verdicts
+                    (`SHIPPED`), at 2.4-2.7x the teacher's world-model frames/s with 94% of its verdicts
                     (docs/benchmarks.md, "On the goal-render suite, with a distilled student")
 16. ``pack``        the shipped directory: the student, classifier, policies, true outcomes and
                     the first seed's true videos
