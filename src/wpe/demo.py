@@ -80,8 +80,10 @@ def demo_configs(
         device=device,
         workers=resolve_workers(workers, device),
     )
-    render = world_model_render(read_config(suite.world_model).data)  # the true frames look like the model's
+    config = read_config(suite.world_model)
+    render = world_model_render(config.data)  # the true frames look like the model's
     sampler = SamplerConfig(precision=resolve_precision(precision, resolve_device(device)))
+    sampler = sampler.with_steps(config.sampling_steps)
     return (
         EvalConfig(**common, env="metaworld", episodes=suite.true_episodes, **render),
         EvalConfig(**common, env=suite.env, reward=suite.reward, episodes=episodes, sampler=sampler),
@@ -152,7 +154,7 @@ def run_demo(
         title="wpe demo: metaworld-5 policy family",
         cells=cells,
     )
-    steps = wpe_cfg.sampler.with_steps(read_config(suite.world_model).sampling_steps).ddim_steps
+    steps = wpe_cfg.sampler.ddim_steps
     print(format_table(result, notes))
     print(
         f"world-model episodes run now: {summary.ran} in {summary.seconds:.0f} s"
